@@ -150,3 +150,74 @@ def test_a_new_task_set_card_registers_its_ids(card_root, clean_registry):
     assert {"TaCoBench/Pair-v0", "TaCoBench/hammer-v0"} <= set(ids)
     env = gym.make("TaCoBench/Pair-v0")
     assert env.reset(seed=0)[1]["task_name"] in ("reach", "hammer")
+
+
+def _assert_same_step(got, want):
+    for a, b in zip(got[:4], want[:4]):
+        np.testing.assert_array_equal(a, b)
+    assert set(got[4]) == set(want[4])
+    for key, value in got[4].items():
+        if key == "final_obs":
+            np.testing.assert_array_equal(np.stack(value[got[4]["_final_obs"]]),
+                                          np.stack(want[4][key][want[4]["_final_obs"]]))
+        elif isinstance(value, dict):
+            for inner, array in value.items():
+                np.testing.assert_array_equal(array, want[4][key][inner])
+        else:
+            np.testing.assert_array_equal(value, want[4][key])
+
+
+def test_episodes_placed_by_cost_give_the_numbers_of_one_process():
+    """The async env moves episodes between its two workers at lockstep resets; what
+    the caller sees must be exactly what a SyncVectorEnv gives, episode after episode
+    (training resets inside a step, evaluation resets forced episodes explicitly)."""
+    from taco_bench.envs.vector import make_vector_env
+
+    def pair(autoreset):
+        kwargs = dict(episode_length=12, goal_seed=0, autoreset=autoreset,
+                      info_keys=("success", "task_index", "goal_index"))
+        return (make_vector_env("TaCoBench/MT10-v0", 6, mode="async", workers=2, **kwargs),
+                make_vector_env("TaCoBench/MT10-v0", 6, mode="sync", **kwargs))
+
+    actions = np.random.default_rng(0).uniform(-1, 1, (60, 6, 4)).astype(np.float32)
+    placed, one = pair(gym.vector.AutoresetMode.SAME_STEP)
+    try:
+        np.testing.assert_array_equal(placed.reset(seed=7)[0], one.reset(seed=7)[0])
+        placements = set()
+        for action in actions:
+            _assert_same_step(placed.step(action), one.step(action))
+            placements.add(tuple(placed.placement))
+        assert len(placements) > 1, "no episode was ever moved: the test shows nothing"
+        assert placed.get_attr("current_episode") == one.get_attr("current_episode")
+        for mine, theirs in zip(placed.get_attr("np_random"), one.get_attr("np_random")):
+            assert mine.bit_generator.state == theirs.bit_generator.state
+    finally:
+        placed.close()
+
+    placed, one = pair(gym.vector.AutoresetMode.DISABLED)
+    try:
+        wave = [(slot, 3 * slot) for slot in (9, 1, 2, 0, 7, 4)]  # push and pick-place
+        for envs in (placed, one):
+            envs.set_attr("forced_episode", wave)
+        np.testing.assert_array_equal(placed.reset()[0], one.reset()[0])
+        assert tuple(placed.placement) != tuple(range(6))
+        for action in actions[:12]:
+            _assert_same_step(placed.step(action), one.step(action))
+    finally:
+        placed.close()
+
+
+def test_balanced_placement_is_a_permutation_that_evens_the_workers():
+    from taco_bench.envs.placement import balanced_placement, step_cost
+
+    tasks = ["push", "pick-place", "reach", "push", "window-open",
+             "drawer-open", "button-press-topdown", "drawer-close", "window-close", "reach"]
+    costs = [step_cost(task) for task in tasks]
+    place = balanced_placement(costs, [5, 5])
+    assert sorted(place) == list(range(10))
+    loads = [sum(c for c, p in zip(costs, place) if p < 5),
+             sum(c for c, p in zip(costs, place) if p >= 5)]
+    assert max(loads) - min(loads) <= max(costs) / 2
+    assert max(loads) < max(sum(costs[:5]), sum(costs[5:]))  # better than as drawn
+    with pytest.raises(ValueError, match="3 costs"):
+        balanced_placement([1.0, 2.0, 3.0], [2, 2])

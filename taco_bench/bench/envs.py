@@ -87,56 +87,87 @@ def bench_single_env(task: str, steps: int, rounds: int) -> dict:
     }
 
 
-def bench_vector_env(num_envs: int, rounds: int, mode: str = "async", **vector_kwargs) -> dict:
-    """MT10 with ``num_envs`` parallel envs against one env doing the same episodes.
+def bench_vector_env(num_envs: int, rounds: int, **vector_kwargs) -> dict:
+    """MT10 with ``num_envs`` async envs against one env doing the same episodes.
 
-    Each round is ``num_envs`` 150-step episodes on MT10 tasks drawn at random, as a
-    run draws them: the vector env runs episode i in sub-env i, the single env runs
-    them one after another, so both do the same MuJoCo work. (MT10 tasks differ up
-    to 3x in cost per step, so a fixed assignment would measure its own imbalance.)
+    The vector env runs as the runner runs it: each sub-env draws its task and goal
+    from its own stream, and every sub-env resets inside the step that ends its
+    150-step episode. Two such envs with the same seeds, one placing the episodes
+    that start together by cost and one not, draw the same episodes (placement does
+    not change the numbers); each round is one episode per sub-env for both, and the
+    single env then replays those ``num_envs`` episodes one after another, so all
+    three do the same MuJoCo work, resets included. Rounds interleave the three.
     """
     import gymnasium as gym
 
     import taco_bench  # noqa: F401
     from taco_bench.envs.vector import make_vector_env
 
-    manual = gym.vector.AutoresetMode.DISABLED
-    keys = ("success", "task_index")  # what the runner reads
+    keys = ("success", "task_index", "goal_index")
     single = make_vector_env("TaCoBench/MT10-v0", 1, mode="sync", episode_length=EPISODE,
-                             goal_seed=0, autoreset=manual, info_keys=keys)
-    parallel = make_vector_env("TaCoBench/MT10-v0", num_envs, mode=mode,
-                               episode_length=EPISODE, goal_seed=0, autoreset=manual,
-                               info_keys=keys, **vector_kwargs)
-    rng = np.random.default_rng(1)
-    actions = rng.uniform(-1, 1, (EPISODE, num_envs, 4)).astype(np.float32)
+                             goal_seed=0, autoreset=gym.vector.AutoresetMode.DISABLED,
+                             info_keys=keys)
+    vectors = {
+        name: make_vector_env("TaCoBench/MT10-v0", num_envs, mode="async",
+                              episode_length=EPISODE, goal_seed=0, info_keys=keys,
+                              autoreset=gym.vector.AutoresetMode.SAME_STEP, balance=balance,
+                              **vector_kwargs)
+        for name, balance in (("balanced", True), ("unbalanced", False))
+    }
+    actions = np.random.default_rng(1).uniform(-1, 1, (EPISODE, num_envs, 4)).astype(np.float32)
+    episodes = {}  # the (task slot, goal) each vector env's sub-envs run next
+    for name, envs in vectors.items():
+        envs.call("build_task_envs")  # every sub-env builds all ten task envs up front
+        _, info = envs.reset(seed=list(range(num_envs)))
+        episodes[name] = list(zip(info["task_index"].tolist(), info["goal_index"].tolist()))
+    single.call("build_task_envs")
 
-    def one_round(envs, episodes) -> float:
+    def vector_round(name: str) -> float:
+        envs = vectors[name]
         start = time.perf_counter()
-        for group in episodes:
-            envs.set_attr("forced_episode", [(int(slot), 0) for slot in group])
-            envs.reset()
-            for action in actions[:, : envs.num_envs]:
-                envs.step(action)
+        for action in actions:
+            *_, info = envs.step(action)  # the last step resets every sub-env
+        rate = num_envs * EPISODE / (time.perf_counter() - start)
+        episodes[name] = list(zip(info["task_index"].tolist(), info["goal_index"].tolist()))
+        return rate
+
+    def single_round(ran: list[tuple[int, int]]) -> float:
+        start = time.perf_counter()
+        for episode in ran:
+            single.set_attr("forced_episode", [episode])
+            single.reset()
+            for action in actions[:, :1]:
+                single.step(action)
         return num_envs * EPISODE / (time.perf_counter() - start)
 
-    for envs in (single, parallel):  # every sub-env builds all ten task envs up front
-        envs.call("build_task_envs")
-        one_round(envs, (np.arange(num_envs) % 10).reshape(-1, envs.num_envs))
-    one, many = [], []
+    vector_round("balanced"), vector_round("unbalanced")  # warm up
+    one, rates = [], {name: [] for name in vectors}
     for _ in range(rounds):
-        tasks = rng.integers(0, 10, size=num_envs)
-        one.append(one_round(single, tasks[:, None]))
-        many.append(one_round(parallel, tasks[None, :]))
+        ran = episodes["balanced"]
+        if ran != episodes["unbalanced"]:
+            raise AssertionError("placing episodes changed what the sub-envs drew")
+        for name in vectors:
+            rates[name].append(vector_round(name))
+        one.append(single_round(ran))
     single.close()
-    parallel.close()
+    for envs in vectors.values():
+        envs.close()
+
+    def speedup(name: str) -> float:
+        return statistics.median(m / o for m, o in zip(rates[name], one))
+
     return {
         "num_envs": num_envs,
-        "mode": mode,
         **{k: str(v) for k, v in vector_kwargs.items()},
         "cores": os.cpu_count(),
+        "rounds": rounds,
         "one_env_steps_per_s": _median_rate(one),
-        "vector_steps_per_s": _median_rate(many),
-        "speedup": statistics.median(m / o for m, o in zip(many, one)),
+        "vector_steps_per_s": _median_rate(rates["balanced"]),
+        "unbalanced_vector_steps_per_s": _median_rate(rates["unbalanced"]),
+        "speedup": speedup("balanced"),
+        "speedup_unbalanced": speedup("unbalanced"),
+        "balanced_over_unbalanced": statistics.median(
+            b / u for b, u in zip(rates["balanced"], rates["unbalanced"])),
     }
 
 

@@ -7,6 +7,11 @@ each worker process hosts a ``SyncVectorEnv`` over its shard of the sub-envs, wi
 one worker per core by default, so the cores stay busy with MuJoCo rather than
 with context switches and pipes. Behaviour (seeding, autoreset modes, infos) is
 that of ``SyncVectorEnv`` over all sub-envs: shards are merged in order.
+
+Given each task's cost per step, the env also deals the episodes that start
+together out to the workers by cost (see :mod:`taco_bench.envs.placement`): the
+caller sees logical sub-envs, always in the same order and with the same numbers,
+whichever process runs them.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+
+from taco_bench.envs.placement import balanced_placement
 
 ASYNC_CONTEXT = "forkserver"  # not fork: a forked torch parent can deadlock its children
 
@@ -90,6 +97,19 @@ def _worker(conn, env_id: str, env_kwargs: dict, count: int, autoreset_mode: str
     conn.close()
 
 
+_FINAL_KEYS = frozenset({"final_obs", "final_info", "_final_obs", "_final_info"})
+
+
+def permute_info(info: dict, index: np.ndarray, final_index: np.ndarray) -> dict:
+    """``info`` with every per-env array taken at ``index``; the entries about the
+    episodes that just ended (SAME_STEP's ``final_*``) at ``final_index``."""
+    permuted: dict[str, Any] = {}
+    for key, value in info.items():
+        at = final_index if key in _FINAL_KEYS else index
+        permuted[key] = permute_info(value, at, at) if isinstance(value, dict) else value[at]
+    return permuted
+
+
 def merge_infos(parts: Sequence[dict], sizes: Sequence[int]) -> dict:
     """Concatenate shard info dicts (each in vector-info form, with ``_key`` masks)."""
     total = sum(sizes)
@@ -125,6 +145,10 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
 
     ``workers`` defaults to one per usable core (at most one per env); ``pin``
     (default: when the workers fill every core) fixes worker i to core i.
+    ``slot_costs`` (cost per step of each task slot of a TaskSetEnv) turns on the
+    placement of episodes by cost at resets that every sub-env takes together: an
+    explicit ``reset()`` without seeds or options, and, in SAME_STEP mode, the step
+    at which every sub-env reaches the time limit.
     """
 
     def __init__(
@@ -135,6 +159,7 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
         workers: int | None = None,
         pin: bool | None = None,
         autoreset_mode: gym.vector.AutoresetMode = gym.vector.AutoresetMode.NEXT_STEP,
+        slot_costs: Sequence[float] | None = None,
         **env_kwargs: Any,
     ):
         self.num_envs = num_envs
@@ -173,6 +198,14 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
         self.metadata["autoreset_mode"] = gym.vector.AutoresetMode(autoreset_mode)
         self.spec = gym.spec(env_id)
         self._waiting = False
+        # Logical env i runs on physical env _place[i] (worker blocks are contiguous).
+        self._place = np.arange(num_envs)
+        self._slot_costs = None if slot_costs is None or len(self.sizes) < 2 else list(
+            slot_costs)
+        self._autoreset = gym.vector.AutoresetMode(autoreset_mode)
+        self._limit = env_kwargs.get("max_episode_steps", self.spec.max_episode_steps)
+        self._elapsed = np.zeros(num_envs, dtype=int)  # steps into each logical episode
+        self._ended_place: np.ndarray | None = None  # placement of the episodes now ending
 
     # -- plumbing -------------------------------------------------------------------
     def _gather(self) -> list[Any]:
@@ -190,15 +223,52 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
             raise RuntimeError(f"a ShardedVectorEnv worker failed:\n{error}")
         return answers
 
+    @staticmethod
+    def _scatter(values: Sequence[Any], place: np.ndarray) -> list[Any]:
+        """Logical-order ``values`` in physical order under ``place``."""
+        if isinstance(values, np.ndarray):
+            array = np.empty_like(values)
+            array[place] = values
+            return array
+        physical = [None] * len(place)
+        for logical, where in enumerate(place):
+            physical[where] = values[logical]
+        return physical
+
     def _split(self, values: Sequence[Any]) -> list[Any]:
+        """Logical-order ``values``, one physical-order slice per worker."""
+        values = self._scatter(values, self._place)
         return [values[self._offsets[i] : self._offsets[i + 1]] for i in range(len(self.sizes))]
 
-    def _merge_step(self, parts):
-        obs = np.concatenate([p[0] for p in parts])
-        rewards, terminations, truncations = (np.concatenate([p[i] for p in parts])
+    def _merge_step(self, parts, ended_place: np.ndarray):
+        """The workers' answers, in logical order. What the step did (rewards, ends,
+        ``final_*``) belongs to the episodes placed by ``ended_place``; the observations
+        and infos, to those placed by ``_place`` (different when the step reset them)."""
+        obs = np.concatenate([p[0] for p in parts])[self._place]
+        rewards, terminations, truncations = (np.concatenate([p[i] for p in parts])[ended_place]
                                               for i in (1, 2, 3))
-        return obs, rewards, terminations, truncations, merge_infos([p[4] for p in parts],
-                                                                    self.sizes)
+        info = merge_infos([p[4] for p in parts], self.sizes)
+        return (obs, rewards, terminations, truncations,
+                permute_info(info, self._place, ended_place))
+
+    @property
+    def placement(self) -> np.ndarray:
+        """The physical env each logical env runs on now."""
+        return self._place.copy()
+
+    def _balance_next_episodes(self) -> np.ndarray:
+        """Settle every env's next episode and deal them out to the workers by cost:
+        each logical env's episode and RNG stream move together to its new place.
+        Returns the new placement, which the caller makes ``_place`` once it has sent
+        anything that belongs to the old one."""
+        episodes = self.call("next_episode")
+        costs = [self._slot_costs[slot] for slot, _ in episodes]
+        place = balanced_placement(costs, self.sizes)
+        if not np.array_equal(place, self._place):
+            streams = self.get_attr("np_random")
+            self._set_attr_physical("forced_episode", self._scatter(episodes, place))
+            self._set_attr_physical("np_random", self._scatter(streams, place))
+        return place
 
     # -- VectorEnv API --------------------------------------------------------------
     def reset(self, *, seed: int | Sequence[int] | None = None, options: dict | None = None):
@@ -210,50 +280,71 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
             if len(seed) != self.num_envs:
                 raise ValueError(f"need {self.num_envs} seeds, got {len(seed)}")
             seeds = list(seed)
+        if self._slot_costs is not None and seed is None and options is None:
+            self._place = self._balance_next_episodes()
         for conn, part in zip(self._conns, self._split(seeds)):
             conn.send(("reset", (part, options)))
         parts = self._gather()
-        obs = np.concatenate([p[0] for p in parts])
-        return obs, merge_infos([p[1] for p in parts], self.sizes)
+        self._elapsed[:] = 0
+        obs = np.concatenate([p[0] for p in parts])[self._place]
+        info = merge_infos([p[1] for p in parts], self.sizes)
+        return obs, permute_info(info, self._place, self._place)
 
     def step_async(self, actions: np.ndarray) -> None:
         """Send ``actions``; the workers step while the caller does other work."""
         if self._waiting:
             raise RuntimeError("step_async called twice without step_wait")
+        self._ended_place = self._place
+        if (self._slot_costs is not None and self._autoreset == gym.vector.AutoresetMode.SAME_STEP
+                and self._limit is not None and (self._elapsed == self._limit - 1).all()):
+            next_place = self._balance_next_episodes()  # the resets inside this step
+        else:
+            next_place = self._place
         for conn, part in zip(self._conns, self._split(np.asarray(actions))):
             conn.send(("step", part))
+        self._place = next_place
         self._waiting = True
 
     def step_wait(self):
         if not self._waiting:
             raise RuntimeError("step_wait called without step_async")
         self._waiting = False
-        return self._merge_step(self._gather())
+        result = self._merge_step(self._gather(), self._ended_place)
+        self._elapsed += 1
+        if self._autoreset == gym.vector.AutoresetMode.SAME_STEP:
+            self._elapsed[result[2] | result[3]] = 0
+        return result
 
     def step(self, actions: np.ndarray):
         self.step_async(actions)
         return self.step_wait()
 
+    def _logical(self, parts: list[Any]) -> tuple:
+        physical = [value for part in parts for value in part]
+        return tuple(physical[where] for where in self._place)
+
     def get_attr(self, name: str) -> tuple:
         for conn in self._conns:
             conn.send(("get_attr", name))
-        return tuple(value for part in self._gather() for value in part)
+        return self._logical(self._gather())
+
+    def _set_attr_physical(self, name: str, values: list[Any]) -> None:
+        for i, conn in enumerate(self._conns):
+            conn.send(("set_attr", (name, values[self._offsets[i] : self._offsets[i + 1]])))
+        self._gather()
 
     def set_attr(self, name: str, values: Any) -> None:
         if isinstance(values, (list, tuple)):
             if len(values) != self.num_envs:
                 raise ValueError(f"need {self.num_envs} values for {name!r}, got {len(values)}")
-            parts = self._split(list(values))
+            self._set_attr_physical(name, self._scatter(list(values), self._place))
         else:
-            parts = [values] * len(self.sizes)
-        for conn, part in zip(self._conns, parts):
-            conn.send(("set_attr", (name, part)))
-        self._gather()
+            self._set_attr_physical(name, [values] * self.num_envs)
 
     def call(self, name: str, *args: Any, **kwargs: Any) -> tuple:
         for conn in self._conns:
             conn.send(("call", (name, args, kwargs)))
-        return tuple(value for part in self._gather() for value in part)
+        return self._logical(self._gather())
 
     def close_extras(self, terminate: bool = False, **kwargs: Any) -> None:
         if self._closed:

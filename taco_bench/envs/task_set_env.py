@@ -161,18 +161,34 @@ class TaskSetEnv(gym.Env):
             if not 0 <= slot < len(self.tasks):
                 raise ValueError(f"slot must be in [0, {len(self.tasks)}), got {slot}")
         else:
-            slot = int(self.np_random.choice(len(self.tasks), p=self.task_probs))
+            slot = self._draw_slot()
         if "goal_index" in options:
             goal = int(options["goal_index"])
             if not 0 <= goal < NUM_GOALS:
                 raise ValueError(f"goal_index must be in [0, {NUM_GOALS}), got {goal}")
         else:
-            goal = int(self.np_random.integers(NUM_GOALS))
+            goal = self._draw_goal()
         self._current, self._goal_index = slot, goal
         env = self._env(slot)
         env.set_task(self._goals[slot].metaworld_task(goal))
         obs, info = env.reset()
         return self._observe(obs), self._info(info)
+
+    def _draw_slot(self) -> int:
+        return int(self.np_random.choice(len(self.tasks), p=self.task_probs))
+
+    def _draw_goal(self) -> int:
+        return int(self.np_random.integers(NUM_GOALS))
+
+    def next_episode(self) -> tuple[int, int]:
+        """Settle now the (slot, goal) that the next option-less reset will start:
+        the forced one if set, else drawn from the RNG exactly as that reset would
+        draw it. A vector env that wants to know its next episodes before placing
+        them calls this."""
+        if self.forced_episode is None:
+            slot = self._draw_slot()
+            self.forced_episode = (slot, self._draw_goal())
+        return self.forced_episode
 
     def step(self, action):
         if self._current is None:

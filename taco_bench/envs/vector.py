@@ -8,6 +8,7 @@ from typing import Any, Literal
 import gymnasium as gym
 
 from taco_bench.envs.goals import task_goals
+from taco_bench.envs.placement import step_cost
 from taco_bench.envs.sharded import ShardedVectorEnv
 
 VectorMode = Literal["sync", "async"]
@@ -30,14 +31,18 @@ def make_vector_env(
     autoreset: gym.vector.AutoresetMode = gym.vector.AutoresetMode.SAME_STEP,
     workers: int | None = None,
     pin: bool | None = None,
+    balance: bool = True,
     **env_kwargs: Any,
 ) -> gym.vector.VectorEnv:
     """``num_envs`` copies of ``env_id``; each draws its task from P at every reset.
 
     ``async`` runs them in one worker process per core (:class:`ShardedVectorEnv`),
-    ``sync`` in this process.
+    dealing the episodes that start together out to the workers by cost unless
+    ``balance`` is False (the numbers are the same either way); ``sync`` runs them
+    in this process.
     """
-    for task in env_tasks(env_id):  # fill the goal cache once here, not in every worker
+    tasks = env_tasks(env_id)
+    for task in tasks:  # fill the goal cache once here, not in every worker
         task_goals(task, goal_seed)
     if task_probs is not None:
         env_kwargs["task_probs"] = [float(p) for p in task_probs]
@@ -46,7 +51,8 @@ def make_vector_env(
     env_kwargs.update(goal_seed=goal_seed, max_episode_steps=episode_length,
                       disable_env_checker=True)
     if mode == "async":
+        costs = [step_cost(task) for task in tasks] if balance and len(tasks) > 1 else None
         return ShardedVectorEnv(env_id, num_envs, workers=workers, pin=pin,
-                                autoreset_mode=autoreset, **env_kwargs)
+                                autoreset_mode=autoreset, slot_costs=costs, **env_kwargs)
     return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync",
                         vector_kwargs={"autoreset_mode": autoreset}, **env_kwargs)

@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     if "env" in args.what:
         figures["single_env"] = bench_single_env("reach", steps=1500, rounds=4 * args.rounds)
         print(json.dumps(figures["single_env"], indent=2), flush=True)
-        figures["vector_env"] = bench_vector_env(10, rounds=args.rounds)
+        figures["vector_env"] = bench_vector_env(10, rounds=4 * args.rounds)
         print(json.dumps(figures["vector_env"], indent=2), flush=True)
     if "update" in args.what:
         for method in args.methods.split(","):

@@ -1,9 +1,9 @@
 """Where a vector env runs each episode: balancing MuJoCo work across worker processes.
 
 A lockstep vector step waits for its slowest worker, and MT10's tasks differ up to
-5x in cost per step (push and pick-place against button-press), so ten episodes
-drawn at random leave one of two five-env workers about 17% more work than the mean
-(the expectation over draws, from the table below). At a reset where every sub-env
+4x in cost per step (push and pick-place against button-press), so ten episodes
+drawn at random leave the busier of two five-env workers 13-17% more work than the
+mean (the expectation over draws, from two measurements of the table below). At a reset where every sub-env
 starts an episode together, the episodes can be dealt out to the workers by cost
 instead.
 
@@ -20,13 +20,14 @@ from collections.abc import Sequence
 
 import numpy as np
 
-# Seconds of CPU per env step, relative, measured on one core of the 2-vCPU x86 CI
-# machine (process time per step over 600 steps with resets, best of two; the
-# ordering is what matters). Tasks not listed count as the median.
+# Milliseconds of CPU per env step (resets included), measured on one core of the
+# 2-vCPU x86 CI machine: process time over 600 steps, best of two or three repeats,
+# the mean of two such measurements, which differed by up to 35% (the VM's speed
+# drifts) but ranked the tasks alike; the ranking is what matters here.
 STEP_COST = {
-    "reach": 0.58, "push": 1.06, "pick-place": 0.99, "door-open": 0.34,
-    "drawer-open": 0.23, "drawer-close": 0.24, "button-press-topdown": 0.22,
-    "peg-insert-side": 0.42, "window-open": 0.23, "window-close": 0.24,
+    "reach": 0.47, "push": 0.87, "pick-place": 0.90, "door-open": 0.35,
+    "drawer-open": 0.24, "drawer-close": 0.24, "button-press-topdown": 0.22,
+    "peg-insert-side": 0.43, "window-open": 0.23, "window-close": 0.25,
 }
 _DEFAULT_COST = float(np.median(list(STEP_COST.values())))
 

@@ -2,10 +2,10 @@
 
 A lockstep vector step waits for its slowest worker, and MT10's tasks differ up to
 4x in cost per step (push and pick-place against button-press), so ten episodes
-drawn at random leave the busier of two five-env workers 13-17% more work than the
-mean (the expectation over draws, from two measurements of the table below). At a reset where every sub-env
-starts an episode together, the episodes can be dealt out to the workers by cost
-instead.
+drawn at random leave the busier of two five-env workers about 15% more work than
+the mean (the expectation over draws, from the table below). At a reset where every
+sub-env starts an episode together, the episodes can be dealt out to the workers by
+cost instead, which leaves about 4%.
 
 Only *where* an episode runs changes: a logical sub-env (its RNG stream, its
 episode, its place in every array the caller sees) moves as a unit to another

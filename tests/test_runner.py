@@ -21,6 +21,7 @@ from taco_bench.methods.registry import get_method
 from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from taco_bench.runner.metrics_log import read_metrics
 from taco_bench.runner.protocol import RunRequest, run_dir_for, run_protocol
+from taco_bench.runner.train import RunDirError
 
 pytestmark = pytest.mark.slow
 CLOCK_FIELDS = {"wall_time", "env_steps_per_s", "updates_per_s", "seconds"}
@@ -133,6 +134,19 @@ def test_a_run_folder_is_never_overwritten(tmp_path, capsys):
     assert "already holds this finished run" in capsys.readouterr().out
     assert evaluate_main([*args, "--set", "eval_episodes_per_task=2"]) == 3
     assert "already holds a run" in capsys.readouterr().err
+    assert (run_dir / "result.json").read_bytes() == saved
+
+
+def test_a_run_folder_is_not_resumed_by_another_request(tmp_path):
+    """A caller that resumes a folder with its own request (the transfer's SAC-scratch
+    baseline does) must not continue a run started with other settings."""
+    run_dir, _ = smoke("random", "mtrl", tmp_path)
+    saved = (run_dir / "result.json").read_bytes()
+    other = RunRequest(method=get_method("random"), protocol=load_protocol("mtrl"),
+                       budget="smoke", seed=0, out=tmp_path, device="cpu", vector_mode="sync",
+                       overrides=("eval_episodes_per_task=2",))
+    with pytest.raises(RunDirError, match="other settings"):
+        run_protocol(other, resume=True)
     assert (run_dir / "result.json").read_bytes() == saved
 
 

@@ -34,6 +34,7 @@ from taco_bench.runner.stages import (
     RunRequest,
     evaluate_only,
     finished_record,
+    holds_request,
     method_fields,
     request_from_run_dir,
     resolve_device,
@@ -84,6 +85,9 @@ def run_protocol(request: RunRequest, resume: bool = False) -> dict[str, Any]:
     request_path = run_dir / REQUEST_FILE
     if resume and not request_path.exists():
         raise RunDirError(f"{run_dir} has no {REQUEST_FILE}: nothing to resume")
+    if resume and not holds_request(run_dir, request):
+        raise RunDirError(f"{run_dir} holds a {request.method.name} run with other settings "
+                          "than this one: it cannot continue as this run; choose another --out")
     if not resume and request_path.exists():
         finished = finished_record(request)
         if finished is not None:

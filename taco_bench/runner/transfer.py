@@ -33,7 +33,6 @@ from taco_bench.runner.stages import (
     Context,
     evaluate_only,
     finished_record,
-    holds_request,
     index_kwargs,
     method_fields,
     run_dir_for,
@@ -168,9 +167,6 @@ def _scratch_targets(ctx: Context) -> dict[str, dict] | None:
     if record is None:
         run_dir = run_dir_for(request)
         resume = (run_dir / REQUEST_FILE).exists()
-        if resume and not holds_request(run_dir, request):
-            raise RunDirError(f"the transfer cost needs {scratch} in {run_dir}, which holds a "
-                              f"{scratch} run with other settings: choose another --out")
         say(f"the transfer cost needs {scratch} (SAC-scratch) on {protocol.name} seed "
             f"{ctx.request.seed}: {'resuming' if resume else 'running'} it in {run_dir}")
         from taco_bench.runner.protocol import run_protocol  # the same entry, one level down

@@ -202,7 +202,6 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
         self._place = np.arange(num_envs)
         self._slot_costs = None if slot_costs is None or len(self.sizes) < 2 else list(
             slot_costs)
-        self._autoreset = gym.vector.AutoresetMode(autoreset_mode)
         self._limit = env_kwargs.get("max_episode_steps", self.spec.max_episode_steps)
         self._elapsed = np.zeros(num_envs, dtype=int)  # steps into each logical episode
         self._ended_place: np.ndarray | None = None  # placement of the episodes now ending
@@ -252,6 +251,10 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
                 permute_info(info, self._place, ended_place))
 
     @property
+    def _same_step(self) -> bool:
+        return self.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+
+    @property
     def placement(self) -> np.ndarray:
         """The physical env each logical env runs on now."""
         return self._place.copy()
@@ -295,8 +298,8 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
         if self._waiting:
             raise RuntimeError("step_async called twice without step_wait")
         self._ended_place = self._place
-        if (self._slot_costs is not None and self._autoreset == gym.vector.AutoresetMode.SAME_STEP
-                and self._limit is not None and (self._elapsed == self._limit - 1).all()):
+        if (self._slot_costs is not None and self._same_step and self._limit is not None
+                and (self._elapsed == self._limit - 1).all()):
             next_place = self._balance_next_episodes()  # the resets inside this step
         else:
             next_place = self._place
@@ -310,8 +313,8 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
             raise RuntimeError("step_wait called without step_async")
         self._waiting = False
         result = self._merge_step(self._gather(), self._ended_place)
-        self._elapsed += 1
-        if self._autoreset == gym.vector.AutoresetMode.SAME_STEP:
+        if self._same_step:  # steps into an episode matter only where a step resets
+            self._elapsed += 1
             self._elapsed[result[2] | result[3]] = 0
         return result
 

@@ -207,6 +207,36 @@ def test_episodes_placed_by_cost_give_the_numbers_of_one_process():
         placed.close()
 
 
+def test_async_results_outlive_the_next_step_and_actions_keep_their_dtype():
+    """Steps travel through shared buffers that the next step overwrites: what a step
+    returned must stay as it was. Actions of another dtype than the action space's go
+    as they are (float64 actions give float64 arithmetic in Meta-World), so they too
+    match SyncVectorEnv; actions of a wrong shape are refused with the shape needed."""
+    from taco_bench.envs.vector import make_vector_env
+
+    kwargs = dict(episode_length=8, goal_seed=0, info_keys=("success", "task_index"))
+    sharded = make_vector_env("TaCoBench/MT10-v0", 4, mode="async", workers=2, **kwargs)
+    one = make_vector_env("TaCoBench/MT10-v0", 4, mode="sync", **kwargs)
+    try:
+        sharded.reset(seed=3), one.reset(seed=3)
+        rng = np.random.default_rng(1)
+        previous = None
+        for t in range(10):
+            action = rng.uniform(-1, 1, (4, 4))  # float64
+            if t % 2:
+                action = action.astype(np.float32)
+            result = sharded.step(action)
+            _assert_same_step(result, one.step(action))
+            if previous is not None:
+                for returned, copy in zip(*previous):
+                    np.testing.assert_array_equal(returned, copy)
+            previous = (result[:4], [np.copy(array) for array in result[:4]])
+        with pytest.raises(ValueError, match=r"shape \(4, 4\)"):
+            sharded.step(np.zeros((3, 4), dtype=np.float32))
+    finally:
+        sharded.close()
+
+
 def test_balanced_placement_is_a_permutation_that_evens_the_workers():
     from taco_bench.envs.placement import balanced_placement, step_cost
 

@@ -8,6 +8,12 @@ one worker per core by default, so the cores stay busy with MuJoCo rather than
 with context switches and pipes. Behaviour (seeding, autoreset modes, infos) is
 that of ``SyncVectorEnv`` over all sub-envs: shards are merged in order.
 
+A step's arrays travel through shared memory: the parent writes the actions
+where the workers read them, and each worker writes its observations, rewards and
+ends into its rows of the parent's result buffers, so a step pickles only the
+(small) info dicts. Pickling the arrays both ways and concatenating them cost about
+7% of a vector step on 2 cores, all of it while both workers waited.
+
 Given each task's cost per step, the env also deals the episodes that start
 together out to the workers by cost (see :mod:`taco_bench.envs.placement`): the
 caller sees logical sub-envs, always in the same order and with the same numbers,
@@ -20,6 +26,7 @@ import multiprocessing as mp
 import os
 import traceback
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -46,9 +53,55 @@ def shard_sizes(num_envs: int, workers: int) -> list[int]:
     return [base + (1 if i < extra else 0) for i in range(workers)]
 
 
+@dataclass
+class StepBuffers:
+    """Shared memory for one vector step's arrays, in physical env order.
+
+    Holds the raw shared arrays (what a worker receives at its start); ``views``
+    gives numpy arrays over them in whichever process calls it.
+    """
+
+    actions: Any
+    observations: Any
+    rewards: Any
+    terminations: Any
+    truncations: Any
+    action_shape: tuple[int, ...]
+    action_dtype: str
+    observation_shape: tuple[int, ...]
+    observation_dtype: str
+
+    @classmethod
+    def allocate(cls, ctx, num_envs: int, observation_space: gym.spaces.Box,
+                 action_space: gym.spaces.Box) -> StepBuffers:
+        def raw(shape: tuple[int, ...], dtype) -> Any:
+            return ctx.RawArray("b", num_envs * int(np.prod(shape)) * np.dtype(dtype).itemsize)
+
+        return cls(
+            actions=raw(action_space.shape, action_space.dtype),
+            observations=raw(observation_space.shape, observation_space.dtype),
+            rewards=raw((), np.float64), terminations=raw((), np.bool_),
+            truncations=raw((), np.bool_),
+            action_shape=tuple(action_space.shape), action_dtype=str(action_space.dtype),
+            observation_shape=tuple(observation_space.shape),
+            observation_dtype=str(observation_space.dtype),
+        )
+
+    def views(self) -> tuple[np.ndarray, ...]:
+        """(actions, observations, rewards, terminations, truncations), one row per env."""
+        def view(raw: Any, shape: tuple[int, ...], dtype) -> np.ndarray:
+            return np.frombuffer(raw, dtype=dtype).reshape(-1, *shape)
+
+        return (view(self.actions, self.action_shape, self.action_dtype),
+                view(self.observations, self.observation_shape, self.observation_dtype),
+                view(self.rewards, (), np.float64), view(self.terminations, (), np.bool_),
+                view(self.truncations, (), np.bool_))
+
+
 def _worker(conn, env_id: str, env_kwargs: dict, count: int, autoreset_mode: str,
-            core: int | None) -> None:
-    """Serve one shard: build ``count`` envs and answer the parent's commands."""
+            core: int | None, buffers: StepBuffers, first: int) -> None:
+    """Serve one shard, physical envs ``first`` to ``first + count - 1``: build the
+    envs and answer the parent's commands; a step's arrays go through ``buffers``."""
     if core is not None:
         # Every step wakes all workers at once from the same parent; unpinned, the
         # scheduler tends to wake them on the parent's core and the step is over
@@ -61,8 +114,9 @@ def _worker(conn, env_id: str, env_kwargs: dict, count: int, autoreset_mode: str
             [lambda: gym.make(env_id, **env_kwargs) for _ in range(count)],
             autoreset_mode=gym.vector.AutoresetMode(autoreset_mode),
         )
-        conn.send(("ok", (envs.single_observation_space, envs.single_action_space,
-                          envs.metadata)))
+        rows = slice(first, first + count)
+        actions, *results = (view[rows] for view in buffers.views())
+        conn.send(("ok", None))
     except Exception:
         conn.send(("error", traceback.format_exc()))
         conn.close()
@@ -74,7 +128,10 @@ def _worker(conn, env_id: str, env_kwargs: dict, count: int, autoreset_mode: str
             break
         try:
             if command == "step":
-                conn.send(("ok", envs.step(payload)))
+                *arrays, info = envs.step(actions.copy() if payload is None else payload)
+                for result, array in zip(results, arrays):
+                    result[...] = array
+                conn.send(("ok", info))  # after the writes: the parent reads on receipt
             elif command == "reset":
                 seeds, options = payload
                 conn.send(("ok", envs.reset(seed=seeds, options=options)))
@@ -165,7 +222,20 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
         self.num_envs = num_envs
         self.sizes = shard_sizes(num_envs, workers or default_workers(num_envs))
         self._offsets = np.concatenate([[0], np.cumsum(self.sizes)])
+        # The spaces size the shared buffers, which a worker must get at its start;
+        # one env built here tells them (a TaskSetEnv builds no MuJoCo model until
+        # its first reset, so this is cheap).
+        probe = gym.make(env_id, **env_kwargs)
+        obs_space, action_space = probe.observation_space, probe.action_space
+        metadata = dict(probe.metadata)
+        probe.close()
+        for name, space in (("observation", obs_space), ("action", action_space)):
+            if not isinstance(space, gym.spaces.Box):
+                raise TypeError(f"ShardedVectorEnv needs Box spaces; {env_id}'s {name} "
+                                f"space is {space}: use mode='sync' for it")
         ctx = mp.get_context(ASYNC_CONTEXT)
+        self._buffers = StepBuffers.allocate(ctx, num_envs, obs_space, action_space)
+        (self._actions, self._observations, *self._ends) = self._buffers.views()
         # Workers fork from the forkserver; with the env modules preloaded there, a
         # worker starts in milliseconds instead of re-importing MuJoCo and Meta-World.
         ctx.set_forkserver_preload(["taco_bench.envs.task_set_env", "metaworld.env_dict"])
@@ -182,14 +252,15 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
                 target=_worker,
                 args=(child, env_id, env_kwargs, size,
                       gym.vector.AutoresetMode(autoreset_mode).value,
-                      cores[i % len(cores)] if pin and cores else None),
+                      cores[i % len(cores)] if pin and cores else None,
+                      self._buffers, int(self._offsets[i])),
                 daemon=True,
             )
             proc.start()
             child.close()
             self._conns.append(parent)
             self._procs.append(proc)
-        obs_space, action_space, metadata = self._gather()[0]
+        self._gather()  # every worker built its envs
         self.single_observation_space = obs_space
         self.single_action_space = action_space
         self.observation_space = gym.vector.utils.batch_space(obs_space, num_envs)
@@ -239,15 +310,15 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
         values = self._scatter(values, self._place)
         return [values[self._offsets[i] : self._offsets[i + 1]] for i in range(len(self.sizes))]
 
-    def _merge_step(self, parts, ended_place: np.ndarray):
-        """The workers' answers, in logical order. What the step did (rewards, ends,
-        ``final_*``) belongs to the episodes placed by ``ended_place``; the observations
-        and infos, to those placed by ``_place`` (different when the step reset them)."""
-        obs = np.concatenate([p[0] for p in parts])[self._place]
-        rewards, terminations, truncations = (np.concatenate([p[i] for p in parts])[ended_place]
-                                              for i in (1, 2, 3))
-        info = merge_infos([p[4] for p in parts], self.sizes)
-        return (obs, rewards, terminations, truncations,
+    def _merge_step(self, infos: list[dict], ended_place: np.ndarray):
+        """The step's results, in logical order (indexing copies them out of the
+        shared buffers, which the next step overwrites). What the step did (rewards,
+        ends, ``final_*``) belongs to the episodes placed by ``ended_place``; the
+        observations and infos, to those placed by ``_place`` (different when the step
+        reset them)."""
+        rewards, terminations, truncations = (end[ended_place] for end in self._ends)
+        info = merge_infos(infos, self.sizes)
+        return (self._observations[self._place], rewards, terminations, truncations,
                 permute_info(info, self._place, ended_place))
 
     @property
@@ -303,7 +374,16 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
             next_place = self._balance_next_episodes()  # the resets inside this step
         else:
             next_place = self._place
-        for conn, part in zip(self._conns, self._split(np.asarray(actions))):
+        actions = np.asarray(actions)
+        if actions.shape != self._actions.shape:
+            raise ValueError(f"need actions of shape {self._actions.shape} (one row per "
+                             f"env), got {actions.shape}")
+        if actions.dtype == self._actions.dtype:
+            self._actions[self._place] = actions  # logical env i reads physical row place[i]
+            parts = [None] * len(self._conns)
+        else:  # sent as they are: a cast would change what the envs compute
+            parts = self._split(actions)
+        for conn, part in zip(self._conns, parts):
             conn.send(("step", part))
         self._place = next_place
         self._waiting = True

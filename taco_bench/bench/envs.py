@@ -87,6 +87,84 @@ def bench_single_env(task: str, steps: int, rounds: int) -> dict:
     }
 
 
+def _free_running_shard(conn, core: int | None, count: int, keys: tuple[str, ...]) -> None:
+    """One worker's share of a round without the lockstep: given its episodes and
+    actions, it steps them to the end on its own and reports when asked to go."""
+    import gymnasium as gym
+
+    import taco_bench  # noqa: F401
+    from taco_bench.envs.vector import make_vector_env
+
+    if core is not None:
+        os.sched_setaffinity(0, {core})
+    envs = make_vector_env("TaCoBench/MT10-v0", count, mode="sync", episode_length=EPISODE,
+                           goal_seed=0, autoreset=gym.vector.AutoresetMode.DISABLED,
+                           info_keys=keys)
+    envs.call("build_task_envs")
+    conn.send("built")
+    while (message := conn.recv()) is not None:
+        episodes, actions = message
+        conn.send("ready")
+        conn.recv()  # go
+        envs.set_attr("forced_episode", episodes)
+        envs.reset()  # timed, as the vector env's resets and the single env's are
+        for action in actions:
+            envs.step(action)
+        conn.send("done")
+    envs.close()
+
+
+class FreeRunningShards:
+    """The machine's own ceiling for a vector round: each worker's episodes stepped
+    in a process of its own (pinned as the vector env pins its workers), with no
+    exchange between steps. One env's time over this round's wall time is the
+    speed-up a lockstep vector env with the same placement could reach at best."""
+
+    def __init__(self, sizes: list[int], keys: tuple[str, ...]):
+        import multiprocessing as mp
+
+        from taco_bench.envs.sharded import ASYNC_CONTEXT, _usable_cores
+
+        ctx = mp.get_context(ASYNC_CONTEXT)
+        cores = _usable_cores()
+        pin = len(sizes) == len(cores)
+        self.sizes, self.conns, self.procs = sizes, [], []
+        for i, size in enumerate(sizes):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_free_running_shard, daemon=True,
+                               args=(child, cores[i] if pin else None, size, keys))
+            proc.start()
+            self.conns.append(parent)
+            self.procs.append(proc)
+        for conn in self.conns:
+            conn.recv()
+
+    def round(self, episodes: list[tuple[int, int]], place: np.ndarray,
+              actions: np.ndarray) -> float:
+        """Steps/s of running ``episodes`` (logical order; logical env i on physical
+        env ``place[i]``) with ``actions`` ([steps, envs, 4], logical order)."""
+        by_physical = np.argsort(place)  # the logical env on each physical env
+        start = 0
+        for conn, size in zip(self.conns, self.sizes):
+            mine = by_physical[start : start + size]
+            conn.send(([episodes[i] for i in mine], actions[:, mine]))
+            start += size
+        for conn in self.conns:
+            conn.recv()
+        began = time.perf_counter()
+        for conn in self.conns:
+            conn.send("go")
+        for conn in self.conns:
+            conn.recv()
+        return len(episodes) * len(actions) / (time.perf_counter() - began)
+
+    def close(self) -> None:
+        for conn in self.conns:
+            conn.send(None)
+        for proc in self.procs:
+            proc.join(timeout=10)
+
+
 def bench_vector_env(num_envs: int, rounds: int, **vector_kwargs) -> dict:
     """MT10 with ``num_envs`` async envs against one env doing the same episodes.
 
@@ -96,7 +174,10 @@ def bench_vector_env(num_envs: int, rounds: int, **vector_kwargs) -> dict:
     that start together by cost and one not, draw the same episodes (placement does
     not change the numbers); each round is one episode per sub-env for both, and the
     single env then replays those ``num_envs`` episodes one after another, so all
-    three do the same MuJoCo work, resets included. Rounds interleave the three.
+    three do the same MuJoCo work, resets included. Rounds interleave the three, and
+    a fourth: the placed env's episodes, each worker's share run on its own with no
+    exchange between steps (:class:`FreeRunningShards`), the ceiling the lockstep
+    design and this machine's cores leave for that placement.
     """
     import gymnasium as gym
 
@@ -121,6 +202,7 @@ def bench_vector_env(num_envs: int, rounds: int, **vector_kwargs) -> dict:
         _, info = envs.reset(seed=list(range(num_envs)))
         episodes[name] = list(zip(info["task_index"].tolist(), info["goal_index"].tolist()))
     single.call("build_task_envs")
+    ceiling = FreeRunningShards(vectors["balanced"].sizes, keys)
 
     def vector_round(name: str) -> float:
         envs = vectors[name]
@@ -141,15 +223,17 @@ def bench_vector_env(num_envs: int, rounds: int, **vector_kwargs) -> dict:
         return num_envs * EPISODE / (time.perf_counter() - start)
 
     vector_round("balanced"), vector_round("unbalanced")  # warm up
-    one, rates = [], {name: [] for name in vectors}
+    one, free, rates = [], [], {name: [] for name in vectors}
     for _ in range(rounds):
-        ran = episodes["balanced"]
+        ran, place = episodes["balanced"], vectors["balanced"].placement
         if ran != episodes["unbalanced"]:
             raise AssertionError("placing episodes changed what the sub-envs drew")
         for name in vectors:
             rates[name].append(vector_round(name))
         one.append(single_round(ran))
+        free.append(ceiling.round(ran, place, actions))
     single.close()
+    ceiling.close()
     for envs in vectors.values():
         envs.close()
 
@@ -166,6 +250,10 @@ def bench_vector_env(num_envs: int, rounds: int, **vector_kwargs) -> dict:
         "unbalanced_vector_steps_per_s": _median_rate(rates["unbalanced"]),
         "speedup": speedup("balanced"),
         "speedup_unbalanced": speedup("unbalanced"),
+        # the same placement with no lockstep: what this machine allows such a round
+        "free_running_speedup": statistics.median(f / o for f, o in zip(free, one)),
+        "speedup_over_free_running": statistics.median(
+            b / f for b, f in zip(rates["balanced"], free)),
         "balanced_over_unbalanced": statistics.median(
             b / u for b, u in zip(rates["balanced"], rates["unbalanced"])),
     }

@@ -11,8 +11,9 @@ that of ``SyncVectorEnv`` over all sub-envs: shards are merged in order.
 A step's arrays travel through shared memory: the parent writes the actions
 where the workers read them, and each worker writes its observations, rewards and
 ends into its rows of the parent's result buffers, so a step pickles only the
-(small) info dicts. Pickling the arrays both ways and concatenating them cost about
-7% of a vector step on 2 cores, all of it while both workers waited.
+(small) info dicts. Pickling the arrays both ways and concatenating them took about
+0.1 ms of the parent's CPU per MT10 vector step on 2 cores (a sixth of its share),
+all of it while both workers waited.
 
 Given each task's cost per step, the env also deals the episodes that start
 together out to the workers by cost (see :mod:`taco_bench.envs.placement`): the

@@ -10,7 +10,9 @@ baseline timed in the same process, interleaved round by round (medians reported
 * ``paco-cost``: a PaCo update against a multi-head SAC update of the same width;
 * ``collect``: the runner's collection (act, step, store) vs the raw vector env, and
   a whole training loop vs the sum of its parts;
-* ``learn``: the SAC-core learning check (``sac`` on one task, 1 env).
+* ``learn``: the SAC-core learning check (``sac`` on one task, 1 env);
+* ``learn-mtrl``: a reduced-budget MTRL run at the protocol's scale, and
+  ``eval-learned``: its final policy on all 50 goals of every task.
 
 Benchmarks are numbers for notes and issues; nothing here passes or fails.
 """

@@ -9,7 +9,7 @@ import sys
 
 from taco_bench import bench
 from taco_bench.bench.envs import bench_single_env, bench_vector_env
-from taco_bench.bench.learn import learn_mtrl, learn_single_task
+from taco_bench.bench.learn import evaluate_learned, learn_mtrl, learn_single_task
 from taco_bench.bench.loop import bench_collection
 from taco_bench.bench.update import bench_update, bench_update_ratio
 
@@ -19,7 +19,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", nargs="*", default=["env"],
                         choices=["env", "update", "paco-cost", "collect", "learn",
-                                 "learn-mtrl"],
+                                 "learn-mtrl", "eval-learned"],
                         help="which figures to measure")
     parser.add_argument("--methods", default="mtsac,mhsac", help="methods for 'update'")
     parser.add_argument("--device", default="cpu")
@@ -27,6 +27,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--task-set", default="mt10", help="task set for 'learn-mtrl'")
     parser.add_argument("--method", default="mtsac", help="method for 'learn-mtrl'")
     parser.add_argument("--eval-interval", type=int, default=20_000, help="for 'learn-mtrl'")
+    parser.add_argument("--goals", type=int, default=50,
+                        help="distinct goals per task for 'eval-learned'")
+    parser.add_argument("--untrained", action="store_true",
+                        help="'eval-learned': the run's policy as initialised, not as learned")
     parser.add_argument("--seeds", default="0,1,2", help="seeds for 'learn'")
     parser.add_argument("--steps", type=int, default=50_000, help="env steps for 'learn'")
     parser.add_argument("--out", default="runs/bench", help="run folders for 'learn'")
@@ -62,6 +66,12 @@ def main(argv: list[str] | None = None) -> int:
             key = f"learn_mtrl_{args.method}_{args.task_set}_seed{seed}"
             figures[key] = learn_mtrl(args.method, args.task_set, seed, args.steps,
                                       args.eval_interval, args.out)
+            print(json.dumps(figures[key]), flush=True)
+    if "eval-learned" in args.what:  # the final policy of each 'learn-mtrl' run
+        for seed in (int(x) for x in args.seeds.split(",")):
+            key = f"eval_learned_{args.method}_{args.task_set}_seed{seed}"
+            figures[key] = evaluate_learned(args.method, args.task_set, seed, args.out,
+                                            args.goals, args.untrained)
             print(json.dumps(figures[key]), flush=True)
     if args.json:
         with open(args.json, "w") as handle:

@@ -42,39 +42,97 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
             "wall_time_s": outcome.wall_time}
 
 
+def _mtrl_agent(method: str, task_set: str, seed: int, stage):
+    """The agent, task set and seeds a reduced-budget MTRL run of ``method`` uses."""
+    import torch
+
+    from taco_bench.cards.overrides import Overrides, method_card_for
+    from taco_bench.cards.tasksets import load_task_set
+    from taco_bench.methods.base import TaskSpec
+    from taco_bench.methods.registry import get_method
+    from taco_bench.runner.seeding import derive_seeds
+
+    entry, tasks = get_method(method), load_task_set(task_set)
+    card = method_card_for(entry.card(), stage, Overrides())
+    seeds = derive_seeds(seed, stage.num_envs)
+    agent = entry.load()(card.config, TaskSpec(39, 4, tasks.tasks), torch.device("cpu"),
+                         seeds.method)
+    return agent, tasks, seeds
+
+
+def _mtrl_run_dir(out: str, method: str, task_set: str, seed: int):
+    from pathlib import Path
+
+    return Path(out) / f"{method}-{task_set}-seed{seed}"
+
+
 def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_interval: int,
                out: str) -> dict:
     """A reduced-budget MTRL run at the protocol's scale (10 envs, batch 1280, the
     method's card), with mtrl-mt10's full stage as template: per-task success curves."""
     import dataclasses
-    from pathlib import Path
 
     import torch
 
-    from taco_bench.cards.overrides import Overrides, method_card_for
     from taco_bench.cards.protocols import load_protocol
-    from taco_bench.cards.tasksets import load_task_set
     from taco_bench.envs.registration import task_set_id
-    from taco_bench.methods.base import TaskSpec
-    from taco_bench.methods.registry import get_method
-    from taco_bench.runner.seeding import derive_seeds
     from taco_bench.runner.train import StageRun, train_stage
 
     template = load_protocol("mtrl-mt10").full.train
     stage = dataclasses.replace(template, total_env_steps=env_steps, eval_interval=eval_interval,
                                 checkpoint_interval=3 * eval_interval // 1500 * 1500 or 1500)
-    entry, tasks = get_method(method), load_task_set(task_set)
-    card = method_card_for(entry.card(), stage, Overrides())
-    seeds = derive_seeds(seed, stage.num_envs)
-    device = torch.device("cpu")
-    agent = entry.load()(card.config, TaskSpec(39, 4, tasks.tasks), device, seeds.method)
+    agent, tasks, seeds = _mtrl_agent(method, task_set, seed, stage)
     probs = getattr(agent, "initial_task_probs", lambda: None)()
     run = StageRun(agent=agent, env_id=task_set_id(tasks), tasks=tasks.tasks, stage=stage,
-                   seeds=seeds, run_dir=Path(out) / f"{method}-{task_set}-seed{seed}",
-                   device=device, vector_mode="async",
+                   seeds=seeds, run_dir=_mtrl_run_dir(out, method, task_set, seed),
+                   device=torch.device("cpu"), vector_mode="async",
                    header={"bench": "learn-mtrl", "method": method, "seed": seed},
                    task_probs=probs, label=f"{method} {task_set} s{seed}")
     outcome = train_stage(run, resume=(run.run_dir / "checkpoint.pt").exists())
     return {"method": method, "task_set": task_set, "seed": seed,
             "curve": [(e["env_steps"], e["success"]) for e in outcome.evals],
             "wall_time_s": outcome.wall_time}
+
+
+def evaluate_learned(method: str, task_set: str, seed: int, out: str,
+                     goals_per_task: int = 50, untrained: bool = False) -> dict:
+    """The final policy of a ``learn_mtrl`` run on ``goals_per_task`` distinct goals
+    per task (all 50 by default): the protocol's evaluation with 5 goals moves in
+    steps of 0.2, this one in steps of 0.02. ``untrained``: the same run's policy
+    as initialised, the floor to read the learned one against (an untrained
+    policy's near-constant actions close the drawer on many of its goals)."""
+    import gymnasium as gym
+    import torch
+
+    from taco_bench.cards.protocols import load_protocol
+    from taco_bench.envs.registration import task_set_id
+    from taco_bench.envs.vector import make_vector_env
+    from taco_bench.runner.checkpoint import load_checkpoint
+    from taco_bench.runner.evaluation import evaluate, evaluation_goals
+    from taco_bench.runner.train import CHECKPOINT, INFO_KEYS, one_cpu_thread
+
+    stage = load_protocol("mtrl-mt10").full.train
+    agent, tasks, seeds = _mtrl_agent(method, task_set, seed, stage)
+    env_steps = 0
+    if not untrained:
+        state = load_checkpoint(_mtrl_run_dir(out, method, task_set, seed) / CHECKPOINT)
+        agent.load_state_dict(state["agent"])
+        env_steps = state["vstep"] * stage.num_envs
+
+    def policy(obs, task_ids):
+        with one_cpu_thread():
+            return agent.act(torch.as_tensor(obs, dtype=torch.float32),
+                             torch.as_tensor(task_ids, dtype=torch.long),
+                             deterministic=True).numpy()
+
+    envs = make_vector_env(task_set_id(tasks), stage.num_envs, mode="async",
+                           episode_length=EPISODE, goal_seed=seeds.goal_seed,
+                           autoreset=gym.vector.AutoresetMode.DISABLED, info_keys=INFO_KEYS)
+    try:
+        goals = evaluation_goals(len(tasks.tasks), goals_per_task, seed)
+        result = evaluate(policy, envs, tasks.tasks, goals)
+    finally:
+        envs.close()
+    return {"method": method, "task_set": task_set, "seed": seed,
+            "env_steps": env_steps, "goals_per_task": goals_per_task,
+            "success": result.per_task(), "mean_success": result.mean_success}

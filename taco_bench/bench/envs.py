@@ -123,16 +123,14 @@ class FreeRunningShards:
     def __init__(self, sizes: list[int], keys: tuple[str, ...]):
         import multiprocessing as mp
 
-        from taco_bench.envs.sharded import ASYNC_CONTEXT, _usable_cores
+        from taco_bench.envs.sharded import ASYNC_CONTEXT, worker_cores
 
         ctx = mp.get_context(ASYNC_CONTEXT)
-        cores = _usable_cores()
-        pin = len(sizes) == len(cores)
         self.sizes, self.conns, self.procs = sizes, [], []
-        for i, size in enumerate(sizes):
+        for size, core in zip(sizes, worker_cores(len(sizes))):
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_free_running_shard, daemon=True,
-                               args=(child, cores[i] if pin else None, size, keys))
+                               args=(child, core, size, keys))
             proc.start()
             self.conns.append(parent)
             self.procs.append(proc)

@@ -49,6 +49,18 @@ def default_workers(num_envs: int) -> int:
     return max(1, min(num_envs, cores))
 
 
+def worker_cores(workers: int, pin: bool | None = None) -> list[int | None]:
+    """The core each of ``workers`` processes is pinned to (None: not pinned).
+
+    ``pin=None`` pins only when the workers take every usable core anyway: pinning a
+    smaller run would pile concurrent runs onto the same first cores.
+    """
+    cores = _usable_cores()
+    if pin is None:
+        pin = workers == len(cores)
+    return [cores[i % len(cores)] if pin and cores else None for i in range(workers)]
+
+
 def shard_sizes(num_envs: int, workers: int) -> list[int]:
     base, extra = divmod(num_envs, workers)
     return [base + (1 if i < extra else 0) for i in range(workers)]
@@ -242,18 +254,13 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
         ctx.set_forkserver_preload(["taco_bench.envs.task_set_env", "metaworld.env_dict"])
         self._conns, self._procs = [], []
         self._closed = False
-        cores = _usable_cores()
-        if pin is None:
-            # Pin only when the workers take every usable core anyway: pinning a
-            # smaller run would pile concurrent runs onto the same first cores.
-            pin = len(self.sizes) == len(cores)
+        cores = worker_cores(len(self.sizes), pin)
         for i, size in enumerate(self.sizes):
             parent, child = ctx.Pipe()
             proc = ctx.Process(
                 target=_worker,
                 args=(child, env_id, env_kwargs, size,
-                      gym.vector.AutoresetMode(autoreset_mode).value,
-                      cores[i % len(cores)] if pin and cores else None,
+                      gym.vector.AutoresetMode(autoreset_mode).value, cores[i],
                       self._buffers, int(self._offsets[i])),
                 daemon=True,
             )

@@ -182,8 +182,6 @@ def permute_info(info: dict, index: np.ndarray, final_index: np.ndarray) -> dict
 
 def merge_infos(parts: Sequence[dict], sizes: Sequence[int]) -> dict:
     """Concatenate shard info dicts (each in vector-info form, with ``_key`` masks)."""
-    total = sum(sizes)
-    offsets = np.concatenate([[0], np.cumsum(sizes)])
     keys = []
     for part in parts:
         keys += [k for k in part if not k.startswith("_") and k not in keys]
@@ -194,7 +192,8 @@ def merge_infos(parts: Sequence[dict], sizes: Sequence[int]) -> dict:
             merged[key] = merge_infos([v if isinstance(v, dict) else {} for v in values], sizes)
         elif all(v is not None for v in values):
             merged[key] = np.concatenate(values)
-        else:
+        else:  # a key some shards lack this step (e.g. final_obs): fill their rows
+            total, offsets = sum(sizes), np.concatenate([[0], np.cumsum(sizes)])
             template = next(v for v in values if v is not None)
             if template.dtype == object:
                 array = np.full(total, None, dtype=object)

@@ -109,7 +109,7 @@ def evaluate_learned(method: str, task_set: str, seed: int, out: str,
     from taco_bench.envs.vector import make_vector_env
     from taco_bench.runner.checkpoint import load_checkpoint
     from taco_bench.runner.evaluation import evaluate, evaluation_goals
-    from taco_bench.runner.train import CHECKPOINT, INFO_KEYS, one_cpu_thread
+    from taco_bench.runner.train import CHECKPOINT, INFO_KEYS, agent_policy
 
     stage = load_protocol("mtrl-mt10").full.train
     agent, tasks, seeds = _mtrl_agent(method, task_set, seed, stage)
@@ -119,18 +119,14 @@ def evaluate_learned(method: str, task_set: str, seed: int, out: str,
         agent.load_state_dict(state["agent"])
         env_steps = state["vstep"] * stage.num_envs
 
-    def policy(obs, task_ids):
-        with one_cpu_thread():
-            return agent.act(torch.as_tensor(obs, dtype=torch.float32),
-                             torch.as_tensor(task_ids, dtype=torch.long),
-                             deterministic=True).numpy()
-
     envs = make_vector_env(task_set_id(tasks), stage.num_envs, mode="async",
                            episode_length=EPISODE, goal_seed=seeds.goal_seed,
                            autoreset=gym.vector.AutoresetMode.DISABLED, info_keys=INFO_KEYS)
     try:
-        goals = evaluation_goals(len(tasks.tasks), goals_per_task, seed)
-        result = evaluate(policy, envs, tasks.tasks, goals)
+        # the run's own evaluation goals (its seed's), more of them
+        goals = evaluation_goals(len(tasks.tasks), goals_per_task, seeds.eval_goals)
+        result = evaluate(agent_policy(agent, torch.device("cpu"), deterministic=True),
+                          envs, tasks.tasks, goals)
     finally:
         envs.close()
     return {"method": method, "task_set": task_set, "seed": seed,

@@ -25,7 +25,14 @@ from taco_bench.methods.registry import MethodEntry, get_method
 from taco_bench.results import RESULT_FILE, read_record
 from taco_bench.runner.evaluation import evaluate, evaluation_goals
 from taco_bench.runner.seeding import derive_seeds
-from taco_bench.runner.train import CHECKPOINT, METRICS, RunDirError, StageRun, train_stage
+from taco_bench.runner.train import (
+    CHECKPOINT,
+    METRICS,
+    RunDirError,
+    StageRun,
+    agent_policy,
+    train_stage,
+)
 
 OBS_DIM, ACTION_DIM = 39, 4  # every Meta-World v3 task
 REQUEST_FILE = "run.json"
@@ -223,11 +230,8 @@ def evaluate_only(ctx: Context, agent: Any, stage: Stage, env_id: str,
     try:
         goals = evaluation_goals(len(tasks), stage.eval_episodes_per_task, seeds.eval_goals)
 
-        def policy(obs, task_ids):
-            return agent.act(torch.as_tensor(obs, dtype=torch.float32),
-                             torch.as_tensor(task_ids), deterministic=True).cpu().numpy()
-
-        result = evaluate(policy, envs, tasks, goals)
+        result = evaluate(agent_policy(agent, ctx.device, deterministic=True), envs, tasks,
+                          goals)
     finally:
         envs.close()
     point = {"env_steps": 0, "success": result.per_task(), "mean_success": result.mean_success}

@@ -27,7 +27,7 @@ from taco_bench.cards.protocols import Stage
 from taco_bench.envs.vector import VectorMode, make_vector_env
 from taco_bench.runner.allocator import keep_freed_memory
 from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from taco_bench.runner.evaluation import EvalResult, evaluate, evaluation_goals
+from taco_bench.runner.evaluation import EvalResult, Policy, evaluate, evaluation_goals
 from taco_bench.runner.layout import make_layout
 from taco_bench.runner.metrics_log import MetricsLog
 from taco_bench.runner.progress import Progress
@@ -92,6 +92,21 @@ def one_cpu_thread():
         yield
     finally:
         torch.set_num_threads(threads)
+
+
+def agent_policy(agent: Any, device: torch.device, deterministic: bool) -> Policy:
+    """``agent.act`` as a policy on numpy arrays (what the envs and ``evaluate`` use),
+    on one thread when on the CPU."""
+    threads = one_cpu_thread if device.type == "cpu" else contextlib.nullcontext
+
+    def policy(obs: np.ndarray, task_ids: np.ndarray) -> np.ndarray:
+        with threads():
+            actions = agent.act(torch.as_tensor(obs, dtype=torch.float32, device=device),
+                                torch.as_tensor(task_ids, dtype=torch.long, device=device),
+                                deterministic=deterministic)
+        return actions.cpu().numpy()
+
+    return policy
 
 
 def _uniform_explorer(seed: int, action_dim: int) -> Callable[[int], np.ndarray]:
@@ -162,18 +177,7 @@ class StageLoop:
                                task_probs=self.probs, **kwargs)
 
     def _policy(self, deterministic: bool):
-        device = self.run.device
-        threads = one_cpu_thread if device.type == "cpu" else contextlib.nullcontext
-
-        def policy(obs: np.ndarray, task_ids: np.ndarray) -> np.ndarray:
-            with threads():
-                actions = self.agent.act(
-                    torch.as_tensor(obs, dtype=torch.float32, device=device),
-                    torch.as_tensor(task_ids, dtype=torch.long, device=device),
-                    deterministic=deterministic)
-            return actions.cpu().numpy()
-
-        return policy
+        return agent_policy(self.agent, self.run.device, deterministic)
 
     # -- evaluation and logging ---------------------------------------------------------
     def evaluate(self, env_steps: int) -> EvalResult:

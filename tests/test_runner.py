@@ -21,7 +21,7 @@ from taco_bench.methods.registry import get_method
 from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from taco_bench.runner.metrics_log import read_metrics
 from taco_bench.runner.protocol import RunRequest, run_dir_for, run_protocol
-from taco_bench.runner.train import RunDirError
+from taco_bench.runner.train import RunDirError, checkpoint_due
 
 pytestmark = pytest.mark.slow
 CLOCK_FIELDS = {"wall_time", "env_steps_per_s", "updates_per_s", "seconds"}
@@ -192,3 +192,18 @@ def test_a_finished_run_under_an_older_card_is_not_reported_as_current(tmp_path,
             str(tmp_path)]
     assert evaluate_main(args) == 3
     assert "older mtrl-mt10 card" in capsys.readouterr().err
+
+
+def test_checkpoints_keep_their_schedule_when_episode_boundaries_shift():
+    """Aligned boundaries checkpoint on the multiples of the interval only; shifted ones
+    (a run continued past a mid-episode end) once per interval, at the first boundary
+    past each multiple, never zero times and never twice."""
+    boundary, interval = 1500, 6000
+    aligned = [s for s in range(boundary, 60_001, boundary)
+               if checkpoint_due(s, boundary, interval)]
+    assert aligned == list(range(interval, 60_001, interval))
+    shifted = [s for s in range(200_000 + boundary, 260_001, boundary)
+               if checkpoint_due(s, boundary, interval)]
+    multiples = range(204_000, 260_001, interval)
+    assert len(shifted) == len(multiples)
+    assert all(0 <= s - m < boundary for s, m in zip(shifted, multiples))

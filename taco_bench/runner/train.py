@@ -128,6 +128,18 @@ def probs_over_agent_tasks(env_probs: Sequence[float] | None, task_indices: Sequ
     return probs
 
 
+def checkpoint_due(env_steps: int, boundary: int, interval: int) -> bool:
+    """Whether the episode boundary at ``env_steps`` is the first one at or after a
+    multiple of ``interval`` (boundaries come every ``boundary`` env steps).
+
+    In a run from step 0 the boundaries fall on the multiples themselves (cards
+    require it). A run continued past its end (it ended mid-episode, and the
+    episodes then in progress start again) has its boundaries elsewhere; a test for
+    the multiples themselves would never checkpoint it again.
+    """
+    return env_steps // interval > (env_steps - boundary) // interval
+
+
 class StageLoop:
     """One stage's loop and its state; ``run()`` trains it to the end."""
 
@@ -416,7 +428,8 @@ class StageLoop:
                     break
             if done.all():
                 self._maybe_regroup()
-                if env_steps % stage.checkpoint_interval == 0 and not last:
+                if checkpoint_due(env_steps, n * stage.episode_length,
+                                  stage.checkpoint_interval) and not last:
                     with self.timed("checkpoint"):
                         self.save()
         if self.window["updates"] or self.window["episodes"].any():

@@ -207,3 +207,15 @@ def test_checkpoints_keep_their_schedule_when_episode_boundaries_shift():
     multiples = range(204_000, 260_001, interval)
     assert len(shifted) == len(multiples)
     assert all(0 <= s - m < boundary for s, m in zip(shifted, multiples))
+
+
+def test_the_bench_continues_a_finished_run_only_when_asked_for_more_steps(tmp_path):
+    from taco_bench.bench.learn import continue_if_shorter
+
+    path = tmp_path / "checkpoint.pt"
+    for asked, still_finished in ((4000, False), (2000, True), (1000, True)):
+        save_checkpoint(path, {"finished": True, "vstep": 200, "other": [1, 2]})
+        continue_if_shorter(path, asked, num_envs=10)
+        state = load_checkpoint(path)
+        assert state["finished"] is still_finished
+        assert state["vstep"] == 200 and state["other"] == [1, 2]

@@ -21,7 +21,7 @@ from taco_bench.methods.registry import get_method
 from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from taco_bench.runner.metrics_log import read_metrics
 from taco_bench.runner.protocol import RunRequest, run_dir_for, run_protocol
-from taco_bench.runner.train import RunDirError, checkpoint_due
+from taco_bench.runner.train import RunDirError, checkpoint_due, still_finished
 
 pytestmark = pytest.mark.slow
 CLOCK_FIELDS = {"wall_time", "env_steps_per_s", "updates_per_s", "seconds"}
@@ -209,13 +209,10 @@ def test_checkpoints_keep_their_schedule_when_episode_boundaries_shift():
     assert all(0 <= s - m < boundary for s, m in zip(shifted, multiples))
 
 
-def test_the_bench_continues_a_finished_run_only_when_asked_for_more_steps(tmp_path):
-    from taco_bench.bench.learn import continue_if_shorter
-
-    path = tmp_path / "checkpoint.pt"
-    for asked, still_finished in ((4000, False), (2000, True), (1000, True)):
-        save_checkpoint(path, {"finished": True, "vstep": 200, "other": [1, 2]})
-        continue_if_shorter(path, asked, num_envs=10)
-        state = load_checkpoint(path)
-        assert state["finished"] is still_finished
-        assert state["vstep"] == 200 and state["other"] == [1, 2]
+def test_a_finished_run_trains_on_only_when_asked_for_more_steps_and_allowed_to():
+    saved = {"finished": True, "vstep": 200}
+    for asked_vector_steps, finished in ((400, False), (200, True), (100, True)):
+        assert still_finished(saved, asked_vector_steps, continue_finished=True) is finished
+        # protocol runs: a transfer stage stopped at its threshold stays finished
+        assert still_finished(saved, asked_vector_steps, continue_finished=False) is True
+    assert still_finished({"finished": False, "vstep": 200}, 400, True) is False

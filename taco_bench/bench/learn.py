@@ -66,25 +66,6 @@ def _mtrl_run_dir(out: str, method: str, task_set: str, seed: int):
     return Path(out) / f"{method}-{task_set}-seed{seed}"
 
 
-def continue_if_shorter(checkpoint, env_steps: int, num_envs: int) -> None:
-    """Let a finished run that stopped short of ``env_steps`` train on.
-
-    Its final checkpoint lies mid-episode (a run's length need not be a whole number
-    of episodes), and a resumed run restarts the episodes in progress from their
-    first step: the continued run differs from one trained straight to ``env_steps``
-    by those ten partial episodes, and says so.
-    """
-    from taco_bench.runner.checkpoint import load_checkpoint, save_checkpoint
-
-    state = load_checkpoint(checkpoint)
-    done = state["vstep"] * num_envs
-    if state["finished"] and done < env_steps:
-        print(f"{checkpoint.parent}: continuing a finished {done}-step run to {env_steps} "
-              "steps (the episodes in progress at its end start again)", flush=True)
-        state["finished"] = False
-        save_checkpoint(checkpoint, state)
-
-
 def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_interval: int,
                out: str) -> dict:
     """A reduced-budget MTRL run at the protocol's scale (10 envs, batch 1280, the
@@ -95,7 +76,7 @@ def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_inter
 
     from taco_bench.cards.protocols import load_protocol
     from taco_bench.envs.registration import task_set_id
-    from taco_bench.runner.train import StageRun, train_stage
+    from taco_bench.runner.train import CHECKPOINT, StageRun, train_stage
 
     template = load_protocol("mtrl-mt10").full.train
     stage = dataclasses.replace(template, total_env_steps=env_steps, eval_interval=eval_interval,
@@ -106,11 +87,9 @@ def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_inter
                    seeds=seeds, run_dir=_mtrl_run_dir(out, method, task_set, seed),
                    device=torch.device("cpu"), vector_mode="async",
                    header={"bench": "learn-mtrl", "method": method, "seed": seed},
-                   task_probs=probs, label=f"{method} {task_set} s{seed}")
-    resume = (run.run_dir / "checkpoint.pt").exists()
-    if resume:
-        continue_if_shorter(run.run_dir / "checkpoint.pt", env_steps, stage.num_envs)
-    outcome = train_stage(run, resume=resume)
+                   task_probs=probs, label=f"{method} {task_set} s{seed}",
+                   continue_finished=True)  # --steps past a finished run's end: train on
+    outcome = train_stage(run, resume=(run.run_dir / CHECKPOINT).exists())
     return {"method": method, "task_set": task_set, "seed": seed,
             "curve": [(e["env_steps"], e["success"]) for e in outcome.evals],
             "wall_time_s": outcome.wall_time}

@@ -64,6 +64,10 @@ class StageRun:
     stop_when_reached: bool = False  # ...and stop there (the transfer cost needs no more)
     label: str = ""
     prebuild_envs: bool | None = None  # build every task env up front (None: if long)
+    # Resumed, a finished run with fewer steps than this stage's trains on (the bench's
+    # longer continuations). Off for protocol runs: a transfer stage that stopped at
+    # its threshold is finished short of its budget and must stay finished.
+    continue_finished: bool = False
 
 
 @dataclass
@@ -138,6 +142,13 @@ def checkpoint_due(env_steps: int, boundary: int, interval: int) -> bool:
     the multiples themselves would never checkpoint it again.
     """
     return env_steps // interval > (env_steps - boundary) // interval
+
+
+def still_finished(state: dict[str, Any], total_vector_steps: int,
+                   continue_finished: bool) -> bool:
+    """Whether a run resumed from checkpoint ``state`` has nothing left to do."""
+    shorter = state["vstep"] < total_vector_steps
+    return bool(state["finished"]) and not (continue_finished and shorter)
 
 
 class StageLoop:
@@ -260,10 +271,19 @@ class StageLoop:
             raise CheckpointError(
                 f"{self.run.run_dir / CHECKPOINT} belongs to another configuration (method, "
                 "cards, overrides or seed differ); resume with the command that started it")
-        self.finished = state["finished"]
+        self.finished = still_finished(state, self.total_vector_steps,
+                                       self.run.continue_finished)
         self.vstep, self.best, self.evals = state["vstep"], state["best"], state["evals"]
         self.reached_at, self.elapsed = state["reached_at"], state["wall_time"]
         self.log.truncate(state["metrics_size"])
+        if state["finished"] and not self.finished:
+            # Its last checkpoint is mid-episode (a run's length need not be a whole
+            # number of episodes), and the episodes in progress start again: the run
+            # differs from one trained straight through by those partial episodes.
+            done, total = self.vstep * self.num_envs, self.stage.total_env_steps
+            self.log.write("continued", env_steps=done, total_env_steps=total)
+            print(f"{self.run.run_dir}: continuing a finished {done}-step run to {total} "
+                  "steps (the episodes in progress at its end start again)", flush=True)
         self.agent.load_state_dict(state["agent"])
         if self.replay is not None:
             self.replay.load_state_dict(state["replay"])

@@ -72,12 +72,49 @@ def _raw_rate(vector_steps: int) -> float:
     return rate
 
 
+def act_call_ms(method: str, calls: int = 300) -> dict:
+    """Median wall time of one act call (10 MT10 observations, the runner's policy on
+    one thread) warm, after a pause as long as an MT10 vector step, and after the
+    caches were evicted (a 64 MB buffer written first), which is what the loop's act
+    finds when it comes back from the env workers."""
+    import torch
+
+    from taco_bench.cards.tasksets import load_task_set
+    from taco_bench.methods.base import TaskSpec
+    from taco_bench.methods.registry import get_method
+    from taco_bench.runner.train import agent_policy
+
+    entry, tasks = get_method(method), load_task_set("mt10").tasks
+    device = torch.device("cpu")
+    agent = entry.load()(entry.card().config, TaskSpec(39, 4, tasks), device, 0)
+    policy = agent_policy(agent, device, deterministic=False)
+    obs = np.random.default_rng(0).uniform(-1, 1, (10, 39))
+    task_ids = np.arange(10)
+    evictor = np.zeros(64 * 2**20 // 8)
+
+    def median_ms(before) -> float:
+        times = []
+        for _ in range(calls):
+            before()
+            start = time.perf_counter()
+            policy(obs, task_ids)
+            times.append(time.perf_counter() - start)
+        return float(np.median(times) * 1e3)
+
+    median_ms(lambda: None)  # warm up
+    return {"warm": median_ms(lambda: None),
+            "after_pause": median_ms(lambda: time.sleep(0.0025)),
+            "after_eviction": median_ms(lambda: evictor.__iadd__(1.0))}
+
+
 def bench_collection(method: str, collect_steps: int, loop_steps: int, out: str,
                      rounds: int = 3) -> dict:
     """The runner's collection (act + env + replay, no updates) against the raw vector
     env over ``collect_steps`` vector steps, interleaved for ``rounds`` rounds (a shared
     machine's speed drifts; the median of paired ratios does not), and a whole loop
-    with updates over ``loop_steps`` against the sum of its parts."""
+    with updates over ``loop_steps`` against the sum of its parts; and what one act
+    call costs warm and cold (:func:`act_call_ms`), the part of collection the envs do
+    not do."""
     raw_rates, collect_rates, collects = [], [], []
     for _ in range(rounds):
         raw_rates.append(_raw_rate(collect_steps))
@@ -103,4 +140,5 @@ def bench_collection(method: str, collect_steps: int, loop_steps: int, out: str,
         "end_to_end_seconds": {k: v for k, v in whole.items() if k != "env_steps"},
         "sum_of_parts_seconds": parts,
         "end_to_end_over_sum_of_parts": whole["loop"] / parts,
+        "act_call_ms": act_call_ms(method),
     }

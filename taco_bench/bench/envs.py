@@ -256,6 +256,3 @@ def bench_vector_env(num_envs: int, rounds: int, **vector_kwargs) -> dict:
             b / u for b, u in zip(rates["balanced"], rates["unbalanced"])),
     }
 
-
-# -- the update ---------------------------------------------------------------------------
-MATMULS = ("mm.default", "addmm.default", "bmm.default", "baddbmm.default")

@@ -39,6 +39,17 @@ def _uniform_(tensor: torch.Tensor, fan_in: int) -> torch.Tensor:
     return nn.init.uniform_(tensor, -bound, bound)
 
 
+def _affine(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``x [C, c, in] @ weight [in, out] + bias``, one matmul over all C x c rows.
+
+    Written as matmul then an in-place add, not ``addmm(...).view(C, c, out)``: the
+    view's result is an autograd view, and the MLP's in-place ReLU on a view makes
+    the backward copy the whole gradient through CopySlices (12% of an MT10 update at
+    batch 1280, measured). matmul folds the rows itself and its result is no view.
+    """
+    return torch.matmul(x, weight).add_(bias)
+
+
 class SharedLinear(nn.Module):
     """One weight for every task."""
 
@@ -49,8 +60,7 @@ class SharedLinear(nn.Module):
 
     def forward(self, x: torch.Tensor, ctx: TaskContext, detach: bool = False) -> torch.Tensor:
         w, b = (self.weight.detach(), self.bias.detach()) if detach else (self.weight, self.bias)
-        chunks, size, _ = x.shape
-        return torch.addmm(b, x.reshape(chunks * size, -1), w).view(chunks, size, -1)
+        return _affine(x, w, b)
 
 
 class OneHotInputLinear(nn.Module):
@@ -72,8 +82,7 @@ class OneHotInputLinear(nn.Module):
         w, b = (self.weight.detach(), self.bias.detach()) if detach else (self.weight, self.bias)
         chunks, size, _ = x.shape
         one_hot = self.eye[ctx.chunk_task].unsqueeze(1).expand(chunks, size, self.num_tasks)
-        inputs = torch.cat([x, one_hot], dim=-1).reshape(chunks * size, -1)
-        return torch.addmm(b, inputs, w).view(chunks, size, -1)
+        return _affine(torch.cat([x, one_hot], dim=-1), w, b)
 
 
 class MultiHeadLinear(nn.Module):

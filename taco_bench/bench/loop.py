@@ -10,6 +10,21 @@ from taco_bench.bench.envs import EPISODE
 from taco_bench.bench.update import bench_update
 
 
+def _mt10_agent(method: str, config, seed: int):
+    """``method``'s agent for MT10 on the CPU, as the runner builds it."""
+    import torch
+
+    from taco_bench.cards.tasksets import load_task_set
+    from taco_bench.methods.base import TaskSpec
+    from taco_bench.methods.registry import get_method
+    from taco_bench.runner.stages import ACTION_DIM, OBS_DIM
+
+    entry, tasks = get_method(method), load_task_set("mt10").tasks
+    config = entry.card().config if config is None else config
+    return entry.load()(config, TaskSpec(OBS_DIM, ACTION_DIM, tasks), torch.device("cpu"),
+                        seed)
+
+
 def _loop_run(method: str, vector_steps: int, updates: bool, out: str) -> dict:
     """Run the real training loop on MT10 (10 envs) and return its timers."""
     import tempfile
@@ -20,20 +35,19 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str) -> dict:
     from taco_bench.cards.protocols import Stage
     from taco_bench.cards.tasksets import load_task_set
     from taco_bench.envs.registration import task_set_id
-    from taco_bench.methods.base import TaskSpec
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.seeding import derive_seeds
     from taco_bench.runner.train import StageLoop, StageRun
 
-    entry, tasks = get_method(method), load_task_set("mt10").tasks
-    card = entry.card().with_config({"replay_capacity": 200_000}, "bench")
+    tasks = load_task_set("mt10").tasks
+    card = get_method(method).card().with_config({"replay_capacity": 200_000}, "bench")
     total = vector_steps * 10
     stage = Stage(total_env_steps=total, num_envs=10, episode_length=EPISODE,
                   exploration_env_steps=0, eval_interval=total, eval_episodes_per_task=1,
                   checkpoint_interval=1500 * 1000)
     seeds = derive_seeds(0, 10)
     device = torch.device("cpu")
-    agent = entry.load()(card.config, TaskSpec(39, 4, tasks), device, seeds.method)
+    agent = _mt10_agent(method, card.config, seeds.method)
     run_dir = Path(tempfile.mkdtemp(dir=out))
     run = StageRun(agent=agent, env_id=task_set_id(load_task_set("mt10")), tasks=tasks,
                    stage=stage, seeds=seeds, run_dir=run_dir, device=device,
@@ -79,15 +93,10 @@ def act_call_ms(method: str, calls: int = 300) -> dict:
     finds when it comes back from the env workers."""
     import torch
 
-    from taco_bench.cards.tasksets import load_task_set
-    from taco_bench.methods.base import TaskSpec
-    from taco_bench.methods.registry import get_method
     from taco_bench.runner.train import agent_policy
 
-    entry, tasks = get_method(method), load_task_set("mt10").tasks
-    device = torch.device("cpu")
-    agent = entry.load()(entry.card().config, TaskSpec(39, 4, tasks), device, 0)
-    policy = agent_policy(agent, device, deterministic=False)
+    policy = agent_policy(_mt10_agent(method, None, 0), torch.device("cpu"),
+                          deterministic=False)
     obs = np.random.default_rng(0).uniform(-1, 1, (10, 39))
     task_ids = np.arange(10)
     evictor = np.zeros(64 * 2**20 // 8)
@@ -104,7 +113,7 @@ def act_call_ms(method: str, calls: int = 300) -> dict:
     median_ms(lambda: None)  # warm up
     return {"warm": median_ms(lambda: None),
             "after_pause": median_ms(lambda: time.sleep(0.0025)),
-            "after_eviction": median_ms(lambda: evictor.__iadd__(1.0))}
+            "after_eviction": median_ms(lambda: np.add(evictor, 1.0, out=evictor))}
 
 
 def bench_collection(method: str, collect_steps: int, loop_steps: int, out: str,

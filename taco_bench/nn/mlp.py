@@ -59,6 +59,8 @@ class TaskMLP(nn.Module):
             x = layer(x, ctx, detach)
             if i < last:
                 # In place: the layer's output is needed by nothing else, and relu's
-                # backward reads its own result; saves a [C, c, width] pass.
+                # backward reads its own result; saves a [C, c, width] pass. Layers
+                # must return fresh tensors, not views (see layers._affine): on an
+                # autograd view the backward would copy the whole gradient.
                 x = torch.relu_(x)
         return x

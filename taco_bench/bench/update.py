@@ -9,6 +9,7 @@ from collections.abc import Callable
 import numpy as np
 
 MATMULS = ("mm.default", "addmm.default", "bmm.default", "baddbmm.default")
+WARMUP_UPDATES = 10
 
 
 def capture_matmuls(fn: Callable[[], None]) -> list[tuple]:
@@ -106,6 +107,11 @@ def bench_update(method: str, batch_size: int, width: int, num_tasks: int, round
         sync()
         return (time.perf_counter() - start) / n
 
+    # Steady state: the first updates of a process still grow its heap (page faults
+    # on thousands of fresh pages in each of the first few, measured), which made
+    # whichever method a run measured first look 0.06-0.08 slower against its matmuls.
+    timed(update, WARMUP_UPDATES)
+    timed(replay_fn, WARMUP_UPDATES)
     update_s, matmul_s = [], []
     for _ in range(rounds):
         update_s.append(timed(update, 5))

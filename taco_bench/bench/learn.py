@@ -21,6 +21,7 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
     from taco_bench.methods.base import TaskSpec
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.seeding import derive_seeds
+    from taco_bench.runner.stages import ACTION_DIM, OBS_DIM
     from taco_bench.runner.train import StageRun, train_stage
 
     entry = get_method("sac")
@@ -30,7 +31,7 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
                   eval_episodes_per_task=10, checkpoint_interval=10 * EPISODE)
     seeds = derive_seeds(seed, 1)
     device = torch.device("cpu")
-    agent = entry.load()(card.config, TaskSpec(39, 4, (task,)), device, seeds.method)
+    agent = entry.load()(card.config, TaskSpec(OBS_DIM, ACTION_DIM, (task,)), device, seeds.method)
     run = StageRun(agent=agent, env_id=single_task_id(task), tasks=(task,), stage=stage,
                    seeds=seeds, run_dir=Path(out) / f"sac-{task}-seed{seed}", device=device,
                    vector_mode=vector_mode, header={"bench": "learn", "seed": seed},
@@ -51,12 +52,13 @@ def _mtrl_agent(method: str, task_set: str, seed: int, stage):
     from taco_bench.methods.base import TaskSpec
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.seeding import derive_seeds
+    from taco_bench.runner.stages import ACTION_DIM, OBS_DIM
 
     entry, tasks = get_method(method), load_task_set(task_set)
     card = method_card_for(entry.card(), stage, Overrides())
     seeds = derive_seeds(seed, stage.num_envs)
-    agent = entry.load()(card.config, TaskSpec(39, 4, tasks.tasks), torch.device("cpu"),
-                         seeds.method)
+    spec = TaskSpec(OBS_DIM, ACTION_DIM, tasks.tasks)
+    agent = entry.load()(card.config, spec, torch.device("cpu"), seeds.method)
     return agent, tasks, seeds
 
 

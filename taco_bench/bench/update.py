@@ -60,18 +60,19 @@ def _agent_and_batch(method: str, batch_size: int, width: int, num_tasks: int,
     from taco_bench.runner.allocator import keep_freed_memory
     from taco_bench.runner.layout import make_layout
     from taco_bench.runner.replay import ReplayBuffer
+    from taco_bench.runner.stages import ACTION_DIM, OBS_DIM
 
     keep_freed_memory()  # as the runner does
     entry = get_method(method)
     cfg = dataclasses.replace(entry.card().config, batch_size=batch_size,
                               hidden_sizes=(width,) * 3, **config)
-    spec = TaskSpec(39, 4, tuple(f"task{i}" for i in range(num_tasks)))
+    spec = TaskSpec(OBS_DIM, ACTION_DIM, tuple(f"task{i}" for i in range(num_tasks)))
     agent = entry.load()(cfg, spec, device, 0)
-    replay = ReplayBuffer(20_000, 39, 4, num_tasks, device, 0)
+    replay = ReplayBuffer(20_000, OBS_DIM, ACTION_DIM, num_tasks, device, 0)
     rng = np.random.default_rng(0)
     for _ in range(200):
-        replay.add(rng.normal(size=(100, 39)), rng.uniform(-1, 1, (100, 4)),
-                   rng.normal(size=100), rng.normal(size=(100, 39)), np.zeros(100),
+        replay.add(rng.normal(size=(100, OBS_DIM)), rng.uniform(-1, 1, (100, ACTION_DIM)),
+                   rng.normal(size=100), rng.normal(size=(100, OBS_DIM)), np.zeros(100),
                    rng.integers(0, num_tasks, 100))
     return agent, replay.sample(make_layout(np.ones(num_tasks), batch_size))
 

@@ -70,6 +70,18 @@ def test_replay_state_round_trip():
     assert torch.equal(a.obs, b.obs) and torch.equal(a.reward, b.reward)
 
 
+def test_replay_state_holds_only_the_filled_rows():
+    """A checkpoint early in a run must not carry the whole empty buffer: torch.save
+    writes a view's entire storage, so the state must hold copies of the filled rows."""
+    buffer = ReplayBuffer(10_000, 2, 1, 3, torch.device("cpu"), seed=0)
+    fill(buffer, [0, 1, 2, 0, 1])
+    state = buffer.state_dict()
+    for name, width in (("obs", 2), ("next_obs", 2), ("action", 1), ("reward", 1)):
+        assert state[name].untyped_storage().nbytes() == 5 * width * 4, name
+    state["obs"][:] = -1.0  # a copy: the buffer itself is untouched
+    assert buffer.obs[0, 0].item() == 0.0
+
+
 def test_uniform_layout_is_one_chunk_per_task():
     layout = make_layout([1.0] * 10, 1280)
     assert layout.chunk_task == tuple(range(10)) and layout.chunk_size == 128

@@ -43,6 +43,11 @@ class ReplayBuffer:
         self.action = torch.zeros(capacity, action_dim, **f32)
         self.reward = torch.zeros(capacity, **f32)
         self.terminated = torch.zeros(capacity, **f32)
+        # On the CPU the stores are written through numpy views of the same memory: a
+        # numpy slice assignment (dtype conversion included) costs 0.5 us where the
+        # torch one costs 5 us, five times a vector step.
+        self._host_views = ([t.numpy() for t in self._stores()] if device.type == "cpu"
+                            else None)
         self.task_of = np.full(capacity, -1, dtype=np.int64)
         self.queue = np.zeros((num_tasks, capacity), dtype=np.int32)  # positions per task
         self.head = np.zeros(num_tasks, dtype=np.int64)
@@ -54,25 +59,51 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size
 
+    def _stores(self) -> tuple[torch.Tensor, ...]:
+        """The per-transition tensors, in the order ``add`` takes them."""
+        return self.obs, self.action, self.reward, self.next_obs, self.terminated
+
     def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray,
             next_obs: np.ndarray, terminated: np.ndarray, task: np.ndarray) -> None:
         """Append one transition per env; ``next_obs`` is the real next observation
         (the final one for an episode that just ended, not the reset)."""
+        task = np.asarray(task, dtype=np.int64)
+        fields = (obs, action, reward, next_obs, terminated)
+        # A batch larger than the buffer (tiny test buffers only) goes in as slices
+        # that each fit, so that the positions of one slice are distinct.
+        for begin in range(0, len(task), self.capacity):
+            end = begin + self.capacity
+            self._add_distinct(task[begin:end], [np.asarray(f)[begin:end] for f in fields])
+
+    def _add_distinct(self, task: np.ndarray, fields: list[np.ndarray]) -> None:
+        """``add`` for at most ``capacity`` transitions, with array ops only: the loop
+        stores every vector step, on the parent's core, while the env workers step."""
         n = len(task)
         positions = (self.pos + np.arange(n)) % self.capacity
-        for position, t in zip(positions, np.asarray(task, dtype=np.int64)):
-            old = self.task_of[position]
-            if old >= 0:  # full: evict the oldest transition, its task's oldest
-                self.head[old] = (self.head[old] + 1) % self.capacity
-                self.count[old] -= 1
-            self.queue[t, (self.head[t] + self.count[t]) % self.capacity] = position
-            self.count[t] += 1
-            self.task_of[position] = t
-        index = torch.as_tensor(positions, device=self.device)
-        for store, values in ((self.obs, obs), (self.action, action), (self.reward, reward),
-                              (self.next_obs, next_obs), (self.terminated, terminated)):
-            store[index] = torch.as_tensor(np.asarray(values), dtype=torch.float32).to(
-                self.device, non_blocking=True)
+        # Full: each overwritten transition is its task's oldest (FIFO overall). An
+        # eviction moves its task's head and count, never its tail (head + count), so
+        # evictions and appends commute within a batch of distinct positions.
+        old = self.task_of[positions]
+        old = old[old >= 0]
+        np.add.at(self.head, old, 1)
+        self.head %= self.capacity
+        np.subtract.at(self.count, old, 1)
+        # Appends: the k-th transition of task t in this batch goes k places past t's tail.
+        order = np.argsort(task, kind="stable")
+        ranks = np.empty(n, dtype=np.int64)
+        ranks[order] = np.arange(n) - np.searchsorted(task[order], task[order], side="left")
+        self.queue[task, (self.head[task] + self.count[task] + ranks) % self.capacity] = positions
+        np.add.at(self.count, task, 1)
+        self.task_of[positions] = task
+        rows = slice(self.pos, self.pos + n) if self.pos + n <= self.capacity else positions
+        if self._host_views is not None:
+            for array, values in zip(self._host_views, fields):
+                array[rows] = values
+        else:
+            index = rows if isinstance(rows, slice) else torch.as_tensor(rows, device=self.device)
+            for store, values in zip(self._stores(), fields):
+                store[index] = torch.as_tensor(values, dtype=torch.float32).to(
+                    self.device, non_blocking=True)
         self.pos = int((self.pos + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
 
@@ -107,9 +138,10 @@ class ReplayBuffer:
         n = self.size
         return {
             "capacity": self.capacity,
-            "obs": self.obs[:n].cpu(), "next_obs": self.next_obs[:n].cpu(),
-            "action": self.action[:n].cpu(), "reward": self.reward[:n].cpu(),
-            "terminated": self.terminated[:n].cpu(),
+            # Copies of the filled rows: on the CPU, ``.cpu()`` would return views,
+            # and torch.save writes a view's whole storage (the empty rows too).
+            **{name: getattr(self, name)[:n].to("cpu", copy=True)
+               for name in ("obs", "next_obs", "action", "reward", "terminated")},
             "task_of": torch.from_numpy(self.task_of[:n].copy()),
             "queue": torch.from_numpy(self.queue.copy()),
             "head": torch.from_numpy(self.head.copy()),

@@ -138,9 +138,7 @@ class ReplayBuffer:
         n = self.size
         return {
             "capacity": self.capacity,
-            # Copies of the filled rows: on the CPU, ``.cpu()`` would return views,
-            # and torch.save writes a view's whole storage (the empty rows too).
-            **{name: getattr(self, name)[:n].to("cpu", copy=True)
+            **{name: self._filled_rows(name)
                for name in ("obs", "next_obs", "action", "reward", "terminated")},
             "task_of": torch.from_numpy(self.task_of[:n].copy()),
             "queue": torch.from_numpy(self.queue.copy()),
@@ -149,6 +147,15 @@ class ReplayBuffer:
             "pos": self.pos, "size": self.size,
             "rng": self.rng.bit_generator.state,
         }
+
+    def _filled_rows(self, name: str) -> torch.Tensor:
+        """The filled rows of a store, on the CPU, for a checkpoint. torch.save writes a
+        view's whole storage, and ``.cpu()`` of a CPU tensor is a view: a part-filled
+        CPU buffer is copied so that its empty rows are not saved."""
+        rows = getattr(self, name)[: self.size]
+        if rows.device.type == "cpu" and self.size < self.capacity:
+            return rows.clone()
+        return rows.cpu()
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state["capacity"] != self.capacity:

@@ -17,6 +17,9 @@ import torch
 
 from taco_bench.runner.layout import BatchLayout
 
+# The per-transition stores, in the order ``ReplayBuffer.add`` takes them.
+FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
+
 
 @dataclass
 class Batch:
@@ -59,9 +62,8 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size
 
-    def _stores(self) -> tuple[torch.Tensor, ...]:
-        """The per-transition tensors, in the order ``add`` takes them."""
-        return self.obs, self.action, self.reward, self.next_obs, self.terminated
+    def _stores(self) -> list[torch.Tensor]:
+        return [getattr(self, name) for name in FIELDS]
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray,
             next_obs: np.ndarray, terminated: np.ndarray, task: np.ndarray) -> None:
@@ -138,8 +140,7 @@ class ReplayBuffer:
         n = self.size
         return {
             "capacity": self.capacity,
-            **{name: self._filled_rows(name)
-               for name in ("obs", "next_obs", "action", "reward", "terminated")},
+            **{name: self._filled_rows(name) for name in FIELDS},
             "task_of": torch.from_numpy(self.task_of[:n].copy()),
             "queue": torch.from_numpy(self.queue.copy()),
             "head": torch.from_numpy(self.head.copy()),
@@ -162,7 +163,7 @@ class ReplayBuffer:
             raise ValueError(f"checkpoint replay capacity {state['capacity']} differs from "
                              f"this run's {self.capacity}")
         n = state["size"]
-        for name in ("obs", "next_obs", "action", "reward", "terminated"):
+        for name in FIELDS:
             getattr(self, name)[:n] = state[name].to(self.device)
         self.task_of[:n] = state["task_of"].numpy()
         self.queue[:] = state["queue"].numpy()

@@ -39,6 +39,23 @@ def test_fifo_eviction_keeps_per_task_queues_exact(capacity, tasks, chunk):
         assert [int(buffer.obs[q, 0]) for q in queue] == expected  # oldest first
 
 
+def test_torch_write_path_stores_what_the_numpy_one_does():
+    """CPU buffers write through numpy views; other devices through torch indexing.
+    Both must store the same values, across the ring's wrap-around too."""
+    rng = np.random.default_rng(0)
+    buffers = [ReplayBuffer(7, 3, 2, 3, torch.device("cpu"), seed=0) for _ in range(2)]
+    buffers[1]._host_views = None  # the path a CUDA buffer takes
+    for _ in range(5):  # 5 x 3 transitions into 7 slots: wraps twice
+        batch = (rng.normal(size=(3, 3)), rng.uniform(-1, 1, (3, 2)), rng.normal(size=3),
+                 rng.normal(size=(3, 3)), rng.integers(0, 2, 3).astype(bool),
+                 rng.integers(0, 3, 3))
+        for buffer in buffers:
+            buffer.add(*batch)
+    for name in ("obs", "action", "reward", "next_obs", "terminated"):
+        assert torch.equal(getattr(buffers[0], name), getattr(buffers[1], name)), name
+    assert np.array_equal(buffers[0].queue, buffers[1].queue)
+
+
 def test_samples_come_from_the_requested_task_uniformly():
     buffer = ReplayBuffer(1000, 2, 1, 3, torch.device("cpu"), seed=1)
     rng = np.random.default_rng(0)

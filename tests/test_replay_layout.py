@@ -8,8 +8,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from taco_bench.runner.checkpoint import load_checkpoint, save_checkpoint
 from taco_bench.runner.layout import make_layout
-from taco_bench.runner.replay import ReplayBuffer
+from taco_bench.runner.replay import FIELDS, ReplayBuffer
 
 
 def fill(buffer, tasks, start=0):
@@ -51,7 +52,7 @@ def test_torch_write_path_stores_what_the_numpy_one_does():
                  rng.integers(0, 3, 3))
         for buffer in buffers:
             buffer.add(*batch)
-    for name in ("obs", "action", "reward", "next_obs", "terminated"):
+    for name in FIELDS:
         assert torch.equal(getattr(buffers[0], name), getattr(buffers[1], name)), name
     assert np.array_equal(buffers[0].queue, buffers[1].queue)
 
@@ -87,14 +88,17 @@ def test_replay_state_round_trip():
     assert torch.equal(a.obs, b.obs) and torch.equal(a.reward, b.reward)
 
 
-def test_replay_state_holds_only_the_filled_rows():
-    """A checkpoint early in a run must not carry the whole empty buffer: torch.save
-    writes a view's entire storage, so the state must hold copies of the filled rows."""
+def test_a_checkpoint_holds_only_the_replays_filled_rows(tmp_path):
+    """A checkpoint early in a run must not carry the whole empty buffer: the replay's
+    state holds views of its filled rows, and torch.save writes a view's whole storage
+    unless the checkpoint writer compacts it."""
     buffer = ReplayBuffer(10_000, 2, 1, 3, torch.device("cpu"), seed=0)
     fill(buffer, [0, 1, 2, 0, 1])
-    state = buffer.state_dict()
+    save_checkpoint(tmp_path / "ckpt", {"replay": buffer.state_dict()})
+    state = load_checkpoint(tmp_path / "ckpt")["replay"]
     for name, width in (("obs", 2), ("next_obs", 2), ("action", 1), ("reward", 1)):
         assert state[name].untyped_storage().nbytes() == 5 * width * 4, name
+    assert torch.equal(state["obs"], buffer.obs[:5])
     state["obs"][:] = -1.0  # a copy: the buffer itself is untouched
     assert buffer.obs[0, 0].item() == 0.0
 

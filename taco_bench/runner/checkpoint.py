@@ -47,9 +47,25 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         os.close(dir_fd)
 
 
+def _compact(value: Any) -> Any:
+    """``value`` with every tensor that is a view into a larger storage replaced by a
+    copy of its own elements: torch.save writes a view's whole storage, so a state
+    holding ``buffer[:n]`` of a part-filled 1e6-row replay would carry every empty row.
+    Tensors that own their storage are passed through as they are, without a copy."""
+    if isinstance(value, torch.Tensor):
+        if value.untyped_storage().nbytes() > value.numel() * value.element_size():
+            return value.clone()
+        return value
+    if isinstance(value, dict):
+        return {key: _compact(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_compact(item) for item in value)
+    return value
+
+
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     buffer = io.BytesIO()
-    torch.save(state, buffer)
+    torch.save(_compact(state), buffer)
     payload = buffer.getvalue()
     digest = hashlib.sha256(payload).hexdigest().encode()
     header = MAGIC + b" %d " % FORMAT_VERSION + digest + b"\n"

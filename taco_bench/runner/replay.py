@@ -140,7 +140,7 @@ class ReplayBuffer:
         n = self.size
         return {
             "capacity": self.capacity,
-            **{name: self._filled_rows(name) for name in FIELDS},
+            **{name: getattr(self, name)[:n].cpu() for name in FIELDS},
             "task_of": torch.from_numpy(self.task_of[:n].copy()),
             "queue": torch.from_numpy(self.queue.copy()),
             "head": torch.from_numpy(self.head.copy()),
@@ -148,15 +148,6 @@ class ReplayBuffer:
             "pos": self.pos, "size": self.size,
             "rng": self.rng.bit_generator.state,
         }
-
-    def _filled_rows(self, name: str) -> torch.Tensor:
-        """The filled rows of a store, on the CPU, for a checkpoint. torch.save writes a
-        view's whole storage, and ``.cpu()`` of a CPU tensor is a view: a part-filled
-        CPU buffer is copied so that its empty rows are not saved."""
-        rows = getattr(self, name)[: self.size]
-        if rows.device.type == "cpu" and self.size < self.capacity:
-            return rows.clone()
-        return rows.cpu()
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state["capacity"] != self.capacity:

@@ -39,7 +39,8 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str) -> dict:
     from taco_bench.runner.seeding import derive_seeds
     from taco_bench.runner.train import StageLoop, StageRun
 
-    tasks = load_task_set("mt10").tasks
+    task_set = load_task_set("mt10")
+    tasks = task_set.tasks
     card = get_method(method).card().with_config({"replay_capacity": 200_000}, "bench")
     total = vector_steps * 10
     stage = Stage(total_env_steps=total, num_envs=10, episode_length=EPISODE,
@@ -49,7 +50,7 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str) -> dict:
     device = torch.device("cpu")
     agent = _mt10_agent(method, card.config, seeds.method)
     run_dir = Path(tempfile.mkdtemp(dir=out))
-    run = StageRun(agent=agent, env_id=task_set_id(load_task_set("mt10")), tasks=tasks,
+    run = StageRun(agent=agent, env_id=task_set_id(task_set), tasks=tasks,
                    stage=stage, seeds=seeds, run_dir=run_dir, device=device,
                    vector_mode="async", header={"bench": "loop"}, label=f"{method} loop",
                    prebuild_envs=True)  # as the raw env it is held against
@@ -93,12 +94,14 @@ def act_call_ms(method: str, calls: int = 300) -> dict:
     finds when it comes back from the env workers."""
     import torch
 
+    from taco_bench.runner.stages import OBS_DIM
     from taco_bench.runner.train import agent_policy
 
-    policy = agent_policy(_mt10_agent(method, None, 0), torch.device("cpu"),
-                          deterministic=False)
-    obs = np.random.default_rng(0).uniform(-1, 1, (10, 39))
-    task_ids = np.arange(10)
+    agent = _mt10_agent(method, None, 0)
+    policy = agent_policy(agent, torch.device("cpu"), deterministic=False)
+    num_envs = agent.spec.num_tasks  # one env per MT10 task, as the loop runs them
+    obs = np.random.default_rng(0).uniform(-1, 1, (num_envs, OBS_DIM))
+    task_ids = np.arange(num_envs)
     evictor = np.zeros(64 * 2**20 // 8)
 
     def median_ms(before) -> float:

@@ -14,12 +14,18 @@ from pathlib import Path
 
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.overrides import parse_overrides
-from taco_bench.cards.protocols import ProtocolCard, load_protocol, protocol_aliases, protocol_names
+from taco_bench.cards.protocols import (
+    BUDGETS,
+    FULL_BUDGET,
+    ProtocolCard,
+    load_protocol,
+    protocol_aliases,
+    protocol_names,
+)
 from taco_bench.cards.schema import CardError
 from taco_bench.methods.registry import available_methods, get_method
 from taco_bench.runner.checkpoint import CheckpointError
-from taco_bench.runner.stages import DeviceError
-from taco_bench.runner.train import RunDirError
+from taco_bench.runner.request import DeviceError, RunDirError, method_fields
 
 EXIT_USAGE = 2  # the command line named something that does not exist
 EXIT_RUN = 3  # a run folder or checkpoint is not in a state to continue
@@ -49,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--method", help="method name (see --list)")
     parser.add_argument("--protocol", help="protocol name or alias (see --list)")
-    parser.add_argument("--budget", default="full", choices=["full", "smoke"],
+    parser.add_argument("--budget", default=FULL_BUDGET, choices=BUDGETS,
                         help="full: the paper's budget; smoke: every stage at a tiny size")
     parser.add_argument("--seeds", type=parse_seeds, default=None,
                         help="e.g. 0,1,2 or 0-9 (default: the protocol's seed count for "
@@ -70,12 +76,6 @@ def build_parser() -> argparse.ArgumentParser:
                         help="async: one subprocess per env (default); sync: in-process")
     parser.add_argument("--list", action="store_true", help="list methods and protocols")
     return parser
-
-
-def method_fields(cls: type) -> list[str]:
-    import dataclasses
-
-    return [f.name for f in dataclasses.fields(cls.Config)]
 
 
 def print_listing() -> None:
@@ -100,7 +100,7 @@ def check_fit(method_cls: type, protocol: ProtocolCard) -> str | None:
     if protocol.kind not in method_cls.protocol_kinds:
         return (f"method '{method_cls.name}' runs {'/'.join(sorted(method_cls.protocol_kinds))} "
                 f"protocols, and '{protocol.name}' is a {protocol.kind} protocol")
-    modes = getattr(method_cls, "transfer_modes", frozenset({"finetune"}))
+    modes = method_cls.transfer_modes
     if protocol.kind == "transfer" and protocol.transfer_mode not in modes:
         return (f"method '{method_cls.name}' has no '{protocol.transfer_mode}' transfer "
                 f"(it supports: {', '.join(sorted(modes))})")
@@ -130,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE
         seeds = args.seeds
         if seeds is None:
-            seeds = list(range(protocol.seeds)) if args.budget == "full" else [0]
+            seeds = list(range(protocol.seeds)) if args.budget == FULL_BUDGET else [0]
         requests = [
             RunRequest(method=entry, protocol=protocol, budget=args.budget, seed=seed,
                        out=Path(args.out), device=args.device, vector_mode=args.vector_mode,

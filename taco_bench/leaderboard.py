@@ -19,8 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from taco_bench.atomic import atomic_write_text
 from taco_bench.cards.files import tomllib
-from taco_bench.cards.protocols import ProtocolCard, load_protocol, protocol_names
+from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard, load_protocol, protocol_names
 from taco_bench.cards.tasksets import load_task_set
 from taco_bench.metrics import (
     iqm,
@@ -47,7 +48,7 @@ def load_results(results_dir: Path) -> dict[str, dict[str, list[dict[str, Any]]]
     for path in sorted(Path(results_dir).glob("*/*/seed-*.json")):
         record = read_record(path)
         protocol, method = path.parent.parent.name, path.parent.name
-        if record["budget"] != "full":
+        if record["budget"] != FULL_BUDGET:
             raise ResultError(path, "budget", "smoke-budget records never enter the "
                               "leaderboard; remove the file")
         expected = (record["protocol"]["name"], record["method"]["name"].replace(":", "__"),
@@ -212,9 +213,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         print(f"{out} matches {args.results}")
         return 0
-    from taco_bench.runner.checkpoint import atomic_write_bytes
-
-    atomic_write_bytes(out, page.encode())
+    atomic_write_text(out, page)
     print(f"wrote {out}")
     return 0
 

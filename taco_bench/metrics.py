@@ -92,6 +92,19 @@ def relative_transfer_cost(n_method: Sequence[float], n_scratch: Sequence[float]
     return method / scratch
 
 
+def seed_transfer_costs(n: int | None, n_scratch: int | None
+                        ) -> tuple[float | None, float | None]:
+    """One seed's (transfer cost, relative transfer cost) on one target, from its n and
+    SAC-scratch's n on the same target and seed (None: the threshold was not reached).
+
+    Each is None where it is undefined (NaN above), as a result record stores it.
+    """
+    method = [float("nan") if n is None else float(n)]
+    scratch = [float("nan") if n_scratch is None else float(n_scratch)]
+    cost, relative = transfer_cost(method, scratch), relative_transfer_cost(method, scratch)
+    return (None if np.isnan(cost) else cost), (None if np.isnan(relative) else relative)
+
+
 # -- aggregates with uncertainty ----------------------------------------------------------
 def iqm(scores: np.ndarray) -> float:
     """Interquartile mean of all entries of ``scores [runs, tasks]``: the mean of the

@@ -16,7 +16,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from taco_bench.runner.checkpoint import atomic_write_bytes
+from taco_bench.atomic import atomic_write_bytes
+from taco_bench.cards.protocols import BUDGETS
 
 SCHEMA_VERSION = 1
 RESULT_FILE = "result.json"
@@ -107,8 +108,9 @@ def validate_record(record: Any, source: str = "<record>") -> None:
     _require(record["protocol"], "version", int, source, "protocol.")
     _require(record["method"], "distribution", str, source, "method.")
     budget = _require(record, "budget", str, source)
-    if budget not in ("full", "smoke"):
-        raise ResultError(source, "budget", f"expected 'full' or 'smoke', got {budget!r}")
+    if budget not in BUDGETS:
+        expected = " or ".join(f"'{name}'" for name in BUDGETS)
+        raise ResultError(source, "budget", f"expected {expected}, got '{budget}'")
     seed = _require(record, "seed", int, source)
     if seed < 0:
         raise ResultError(source, "seed", "must be >= 0")

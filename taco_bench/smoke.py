@@ -14,7 +14,7 @@ import time
 import traceback
 from pathlib import Path
 
-from taco_bench.cards.protocols import load_protocol, protocol_names
+from taco_bench.cards.protocols import SMOKE_BUDGET, load_protocol, protocol_names
 from taco_bench.evaluate import check_fit
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.methods.registry import available_methods
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"== smoke: {method} x {protocol}", flush=True)
         try:
             status = evaluate_main(["--method", method, "--protocol", protocol,
-                                    "--budget", "smoke", "--out", str(Path(args.out))])
+                                    "--budget", SMOKE_BUDGET, "--out", str(Path(args.out))])
         except Exception:
             traceback.print_exc()
             status = 1

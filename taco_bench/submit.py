@@ -19,11 +19,11 @@ from importlib.metadata import PackageNotFoundError, requires
 from pathlib import Path
 from typing import Any
 
+from taco_bench.atomic import atomic_write_bytes
 from taco_bench.cards.files import UnknownNameError
-from taco_bench.cards.protocols import load_protocol
+from taco_bench.cards.protocols import FULL_BUDGET, load_protocol
 from taco_bench.methods.registry import get_method
 from taco_bench.results import RESULT_FILE, ResultError, read_record
-from taco_bench.runner.checkpoint import atomic_write_bytes
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -50,7 +50,7 @@ def check_record(path: Path, record: dict[str, Any], pins: dict[str, str]) -> li
     def problem(field: str, reason: str) -> None:
         problems.append(f"{path}: {field}: {reason}")
 
-    if record["budget"] != "full":
+    if record["budget"] != FULL_BUDGET:
         problem("budget", f"is '{record['budget']}'; only full-budget runs are submitted "
                 "(rerun with --budget full)")
     if record["overridden"]:

@@ -8,7 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from taco_bench.methods.base import TaskSpec
+from taco_bench.methods.base import Batch, TaskSpec, TransferSource
 from taco_bench.methods.paco import PaCo, PaCoConfig, simplex_weights
 from taco_bench.methods.taco import TaCo, TaCoOnline, TaCoOnlineConfig, group_probabilities
 from taco_bench.nn.layers import (
@@ -17,7 +17,6 @@ from taco_bench.nn.layers import (
     OneHotInputLinear,
     TaskContext,
 )
-from taco_bench.runner.replay import Batch
 
 DOUBLE = torch.float64
 
@@ -178,7 +177,8 @@ def source_state():
 @pytest.mark.parametrize("mode", ["finetune", "fixed-phi"])
 def test_transfer_copies_the_policys_phi_exactly_and_no_critic(mode):
     source, state = source_state()
-    agent = PaCo.from_source(CONFIG, SPEC, state, "d", mode, torch.device("cpu"), 5)
+    agent = PaCo.from_source(CONFIG, SPEC.with_task("d"), TransferSource(state, SPEC, mode),
+                             torch.device("cpu"), 5)
     assert agent.spec.task_names == ("a", "b", "c", "d")
     for mine, theirs in zip(agent.actor.state_dict().values(), source.actor.state_dict().values()):
         assert torch.equal(mine, theirs)
@@ -192,7 +192,8 @@ def test_transfer_copies_the_policys_phi_exactly_and_no_critic(mode):
 
 def test_fixed_phi_leaves_phi_bit_identical():
     _, state = source_state()
-    agent = PaCo.from_source(CONFIG, SPEC, state, "d", "fixed-phi", torch.device("cpu"), 5)
+    agent = PaCo.from_source(CONFIG, SPEC.with_task("d"), TransferSource(state, SPEC, "fixed-phi"),
+                             torch.device("cpu"), 5)
     agent.end_exploration()
     phi = [p.detach().clone() for p in agent.actor.parameters()]
     w_new = agent.w.detach()[3].clone()
@@ -206,7 +207,8 @@ def test_fixed_phi_leaves_phi_bit_identical():
 
 def test_exploration_stage_trains_only_the_critic_with_pi_explore():
     _, state = source_state()
-    agent = PaCo.from_source(CONFIG, SPEC, state, "d", "finetune", torch.device("cpu"), 5)
+    agent = PaCo.from_source(CONFIG, SPEC.with_task("d"), TransferSource(state, SPEC, "finetune"),
+                             torch.device("cpu"), 5)
     actor = [p.detach().clone() for p in agent.actor.parameters()]
     w = agent.w.detach().clone()
     critic = [p.detach().clone() for p in agent.critics.parameters()]

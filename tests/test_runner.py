@@ -21,7 +21,8 @@ from taco_bench.methods.registry import get_method
 from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from taco_bench.runner.metrics_log import read_metrics
 from taco_bench.runner.protocol import RunRequest, run_dir_for, run_protocol
-from taco_bench.runner.train import RunDirError, checkpoint_due, still_finished
+from taco_bench.runner.request import RunDirError
+from taco_bench.runner.train import checkpoint_due, still_finished
 
 pytestmark = pytest.mark.slow
 CLOCK_FIELDS = {"wall_time", "env_steps_per_s", "updates_per_s", "seconds"}

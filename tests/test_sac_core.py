@@ -8,13 +8,12 @@ import pytest
 import torch
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
-from taco_bench.methods.base import TaskSpec
+from taco_bench.methods.base import Batch, TaskSpec
 from taco_bench.methods.mhsac import MultiHeadSAC
 from taco_bench.methods.mtsac import MTSAC
 from taco_bench.methods.sac import SACAgent, SACConfig
 from taco_bench.methods.sac_scratch import SACScratch
 from taco_bench.nn.layers import TaskContext
-from taco_bench.runner.replay import Batch
 
 SMALL = SACConfig(batch_size=24, hidden_sizes=(16, 16), replay_capacity=100)
 SPEC = TaskSpec(39, 4, ("a", "b", "c"))

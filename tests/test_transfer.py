@@ -9,10 +9,9 @@ import pytest
 import torch
 
 from taco_bench.methods.anil import ANIL
-from taco_bench.methods.base import TaskSpec
+from taco_bench.methods.base import Batch, TaskSpec, TransferSource
 from taco_bench.methods.sac import SACConfig
 from taco_bench.runner.checkpoint import load_checkpoint
-from taco_bench.runner.replay import Batch
 
 CONFIG = SACConfig(batch_size=24, hidden_sizes=(16, 16), replay_capacity=100)
 SPEC = TaskSpec(39, 4, ("a", "b", "c"))
@@ -31,7 +30,8 @@ def test_anil_freezes_the_trunk_and_learns_a_new_head():
     source = ANIL(CONFIG, SPEC, torch.device("cpu"), 0)
     for seed in range(3):
         source.update(batch(seed % 3, seed))
-    agent = ANIL.from_source(CONFIG, SPEC, source.state_dict(), "d", "finetune",
+    agent = ANIL.from_source(CONFIG, SPEC.with_task("d"),
+                             TransferSource(source.state_dict(), SPEC, "finetune"),
                              torch.device("cpu"), 1)
     *trunk, head = agent.actor.layers
     *source_trunk, source_head = source.actor.layers

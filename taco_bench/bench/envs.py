@@ -9,7 +9,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-EPISODE = 150
+from taco_bench.cards.protocols import EPISODE_LENGTH
+from taco_bench.cards.tasksets import METAWORLD_SUFFIX
+
+EPISODE = EPISODE_LENGTH  # the paper's, as every protocol trains
 
 
 def _median_rate(rounds: list[float]) -> float:
@@ -17,13 +20,13 @@ def _median_rate(rounds: list[float]) -> float:
 
 
 def raw_metaworld_stepper(task: str, seed: int) -> Callable[[np.ndarray], None]:
-    """A bare Meta-World env, reset by hand every 150 steps (what our env adds is all else)."""
+    """A bare Meta-World env, reset by hand every episode (what our env adds is all else)."""
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
     from taco_bench.envs.goals import task_goals
 
     goals = task_goals(task, seed)
-    env = ALL_V3_ENVIRONMENTS[f"{task}-v3"](reward_function_version="v2")
+    env = ALL_V3_ENVIRONMENTS[task + METAWORLD_SUFFIX](reward_function_version="v2")
     rng = np.random.default_rng(seed)
     state = {"t": 0}
 
@@ -93,6 +96,7 @@ def _free_running_shard(conn, core: int | None, count: int, keys: tuple[str, ...
     import gymnasium as gym
 
     import taco_bench  # noqa: F401
+    from taco_bench.envs.episodes import build_task_envs, force_episodes
     from taco_bench.envs.vector import make_vector_env
 
     if core is not None:
@@ -100,13 +104,13 @@ def _free_running_shard(conn, core: int | None, count: int, keys: tuple[str, ...
     envs = make_vector_env("TaCoBench/MT10-v0", count, mode="sync", episode_length=EPISODE,
                            goal_seed=0, autoreset=gym.vector.AutoresetMode.DISABLED,
                            info_keys=keys)
-    envs.call("build_task_envs")
+    build_task_envs(envs)
     conn.send("built")
     while (message := conn.recv()) is not None:
-        episodes, actions = message
+        upcoming, actions = message
         conn.send("ready")
         conn.recv()  # go
-        envs.set_attr("forced_episode", episodes)
+        force_episodes(envs, upcoming)
         envs.reset()  # timed, as the vector env's resets and the single env's are
         for action in actions:
             envs.step(action)
@@ -123,7 +127,8 @@ class FreeRunningShards:
     def __init__(self, sizes: list[int], keys: tuple[str, ...]):
         import multiprocessing as mp
 
-        from taco_bench.envs.sharded import ASYNC_CONTEXT, worker_cores
+        from taco_bench.envs.cores import worker_cores
+        from taco_bench.envs.sharded import ASYNC_CONTEXT
 
         ctx = mp.get_context(ASYNC_CONTEXT)
         self.sizes, self.conns, self.procs = sizes, [], []
@@ -180,6 +185,7 @@ def bench_vector_env(num_envs: int, rounds: int, **vector_kwargs) -> dict:
     import gymnasium as gym
 
     import taco_bench  # noqa: F401
+    from taco_bench.envs.episodes import build_task_envs, force_episodes
     from taco_bench.envs.vector import make_vector_env
 
     keys = ("success", "task_index", "goal_index")
@@ -196,10 +202,10 @@ def bench_vector_env(num_envs: int, rounds: int, **vector_kwargs) -> dict:
     actions = np.random.default_rng(1).uniform(-1, 1, (EPISODE, num_envs, 4)).astype(np.float32)
     episodes = {}  # the (task slot, goal) each vector env's sub-envs run next
     for name, envs in vectors.items():
-        envs.call("build_task_envs")  # every sub-env builds all ten task envs up front
+        build_task_envs(envs)  # every sub-env builds all ten task envs up front
         _, info = envs.reset(seed=list(range(num_envs)))
         episodes[name] = list(zip(info["task_index"].tolist(), info["goal_index"].tolist()))
-    single.call("build_task_envs")
+    build_task_envs(single)
     ceiling = FreeRunningShards(vectors["balanced"].sizes, keys)
 
     def vector_round(name: str) -> float:
@@ -214,7 +220,7 @@ def bench_vector_env(num_envs: int, rounds: int, **vector_kwargs) -> dict:
     def single_round(ran: list[tuple[int, int]]) -> float:
         start = time.perf_counter()
         for episode in ran:
-            single.set_attr("forced_episode", [episode])
+            force_episodes(single, [episode])
             single.reset()
             for action in actions[:, :1]:
                 single.step(action)

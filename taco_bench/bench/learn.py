@@ -18,20 +18,18 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
 
     from taco_bench.cards.protocols import Stage
     from taco_bench.envs.registration import single_task_id
-    from taco_bench.methods.base import TaskSpec
     from taco_bench.methods.registry import get_method
+    from taco_bench.runner.agents import build_agent, task_spec
     from taco_bench.runner.seeding import derive_seeds
-    from taco_bench.runner.stages import ACTION_DIM, OBS_DIM
     from taco_bench.runner.train import StageRun, train_stage
 
-    entry = get_method("sac")
-    card = entry.card().with_config({"batch_size": batch_size}, "bench")
+    card = get_method("sac").card().with_config({"batch_size": batch_size}, "bench")
     stage = Stage(total_env_steps=env_steps, num_envs=1, episode_length=EPISODE,
                   exploration_env_steps=1500, eval_interval=eval_interval,
                   eval_episodes_per_task=10, checkpoint_interval=10 * EPISODE)
     seeds = derive_seeds(seed, 1)
     device = torch.device("cpu")
-    agent = entry.load()(card.config, TaskSpec(OBS_DIM, ACTION_DIM, (task,)), device, seeds.method)
+    agent = build_agent(card, task_spec((task,)), device, seeds.method)
     run = StageRun(agent=agent, env_id=single_task_id(task), tasks=(task,), stage=stage,
                    seeds=seeds, run_dir=Path(out) / f"sac-{task}-seed{seed}", device=device,
                    vector_mode=vector_mode, header={"bench": "learn", "seed": seed},
@@ -49,16 +47,14 @@ def _mtrl_agent(method: str, task_set: str, seed: int, stage):
 
     from taco_bench.cards.overrides import Overrides, method_card_for
     from taco_bench.cards.tasksets import load_task_set
-    from taco_bench.methods.base import TaskSpec
     from taco_bench.methods.registry import get_method
+    from taco_bench.runner.agents import build_agent, task_spec
     from taco_bench.runner.seeding import derive_seeds
-    from taco_bench.runner.stages import ACTION_DIM, OBS_DIM
 
-    entry, tasks = get_method(method), load_task_set(task_set)
-    card = method_card_for(entry.card(), stage, Overrides())
+    tasks = load_task_set(task_set)
+    card = method_card_for(get_method(method).card(), stage, Overrides())
     seeds = derive_seeds(seed, stage.num_envs)
-    spec = TaskSpec(OBS_DIM, ACTION_DIM, tasks.tasks)
-    agent = entry.load()(card.config, spec, torch.device("cpu"), seeds.method)
+    agent = build_agent(card, task_spec(tasks.tasks), torch.device("cpu"), seeds.method)
     return agent, tasks, seeds
 
 
@@ -84,7 +80,7 @@ def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_inter
     stage = dataclasses.replace(template, total_env_steps=env_steps, eval_interval=eval_interval,
                                 checkpoint_interval=3 * eval_interval // 1500 * 1500 or 1500)
     agent, tasks, seeds = _mtrl_agent(method, task_set, seed, stage)
-    probs = getattr(agent, "initial_task_probs", lambda: None)()
+    probs = agent.initial_task_probs()
     run = StageRun(agent=agent, env_id=task_set_id(tasks), tasks=tasks.tasks, stage=stage,
                    seeds=seeds, run_dir=_mtrl_run_dir(out, method, task_set, seed),
                    device=torch.device("cpu"), vector_mode="async",
@@ -112,7 +108,8 @@ def evaluate_learned(method: str, task_set: str, seed: int, out: str,
     from taco_bench.envs.vector import make_vector_env
     from taco_bench.runner.checkpoint import load_checkpoint
     from taco_bench.runner.evaluation import evaluate, evaluation_goals
-    from taco_bench.runner.train import CHECKPOINT, INFO_KEYS, agent_policy
+    from taco_bench.runner.policy import agent_policy
+    from taco_bench.runner.train import CHECKPOINT, INFO_KEYS
 
     stage = load_protocol("mtrl-mt10").full.train
     agent, tasks, seeds = _mtrl_agent(method, task_set, seed, stage)

@@ -10,19 +10,16 @@ from taco_bench.bench.envs import EPISODE
 from taco_bench.bench.update import bench_update
 
 
-def _mt10_agent(method: str, config, seed: int):
-    """``method``'s agent for MT10 on the CPU, as the runner builds it."""
+def _mt10_agent(method: str, card, seed: int):
+    """``method``'s agent for MT10 on the CPU (its own card unless ``card`` is given)."""
     import torch
 
     from taco_bench.cards.tasksets import load_task_set
-    from taco_bench.methods.base import TaskSpec
     from taco_bench.methods.registry import get_method
-    from taco_bench.runner.stages import ACTION_DIM, OBS_DIM
+    from taco_bench.runner.agents import build_agent, task_spec
 
-    entry, tasks = get_method(method), load_task_set("mt10").tasks
-    config = entry.card().config if config is None else config
-    return entry.load()(config, TaskSpec(OBS_DIM, ACTION_DIM, tasks), torch.device("cpu"),
-                        seed)
+    card = get_method(method).card() if card is None else card
+    return build_agent(card, task_spec(load_task_set("mt10").tasks), torch.device("cpu"), seed)
 
 
 def _loop_run(method: str, vector_steps: int, updates: bool, out: str) -> dict:
@@ -48,21 +45,18 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str) -> dict:
                   checkpoint_interval=1500 * 1000)
     seeds = derive_seeds(0, 10)
     device = torch.device("cpu")
-    agent = _mt10_agent(method, card.config, seeds.method)
+    agent = _mt10_agent(method, card, seeds.method)
     run_dir = Path(tempfile.mkdtemp(dir=out))
     run = StageRun(agent=agent, env_id=task_set_id(task_set), tasks=tasks,
                    stage=stage, seeds=seeds, run_dir=run_dir, device=device,
                    vector_mode="async", header={"bench": "loop"}, label=f"{method} loop",
-                   prebuild_envs=True)  # as the raw env it is held against
+                   prebuild_envs=True,  # as the raw env it is held against
+                   collect_only=not updates)
     loop = StageLoop(run)
-    if not updates:
-        loop._updates_now = lambda exploring: 0  # collection only: act, step, store
-    else:  # fill the buffer first so that every update has data
-        loop.explore_vector_steps = 0
     loop.run_stage(resume=False)
     timers = dict(loop.timers)
     timers["loop"] = sum(v for k, v in timers.items() if k not in ("eval", "checkpoint"))
-    return {"env_steps": total, "updates": loop.agent_updates(), **timers}
+    return {"env_steps": total, "updates": loop.agent.updates, **timers}
 
 
 def _raw_rate(vector_steps: int) -> float:
@@ -70,13 +64,14 @@ def _raw_rate(vector_steps: int) -> float:
     import gymnasium as gym
 
     import taco_bench  # noqa: F401
+    from taco_bench.envs.episodes import build_task_envs
     from taco_bench.envs.vector import make_vector_env
     from taco_bench.runner.train import INFO_KEYS
 
     envs = make_vector_env("TaCoBench/MT10-v0", 10, mode="async", episode_length=EPISODE,
                            goal_seed=0, autoreset=gym.vector.AutoresetMode.SAME_STEP,
                            info_keys=INFO_KEYS)
-    envs.call("build_task_envs")
+    build_task_envs(envs)
     envs.reset(seed=list(range(10)))
     actions = np.random.default_rng(0).uniform(-1, 1, (vector_steps, 10, 4)).astype(np.float32)
     start = time.perf_counter()
@@ -94,8 +89,8 @@ def act_call_ms(method: str, calls: int = 300) -> dict:
     finds when it comes back from the env workers."""
     import torch
 
-    from taco_bench.runner.stages import OBS_DIM
-    from taco_bench.runner.train import agent_policy
+    from taco_bench.envs.task_set_env import OBS_DIM
+    from taco_bench.runner.policy import agent_policy
 
     agent = _mt10_agent(method, None, 0)
     policy = agent_policy(agent, torch.device("cpu"), deterministic=False)

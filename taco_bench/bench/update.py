@@ -53,21 +53,19 @@ def replay_matmuls(calls: list[tuple], device) -> Callable[[], None]:
 def _agent_and_batch(method: str, batch_size: int, width: int, num_tasks: int,
                      device, **config: object):
     """``method``'s agent at the given shapes, and one MT-style batch for it."""
-    import dataclasses
-
+    from taco_bench.envs.task_set_env import ACTION_DIM, OBS_DIM
     from taco_bench.methods.base import TaskSpec
     from taco_bench.methods.registry import get_method
+    from taco_bench.runner.agents import build_agent
     from taco_bench.runner.allocator import keep_freed_memory
     from taco_bench.runner.layout import make_layout
     from taco_bench.runner.replay import ReplayBuffer
-    from taco_bench.runner.stages import ACTION_DIM, OBS_DIM
 
     keep_freed_memory()  # as the runner does
-    entry = get_method(method)
-    cfg = dataclasses.replace(entry.card().config, batch_size=batch_size,
-                              hidden_sizes=(width,) * 3, **config)
+    card = get_method(method).card().with_config(
+        {"batch_size": batch_size, "hidden_sizes": (width,) * 3, **config}, "bench")
     spec = TaskSpec(OBS_DIM, ACTION_DIM, tuple(f"task{i}" for i in range(num_tasks)))
-    agent = entry.load()(cfg, spec, device, 0)
+    agent = build_agent(card, spec, device, 0)
     replay = ReplayBuffer(20_000, OBS_DIM, ACTION_DIM, num_tasks, device, 0)
     rng = np.random.default_rng(0)
     for _ in range(200):

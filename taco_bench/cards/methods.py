@@ -7,6 +7,7 @@ file: their ``Config`` defaults are their card.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +32,7 @@ class MethodCard:
     paper_name: str
     config: Any  # an instance of the method's Config dataclass
     source: str  # the file it came from, or the plugin's class
+    target: str = ""  # "module:Class" of the method it configures (set by the registry)
 
     @property
     def hash(self) -> str:
@@ -47,14 +49,15 @@ class MethodCard:
     def with_config(self, changes: Mapping[str, Any], source: str) -> MethodCard:
         """The card with some hyper-parameters replaced, validated like the file."""
         config = replace(self.config, changes, source)
-        return MethodCard(self.name, self.description, self.paper_name, config, self.source)
+        return dataclasses.replace(self, config=config)
 
 
 def reference_card_names(root: Path | None = None) -> list[str]:
     return card_names("baselines", root)
 
 
-def load_method_card(name: str, config_cls: type, root: Path | None = None) -> MethodCard:
+def load_method_card(name: str, config_cls: type, root: Path | None = None,
+                     target: str = "") -> MethodCard:
     """The card of reference method ``name``, its config built as ``config_cls``."""
     path = card_dir("baselines", root) / f"{name}.toml"
     if not path.is_file():
@@ -64,8 +67,9 @@ def load_method_card(name: str, config_cls: type, root: Path | None = None) -> M
     if header.name != name:
         raise CardError(path, "name", f"must equal the file's stem '{name}'")
     config = build(config_cls, header.config, path, prefix="config")
-    return MethodCard(header.name, header.description, header.paper_name, config, str(path))
+    return MethodCard(header.name, header.description, header.paper_name, config, str(path),
+                      target)
 
 
 def plugin_card(name: str, description: str, config_cls: type, origin: str) -> MethodCard:
-    return MethodCard(name, description, "", config_cls(), origin)
+    return MethodCard(name, description, "", config_cls(), origin, origin)

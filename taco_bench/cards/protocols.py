@@ -11,13 +11,19 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from taco_bench.cards.files import UnknownNameError, card_dir, card_names, cards_root, read_toml
 from taco_bench.cards.schema import CardError, build, content_hash, param
 from taco_bench.cards.tasksets import TaskSetCard, load_task_set
 
-BUDGETS = ("full", "smoke")
+FULL_BUDGET, SMOKE_BUDGET = "full", "smoke"  # the paper's budget; every stage at a tiny size
+BUDGETS = (FULL_BUDGET, SMOKE_BUDGET)
+EPISODE_LENGTH = 150  # the paper's episode length; a stage may set its own
+ProtocolKind = Literal["mtrl", "transfer"]
+TransferMode = Literal["finetune", "fixed-phi"]
+PROTOCOL_KINDS: tuple[str, ...] = get_args(ProtocolKind)
+TRANSFER_MODES: tuple[str, ...] = get_args(TransferMode)
 METAWORLD_MAX_PATH_LENGTH = 500  # Meta-World raises if an episode runs past this
 
 
@@ -29,7 +35,7 @@ class Stage:
         help="env steps of the stage: the MTRL budget, or the transfer step cap n_max"
     )
     num_envs: int = param(10, help="parallel environments (vector sub-envs)")
-    episode_length: int = param(150, help="steps per episode (time-limit truncation)")
+    episode_length: int = param(EPISODE_LENGTH, help="steps per episode (time-limit truncation)")
     exploration_env_steps: int = param(
         help="env steps collected before policy training starts (random or pi_explore)"
     )
@@ -92,7 +98,7 @@ class TransferPair:
 class ProtocolCard:
     name: str = param(help="card name (the file's stem)")
     version: int = param(help="bumped whenever a change would alter results")
-    kind: Literal["mtrl", "transfer"] = param(help="multi-task training or transfer")
+    kind: ProtocolKind = param(help="multi-task training or transfer")
     description: str = param(help="what the protocol measures")
     reported_in: str = param(help="the paper table or figure whose numbers this reproduces")
     seeds: int = param(help="seeds a full result needs (the paper's count)")
@@ -101,7 +107,7 @@ class ProtocolCard:
     aliases: tuple[str, ...] = param((), help="other names accepted on the command line")
     task_set: str | None = param(None, help="MTRL protocols: the task-set card trained on")
     transfers: tuple[TransferPair, ...] = param((), help="transfer protocols: source/targets")
-    transfer_mode: Literal["finetune", "fixed-phi"] = param(
+    transfer_mode: TransferMode = param(
         "finetune", help="finetune: Phi and w_new train; fixed-phi: only w_new (and critic)"
     )
     success_threshold: float = param(

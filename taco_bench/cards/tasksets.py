@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import functools
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from taco_bench.cards.files import UnknownNameError, card_dir, card_names, read_toml
+from taco_bench.cards.files import UnknownNameError, card_dir, card_names, cards_root, read_toml
 from taco_bench.cards.schema import CardError, build, content_hash, param
 
 METAWORLD_SUFFIX = "-v3"
@@ -70,3 +71,45 @@ def load_task_set(name: str, root: Path | None = None) -> TaskSetCard:
 
 def all_task_sets(root: Path | None = None) -> list[TaskSetCard]:
     return [load_task_set(name, root) for name in card_names("envs", root)]
+
+
+TASK_CARD = "tasks/metaworld-v3"  # under envs/: not a task set, so not in card_names
+
+
+@dataclass(frozen=True, kw_only=True)
+class TaskDescriptionsCard:
+    name: str = param(help="card name (the file's stem)")
+    source: str = param(help="where the descriptions come from")
+    notes: str = param("", help="what was changed or chosen, and why")
+    descriptions: Mapping[str, str] = param(
+        help="every Meta-World v3 task (without '-v3') -> its short description")
+
+    def validate(self, source: str) -> None:
+        known = set(metaworld_task_names())
+        for task, text in self.descriptions.items():
+            if task not in known:
+                raise CardError(source, f"descriptions.{task}", str(UnknownNameError(
+                    "Meta-World task", task, sorted(known))))
+            if not text.strip():
+                raise CardError(source, f"descriptions.{task}", "is empty")
+        missing = sorted(known - set(self.descriptions))
+        if missing:
+            raise CardError(source, "descriptions", f"lacks {', '.join(missing)}")
+
+    @property
+    def hash(self) -> str:
+        return content_hash(self)
+
+
+@functools.cache
+def _task_descriptions_card(root: Path | None) -> TaskDescriptionsCard:
+    path = card_dir("envs", root) / f"{TASK_CARD}.toml"
+    card = build(TaskDescriptionsCard, read_toml(path), path)
+    if card.name != Path(TASK_CARD).name:
+        raise CardError(path, "name", f"must equal the file's stem '{Path(TASK_CARD).name}'")
+    return card
+
+
+def task_descriptions_card(root: Path | None = None) -> TaskDescriptionsCard:
+    """Meta-World's description of every task (``envs/tasks/metaworld-v3.toml``)."""
+    return _task_descriptions_card(root or cards_root())

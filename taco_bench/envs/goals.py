@@ -13,17 +13,19 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import io
 import os
 import pickle
-import tempfile
 from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
 
+from taco_bench.atomic import atomic_write_bytes
+from taco_bench.cards.tasksets import METAWORLD_SUFFIX
+
 NUM_GOALS = 50  # Meta-World's fixed number of goals per task
-METAWORLD_SUFFIX = "-v3"
 
 
 def cache_dir() -> Path:
@@ -85,16 +87,10 @@ def _read(path: Path, task: str, seed: int) -> TaskGoals | None:
 
 
 def _write(path: Path, goals: TaskGoals) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, rand_vecs=goals.rand_vecs, obs_low=goals.obs_low,
-                     obs_high=goals.obs_high)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    buffer = io.BytesIO()
+    np.savez(buffer, rand_vecs=goals.rand_vecs, obs_low=goals.obs_low,
+             obs_high=goals.obs_high)
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 @functools.lru_cache(maxsize=256)

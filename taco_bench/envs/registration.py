@@ -13,12 +13,12 @@ import warnings
 
 import gymnasium as gym
 
+from taco_bench.cards.protocols import EPISODE_LENGTH  # protocols may ask for another
 from taco_bench.cards.schema import CardError
 from taco_bench.cards.tasksets import TaskSetCard, all_task_sets
 
 NAMESPACE = "TaCoBench"
 VERSION = 0
-EPISODE_LENGTH = 150  # the paper's; protocols may ask for another via max_episode_steps
 SINGLE_TASK_ENTRY_POINT = "taco_bench.envs.task_set_env:make_single_task_env"
 TASK_SET_ENTRY_POINT = "taco_bench.envs.task_set_env:TaskSetEnv"
 

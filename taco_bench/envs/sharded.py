@@ -8,12 +8,10 @@ one worker per core by default, so the cores stay busy with MuJoCo rather than
 with context switches and pipes. Behaviour (seeding, autoreset modes, infos) is
 that of ``SyncVectorEnv`` over all sub-envs: shards are merged in order.
 
-A step's arrays travel through shared memory: the parent writes the actions
-where the workers read them, and each worker writes its observations, rewards and
-ends into its rows of the parent's result buffers, so a step pickles only the
-(small) info dicts. Pickling the arrays both ways and concatenating them took about
-0.1 ms of the parent's CPU per MT10 vector step on 2 cores (a sixth of its share),
-all of it while both workers waited.
+A step's arrays travel through shared memory (:mod:`taco_bench.envs.shared_step`);
+the workers' side is :mod:`taco_bench.envs.worker`, their cores
+:mod:`taco_bench.envs.cores`, and the shards' infos are merged by
+:mod:`taco_bench.envs.infos`.
 
 Given each task's cost per step, the env also deals the episodes that start
 together out to the workers by cost (see :mod:`taco_bench.envs.placement`): the
@@ -24,189 +22,25 @@ whichever process runs them.
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
-import traceback
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from taco_bench.envs import episodes
+from taco_bench.envs.cores import default_workers, worker_cores
+from taco_bench.envs.infos import merge_infos, permute_info
 from taco_bench.envs.placement import balanced_placement
+from taco_bench.envs.shared_step import StepBuffers
+from taco_bench.envs.worker import serve_shard
 
 ASYNC_CONTEXT = "forkserver"  # not fork: a forked torch parent can deadlock its children
-
-
-def _usable_cores() -> list[int]:
-    if hasattr(os, "sched_getaffinity"):
-        return sorted(os.sched_getaffinity(0))
-    return []  # no affinity control (macOS): workers are left to the scheduler
-
-
-def default_workers(num_envs: int) -> int:
-    cores = len(_usable_cores()) or os.cpu_count() or 1
-    return max(1, min(num_envs, cores))
-
-
-def worker_cores(workers: int, pin: bool | None = None) -> list[int | None]:
-    """The core each of ``workers`` processes is pinned to (None: not pinned).
-
-    ``pin=None`` pins only when the workers take every usable core anyway: pinning a
-    smaller run would pile concurrent runs onto the same first cores.
-    """
-    cores = _usable_cores()
-    if pin is None:
-        pin = workers == len(cores)
-    return [cores[i % len(cores)] if pin and cores else None for i in range(workers)]
 
 
 def shard_sizes(num_envs: int, workers: int) -> list[int]:
     base, extra = divmod(num_envs, workers)
     return [base + (1 if i < extra else 0) for i in range(workers)]
-
-
-@dataclass
-class StepBuffers:
-    """Shared memory for one vector step's arrays, in physical env order.
-
-    Holds the raw shared arrays (what a worker receives at its start); ``views``
-    gives numpy arrays over them in whichever process calls it.
-    """
-
-    actions: Any
-    observations: Any
-    rewards: Any
-    terminations: Any
-    truncations: Any
-    action_shape: tuple[int, ...]
-    action_dtype: str
-    observation_shape: tuple[int, ...]
-    observation_dtype: str
-
-    @classmethod
-    def allocate(cls, ctx, num_envs: int, observation_space: gym.spaces.Box,
-                 action_space: gym.spaces.Box) -> StepBuffers:
-        def raw(shape: tuple[int, ...], dtype) -> Any:
-            return ctx.RawArray("b", num_envs * int(np.prod(shape)) * np.dtype(dtype).itemsize)
-
-        return cls(
-            actions=raw(action_space.shape, action_space.dtype),
-            observations=raw(observation_space.shape, observation_space.dtype),
-            rewards=raw((), np.float64), terminations=raw((), np.bool_),
-            truncations=raw((), np.bool_),
-            action_shape=tuple(action_space.shape), action_dtype=str(action_space.dtype),
-            observation_shape=tuple(observation_space.shape),
-            observation_dtype=str(observation_space.dtype),
-        )
-
-    def views(self) -> tuple[np.ndarray, ...]:
-        """(actions, observations, rewards, terminations, truncations), one row per env."""
-        def view(raw: Any, shape: tuple[int, ...], dtype) -> np.ndarray:
-            return np.frombuffer(raw, dtype=dtype).reshape(-1, *shape)
-
-        return (view(self.actions, self.action_shape, self.action_dtype),
-                view(self.observations, self.observation_shape, self.observation_dtype),
-                view(self.rewards, (), np.float64), view(self.terminations, (), np.bool_),
-                view(self.truncations, (), np.bool_))
-
-
-def _worker(conn, env_id: str, env_kwargs: dict, count: int, autoreset_mode: str,
-            core: int | None, buffers: StepBuffers, first: int) -> None:
-    """Serve one shard, physical envs ``first`` to ``first + count - 1``: build the
-    envs and answer the parent's commands; a step's arrays go through ``buffers``."""
-    if core is not None:
-        # Every step wakes all workers at once from the same parent; unpinned, the
-        # scheduler tends to wake them on the parent's core and the step is over
-        # before load balancing moves one: measured 1.1x on 2 cores, pinned 1.8x.
-        os.sched_setaffinity(0, {core})
-    try:
-        import taco_bench  # noqa: F401  (registers the ids in this process)
-
-        envs = gym.vector.SyncVectorEnv(
-            [lambda: gym.make(env_id, **env_kwargs) for _ in range(count)],
-            autoreset_mode=gym.vector.AutoresetMode(autoreset_mode),
-        )
-        rows = slice(first, first + count)
-        actions, *results = (view[rows] for view in buffers.views())
-        conn.send(("ok", None))
-    except Exception:
-        conn.send(("error", traceback.format_exc()))
-        conn.close()
-        return
-    while True:
-        try:
-            command, payload = conn.recv()
-        except EOFError:  # the parent is gone
-            break
-        try:
-            if command == "step":
-                *arrays, info = envs.step(actions.copy() if payload is None else payload)
-                for result, array in zip(results, arrays):
-                    result[...] = array
-                conn.send(("ok", info))  # after the writes: the parent reads on receipt
-            elif command == "reset":
-                seeds, options = payload
-                conn.send(("ok", envs.reset(seed=seeds, options=options)))
-            elif command == "get_attr":
-                conn.send(("ok", envs.get_attr(payload)))
-            elif command == "set_attr":
-                envs.set_attr(*payload)
-                conn.send(("ok", None))
-            elif command == "call":
-                name, args, kwargs = payload
-                conn.send(("ok", envs.call(name, *args, **kwargs)))
-            elif command == "close":
-                envs.close()
-                conn.send(("ok", None))
-                break
-            else:
-                raise ValueError(f"unknown command {command!r}")
-        except Exception:
-            conn.send(("error", traceback.format_exc()))
-    conn.close()
-
-
-_FINAL_KEYS = frozenset({"final_obs", "final_info", "_final_obs", "_final_info"})
-
-
-def permute_info(info: dict, index: np.ndarray, final_index: np.ndarray) -> dict:
-    """``info`` with every per-env array taken at ``index``; the entries about the
-    episodes that just ended (SAME_STEP's ``final_*``) at ``final_index``."""
-    permuted: dict[str, Any] = {}
-    for key, value in info.items():
-        at = final_index if key in _FINAL_KEYS else index
-        permuted[key] = permute_info(value, at, at) if isinstance(value, dict) else value[at]
-    return permuted
-
-
-def merge_infos(parts: Sequence[dict], sizes: Sequence[int]) -> dict:
-    """Concatenate shard info dicts (each in vector-info form, with ``_key`` masks)."""
-    keys = []
-    for part in parts:
-        keys += [k for k in part if not k.startswith("_") and k not in keys]
-    merged: dict[str, Any] = {}
-    for key in keys:
-        values = [part.get(key) for part in parts]
-        if any(isinstance(v, dict) for v in values):
-            merged[key] = merge_infos([v if isinstance(v, dict) else {} for v in values], sizes)
-        elif all(v is not None for v in values):
-            merged[key] = np.concatenate(values)
-        else:  # a key some shards lack this step (e.g. final_obs): fill their rows
-            total, offsets = sum(sizes), np.concatenate([[0], np.cumsum(sizes)])
-            template = next(v for v in values if v is not None)
-            if template.dtype == object:
-                array = np.full(total, None, dtype=object)
-            else:
-                array = np.zeros((total, *template.shape[1:]), dtype=template.dtype)
-            for i, value in enumerate(values):
-                if value is not None:
-                    array[offsets[i] : offsets[i + 1]] = value
-            merged[key] = array
-        merged["_" + key] = np.concatenate([
-            part.get("_" + key, np.zeros(size, dtype=bool)) for part, size in zip(parts, sizes)
-        ])
-    return merged
 
 
 class ShardedVectorEnv(gym.vector.VectorEnv):
@@ -257,7 +91,7 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
         for i, size in enumerate(self.sizes):
             parent, child = ctx.Pipe()
             proc = ctx.Process(
-                target=_worker,
+                target=serve_shard,
                 args=(child, env_id, env_kwargs, size,
                       gym.vector.AutoresetMode(autoreset_mode).value, cores[i],
                       self._buffers, int(self._offsets[i])),
@@ -342,13 +176,13 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
         each logical env's episode and RNG stream move together to its new place.
         Returns the new placement, which the caller makes ``_place`` once it has sent
         anything that belongs to the old one."""
-        episodes = self.call("next_episode")
-        costs = [self._slot_costs[slot] for slot, _ in episodes]
+        upcoming = episodes.settle_next_episodes(self)
+        costs = [self._slot_costs[slot] for slot, _ in upcoming]
         place = balanced_placement(costs, self.sizes)
         if not np.array_equal(place, self._place):
-            streams = self.get_attr("np_random")
-            self._set_attr_physical("forced_episode", self._scatter(episodes, place))
-            self._set_attr_physical("np_random", self._scatter(streams, place))
+            streams = self.get_attr(episodes.RNG)
+            self._set_attr_physical(episodes.FORCED_EPISODE, self._scatter(upcoming, place))
+            self._set_attr_physical(episodes.RNG, self._scatter(streams, place))
         return place
 
     # -- VectorEnv API --------------------------------------------------------------

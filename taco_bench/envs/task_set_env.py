@@ -17,9 +17,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from taco_bench.envs.goals import METAWORLD_SUFFIX, NUM_GOALS, task_goals
+from taco_bench.cards.tasksets import METAWORLD_SUFFIX
+from taco_bench.envs.goals import NUM_GOALS, task_goals
 
 REWARD_VERSION = "v2"  # the paper used Meta-World v2 rewards; Meta-World 3 keeps both
+OBS_DIM = 39  # every Meta-World v3 task's observation (without a one-hot id)
+ACTION_DIM = 4  # every Meta-World v3 task's action: end-effector xyz and gripper
 
 
 def check_task_probs(probs: Sequence[float], num_tasks: int) -> np.ndarray:
@@ -91,7 +94,7 @@ class TaskSetEnv(gym.Env):
             low = np.concatenate([low, np.zeros(self.num_tasks)])
             high = np.concatenate([high, np.ones(self.num_tasks)])
         self.observation_space = gym.spaces.Box(low, high, dtype=np.float64)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
         self._one_hots = np.eye(self.num_tasks)[list(self.task_indices)]
 
     # -- Meta-World envs -------------------------------------------------------------

@@ -11,7 +11,7 @@ from typing import ClassVar
 
 import torch
 
-from taco_bench.methods.base import TaskSpec
+from taco_bench.methods.base import TaskSpec, TransferSource
 from taco_bench.methods.mhsac import MultiHeadSAC
 from taco_bench.methods.sac import SACConfig
 
@@ -25,19 +25,19 @@ class ANIL(MultiHeadSAC):
     needs_source: ClassVar[bool] = True
 
     @classmethod
-    def from_source(cls, config: SACConfig, source_spec: TaskSpec, source_state: dict,
-                    task: str, mode: str, device: torch.device, seed: int) -> ANIL:
-        agent = cls(config, source_spec.with_task(task), device, seed)
-        trained = source_spec.num_tasks
-        source = source_state["modules"]["actor"]
+    def from_source(cls, config: SACConfig, spec: TaskSpec, source: TransferSource,
+                    device: torch.device, seed: int) -> ANIL:
+        agent = cls(config, spec, device, seed)
+        trained = source.spec.num_tasks
+        actor = source.state["modules"]["actor"]
         *trunk, head = agent.actor.layers
         with torch.no_grad():
             for i, layer in enumerate(trunk):
-                layer.weight.copy_(source[f"layers.{i}.weight"])
-                layer.bias.copy_(source[f"layers.{i}.bias"])
+                layer.weight.copy_(actor[f"layers.{i}.weight"])
+                layer.bias.copy_(actor[f"layers.{i}.bias"])
                 layer.requires_grad_(False)
             last = len(trunk)
-            head.weight[:trained] = source[f"layers.{last}.weight"]
-            head.bias[:trained] = source[f"layers.{last}.bias"]
+            head.weight[:trained] = actor[f"layers.{last}.weight"]
+            head.bias[:trained] = actor[f"layers.{last}.bias"]
         agent.optimizers = agent.make_optimizers()  # the frozen trunk gets no optimiser
         return agent

@@ -29,11 +29,10 @@ import torch
 from torch import nn
 
 from taco_bench.cards.schema import CardError, param
-from taco_bench.methods.base import TaskSpec
+from taco_bench.methods.base import Batch, TaskSpec, TransferSource
 from taco_bench.methods.sac import SACAgent, SACConfig, make_adam
 from taco_bench.nn.layers import TaskContext
 from taco_bench.nn.mlp import COMPOSITIONAL, Family
-from taco_bench.runner.replay import Batch
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -151,13 +150,13 @@ class PaCo(SACAgent):
 
     # -- transfer -------------------------------------------------------------------------
     @classmethod
-    def from_source(cls, config: PaCoConfig, source_spec: TaskSpec, source_state: dict,
-                    task: str, mode: str, device: torch.device, seed: int) -> PaCo:
+    def from_source(cls, config: PaCoConfig, spec: TaskSpec, source: TransferSource,
+                    device: torch.device, seed: int) -> PaCo:
         """The new task's agent: the source policy's Phi, a fresh critic, w_new convex."""
-        agent = cls(config, source_spec.with_task(task), device, seed)
-        trained = source_spec.num_tasks
-        agent.actor.load_state_dict(source_state["modules"]["actor"])  # Phi of the policy only
-        source_w = source_state["w"].to(device)
+        agent = cls(config, spec, device, seed)
+        trained = source.spec.num_tasks
+        agent.actor.load_state_dict(source.state["modules"]["actor"])  # Phi of the policy only
+        source_w = source.state["w"].to(device)
         beta = simplex_weights(torch.ones(trained, dtype=torch.bool, device=device), 1,
                                agent.generator)
         with torch.no_grad():
@@ -165,7 +164,7 @@ class PaCo(SACAgent):
             agent.w[trained] = (beta @ source_w)[0]
         agent.explore_tasks = trained
         agent.exploring = True
-        if mode == "fixed-phi":
+        if source.mode == "fixed-phi":
             agent.fixed_phi = True
             agent.actor.requires_grad_(False)
         agent.optimizers = agent.make_optimizers()  # a frozen Phi gets no optimiser

@@ -7,7 +7,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from taco_bench.methods.base import TaskSpec
+from taco_bench.methods.base import Method, TaskSpec
 
 
 @dataclass(frozen=True)
@@ -15,17 +15,17 @@ class RandomConfig:
     """Uniform random actions have no hyper-parameters."""
 
 
-class RandomMethod:
+class RandomMethod(Method):
+    """Uniform random actions (the runner never updates it: learns is False)."""
+
     name: ClassVar[str] = "random"
     Config: ClassVar[type] = RandomConfig
     protocol_kinds: ClassVar[frozenset[str]] = frozenset({"mtrl", "transfer"})
     transfer_modes: ClassVar[frozenset[str]] = frozenset({"finetune", "fixed-phi"})
-    needs_source: ClassVar[bool] = False
     learns: ClassVar[bool] = False
 
     def __init__(self, config: RandomConfig, spec: TaskSpec, device: torch.device, seed: int):
-        self.spec = spec
-        self.device = device
+        super().__init__(config, spec, device, seed)
         self.generator = torch.Generator(device="cpu").manual_seed(seed)
 
     def act(self, obs: torch.Tensor, task_ids: torch.Tensor, deterministic: bool) -> torch.Tensor:

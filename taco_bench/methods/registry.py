@@ -16,7 +16,7 @@ from importlib.metadata import entry_points
 
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.methods import MethodCard, load_method_card, plugin_card
-from taco_bench.methods.base import missing_members
+from taco_bench.methods.base import Method, contract_problems
 
 ENTRY_POINT_GROUP = "taco_bench.methods"
 
@@ -33,6 +33,10 @@ REFERENCE_METHODS: dict[str, str] = {
 }
 
 
+class MethodContractError(TypeError):
+    """A method class lacks a member of the contract, or has one of the wrong kind."""
+
+
 class PluginWarning(UserWarning):
     """A method plugin could not be loaded; it is skipped."""
 
@@ -47,23 +51,28 @@ class MethodEntry:
     def is_plugin(self) -> bool:
         return self.distribution != "taco-bench"
 
-    def load(self) -> type:
-        module_name, _, attr = self.target.partition(":")
-        cls = getattr(importlib.import_module(module_name), attr)
-        missing = missing_members(cls)
-        if missing:
-            raise TypeError(
-                f"method '{self.name}' ({self.target}) lacks {', '.join(missing)}; "
-                "see taco_bench/methods/base.py for the protocol a method satisfies"
-            )
-        return cls
+    def load(self) -> type[Method]:
+        return load_method_class(self.name, self.target)
 
     def card(self) -> MethodCard:
         cls = self.load()
         if self.is_plugin:
             description = (cls.__doc__ or "").strip().splitlines()[0:1]
             return plugin_card(self.name, " ".join(description), cls.Config, self.target)
-        return load_method_card(self.name, cls.Config)
+        return load_method_card(self.name, cls.Config, target=self.target)
+
+
+def load_method_class(name: str, target: str) -> type[Method]:
+    """The class at ``target`` ("module:Class"), checked against the method contract."""
+    module_name, _, attr = target.partition(":")
+    cls = getattr(importlib.import_module(module_name), attr)
+    problems = contract_problems(cls)
+    if problems:
+        raise MethodContractError(
+            f"method '{name}' ({target}) does not meet the method contract: "
+            + "; ".join(problems)
+            + " (the contract: taco_bench/methods/base.py and SUBMITTING.md)")
+    return cls
 
 
 def plugins_enabled() -> bool:

@@ -28,10 +28,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from taco_bench.cards.schema import CardError, param
-from taco_bench.methods.base import TaskSpec
+from taco_bench.methods.base import Batch, Method, TaskSpec
 from taco_bench.nn.layers import TaskContext
 from taco_bench.nn.mlp import PLAIN, Family, TaskMLP
-from taco_bench.runner.replay import Batch
 
 LOG_2 = math.log(2.0)
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -76,19 +75,16 @@ def make_adam(params, lr: float, device: torch.device) -> torch.optim.Adam:
     return torch.optim.Adam(list(params), lr=lr, fused=True)
 
 
-class SACAgent:
+class SACAgent(Method):
     """SAC over task-grouped batches; subclasses pick the network family and hooks."""
 
     name: ClassVar[str] = "sac-core"
     Config: ClassVar[type] = SACConfig
     family: ClassVar[Family] = PLAIN
     protocol_kinds: ClassVar[frozenset[str]] = frozenset()
-    transfer_modes: ClassVar[frozenset[str]] = frozenset({"finetune"})
-    needs_source: ClassVar[bool] = False
-    learns: ClassVar[bool] = True
 
     def __init__(self, config: SACConfig, spec: TaskSpec, device: torch.device, seed: int):
-        self.config, self.spec, self.device = config, spec, device
+        super().__init__(config, spec, device, seed)
         self.target_entropy = -float(spec.action_dim)
         with torch.random.fork_rng(devices=[]):  # initialisation depends on the seed only
             torch.manual_seed(seed)

@@ -3,7 +3,8 @@
 Meta-World's own ``evaluation`` helper lets each sub-env draw goals with
 replacement; here every task's episodes run on distinct goals, chosen once per run
 (so successive evaluations of a run are comparable), and forced into the sub-envs
-through ``forced_episode`` without touching the training envs' streams.
+(:func:`~taco_bench.envs.episodes.force_episodes`) without touching the training
+envs' streams.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from taco_bench.envs.episodes import force_episodes
 from taco_bench.envs.goals import NUM_GOALS
 
 # (observations [E, obs_dim], task indices [E]) -> actions [E, action_dim]
@@ -75,7 +77,7 @@ def evaluate(
     for start in range(0, len(jobs), width):
         wave = jobs[start : start + width]
         # Idle sub-envs of the last wave replay its last job; their results are dropped.
-        envs.set_attr("forced_episode", wave + [wave[-1]] * (width - len(wave)))
+        force_episodes(envs, wave + [wave[-1]] * (width - len(wave)))
         obs, info = envs.reset()
         wave_success = np.zeros(width, dtype=bool)
         wave_return = np.zeros(width)

@@ -77,3 +77,14 @@ def make_layout(probs: Sequence[float], batch_size: int, max_chunks: int | None 
     counts = best[1]
     chunk_task = tuple(int(t) for t in np.repeat(np.arange(len(p)), counts))
     return BatchLayout(chunk_task=chunk_task, chunk_size=batch_size // len(chunk_task))
+
+
+def probs_over_agent_tasks(env_probs: Sequence[float] | None, task_indices: Sequence[int],
+                           num_agent_tasks: int) -> np.ndarray:
+    """P over an agent's task indices from P over its env's tasks (``None``: uniform),
+    where the env's task i is the agent's task ``task_indices[i]`` (others get 0): a
+    transfer agent knows its source tasks too, and trains on the new one only."""
+    p = np.ones(len(task_indices)) if env_probs is None else np.asarray(env_probs, dtype=float)
+    probs = np.zeros(num_agent_tasks)
+    probs[list(task_indices)] = p / p.sum()
+    return probs

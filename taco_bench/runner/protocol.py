@@ -1,51 +1,55 @@
-"""Running one seed of a method through a protocol: stages, run folders, records.
+"""Running one seed of a method through a protocol: the run folder, its stages, its record.
 
-Layout of ``--out``::
-
-    <out>/<protocol>/<method>/<budget>/seed-<n>/      run.json, result.json
-        metrics.jsonl, checkpoint.pt, best.pt            (MTRL: the one stage)
-        <target>/metrics.jsonl, checkpoint.pt, ...       (transfer: one stage per target)
-    <out>/sources/<method>/<task-set>/<budget>/seed-<n>-<key>/   source MTRL runs
-
-A source run is keyed by the method card, the task set and the stage it trained
-with, so transfer protocols that share a source (transfer-mt10 and transfer-12)
-share its run, and a changed card never reuses a stale one.
+An MTRL protocol is one stage. A transfer protocol needs two things before its
+target stages can run, and this layer makes sure both exist first: each source
+set's policy (the method's source run, :mod:`taco_bench.runner.sources`) and the
+record of the SAC-scratch baseline of the same protocol, budget and seed (a run
+of this very function, reused when it has finished). Then it hands them to
+:func:`taco_bench.runner.transfer.run_transfer`. Control flows one way: protocol
+-> sources / transfer -> stages -> the training loop.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from typing import Any
 
-from taco_bench.cards.overrides import apply_to_budget, method_card_for, parse_overrides
+from taco_bench.atomic import atomic_write_text
+from taco_bench.cards.overrides import (
+    apply_to_budget,
+    method_card_for,
+    parse_overrides,
+    target_stage_items,
+)
 from taco_bench.cards.schema import to_plain
-from taco_bench.cards.tasksets import load_task_set
+from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
 from taco_bench.envs.registration import task_set_id
-from taco_bench.methods.base import TaskSpec
+from taco_bench.methods.registry import get_method
 from taco_bench.provenance import device_description, git_state, package_versions
 from taco_bench.results import RESULT_FILE, SCHEMA_VERSION, now_iso, summary_lines, write_record
-from taco_bench.runner.checkpoint import atomic_write_bytes
-from taco_bench.runner.seeding import derive_seeds
-from taco_bench.runner.stages import (
-    ACTION_DIM,
-    OBS_DIM,
+from taco_bench.runner.agents import build_agent, task_spec
+from taco_bench.runner.request import (
     REQUEST_FILE,
-    Context,
+    RunDirError,
     RunRequest,
-    evaluate_only,
     finished_record,
     holds_request,
     method_fields,
     request_from_run_dir,
     resolve_device,
     run_dir_for,
-    say,
-    train,
 )
-from taco_bench.runner.train import RunDirError
+from taco_bench.runner.seeding import derive_seeds
+from taco_bench.runner.sources import SourcePolicy, source_policy
+from taco_bench.runner.stages import Context, evaluate_only, say, train
 from taco_bench.runner.transfer import run_transfer
 
 __all__ = ["RunRequest", "request_from_run_dir", "run_dir_for", "run_protocol"]
+
+# The fields every record shares with its stages' headers, in the record's order.
+_COMMON_FIELDS = ("schema_version", "protocol", "budget", "seed", "overrides", "overridden",
+                  "versions", "git", "device")
 
 
 def _run_mtrl(ctx: Context) -> dict[str, Any]:
@@ -54,13 +58,12 @@ def _run_mtrl(ctx: Context) -> dict[str, Any]:
     stage = apply_to_budget(protocol.budget(ctx.request.budget), ctx.overrides).train
     card = method_card_for(ctx.card, stage, ctx.overrides)
     seeds = derive_seeds(ctx.request.seed, stage.num_envs)
-    agent = ctx.cls(card.config, TaskSpec(OBS_DIM, ACTION_DIM, task_set.tasks), ctx.device,
-                    seeds.method)
+    agent = build_agent(card, task_spec(task_set.tasks), ctx.device, seeds.method)
     env_id, env_kwargs = task_set_id(task_set), {}
     label = f"{ctx.request.method.name} {protocol.name} s{ctx.request.seed}"
-    if getattr(ctx.cls, "learns", True):
+    if agent.learns:
         outcome = train(ctx, agent, stage, card, ctx.run_dir, env_id, task_set.tasks,
-                         env_kwargs, "mtrl", label)
+                        env_kwargs, "mtrl", label)
         curve, wall = outcome.evals, outcome.wall_time
     else:
         curve, wall = evaluate_only(ctx, agent, stage, env_id, task_set.tasks, env_kwargs), 0.0
@@ -75,12 +78,48 @@ def _run_mtrl(ctx: Context) -> dict[str, Any]:
     }
 
 
-def run_protocol(request: RunRequest, resume: bool = False) -> dict[str, Any]:
-    """Run (or, with ``resume``, continue) one seed; returns the result record."""
-    cls = request.method.load()
-    overrides = parse_overrides(request.overrides, method_fields(cls))
-    card = request.method.card()
-    device = resolve_device(request.device)
+def _source_policies(ctx: Context) -> dict[str, SourcePolicy]:
+    """Each source set's policy, trained first where absent (methods that transfer
+    from a source run only; the others start every target from scratch)."""
+    if not ctx.request.method.load().needs_source:
+        return {}
+    protocol = ctx.request.protocol
+    stage = apply_to_budget(protocol.budget(ctx.request.budget), ctx.overrides).source
+    card = method_card_for(ctx.card, stage, ctx.overrides)
+    sources: dict[str, SourcePolicy] = {}
+    for pair in protocol.transfers:
+        if pair.source not in sources:
+            sources[pair.source] = source_policy(ctx, load_task_set(pair.source), stage, card,
+                                                 protocol.transfer_mode)
+    return sources
+
+
+def _scratch_targets(ctx: Context) -> dict[str, dict[str, Any]] | None:
+    """SAC-scratch's targets for this protocol, budget and seed, by task: its finished
+    record, or the record of running it now. None when this run is SAC-scratch."""
+    protocol = ctx.request.protocol
+    scratch = protocol.scratch_method
+    if ctx.request.method.name == scratch:
+        return None
+    # Same target stage as this run, but its own card: the method's hyper-parameter
+    # overrides are not the baseline's.
+    stage_items = target_stage_items(ctx.request.overrides,
+                                     method_fields(ctx.request.method.load()))
+    request = dataclasses.replace(ctx.request, method=get_method(scratch), source=None,
+                                  overrides=stage_items)
+    record = finished_record(request)
+    if record is None:
+        run_dir = run_dir_for(request)
+        resume = (run_dir / REQUEST_FILE).exists()
+        say(f"the transfer cost needs {scratch} (SAC-scratch) on {protocol.name} seed "
+            f"{ctx.request.seed}: {'resuming' if resume else 'running'} it in {run_dir}")
+        record = run_protocol(request, resume=resume)
+    return {target["task"]: target for target in record["targets"]}
+
+
+def _claim_run_dir(request: RunRequest, resume: bool) -> dict[str, Any] | None:
+    """Check the run folder against the request and write its run.json; returns the
+    finished record when this very run is already done (nothing to do)."""
     run_dir = run_dir_for(request)
     request_path = run_dir / REQUEST_FILE
     if resume and not request_path.exists():
@@ -93,14 +132,26 @@ def run_protocol(request: RunRequest, resume: bool = False) -> dict[str, Any]:
         if finished is not None:
             say(f"{run_dir} already holds this finished run; reporting its result "
                 "(choose another --out to run it again)")
-            _report(finished)
             return finished
         raise RunDirError(f"{run_dir} already holds a run: continue it with --resume {run_dir}, "
                           "or choose another --out")
     if not resume:
-        text = json.dumps(request.as_dict(), indent=2) + "\n"
-        atomic_write_bytes(request_path, text.encode())
-    ctx = Context(request, cls, card, overrides, device, run_dir)
+        atomic_write_text(request_path, json.dumps(request.as_dict(), indent=2) + "\n")
+    return None
+
+
+def run_protocol(request: RunRequest, resume: bool = False) -> dict[str, Any]:
+    """Run (or, with ``resume``, continue) one seed; returns the result record."""
+    cls = request.method.load()
+    overrides = parse_overrides(request.overrides, method_fields(cls))
+    card = request.method.card()
+    device = resolve_device(request.device)
+    finished = _claim_run_dir(request, resume)
+    if finished is not None:
+        _report(finished)
+        return finished
+    run_dir = run_dir_for(request)
+    ctx = Context(request, card, overrides, device, run_dir)
     ctx.common = {
         "schema_version": SCHEMA_VERSION,
         "protocol": {"name": request.protocol.name, "version": request.protocol.version,
@@ -108,11 +159,16 @@ def run_protocol(request: RunRequest, resume: bool = False) -> dict[str, Any]:
         "budget": request.budget, "seed": request.seed, "overrides": overrides.as_dict(),
         "overridden": bool(overrides), "versions": package_versions(), "git": git_state(),
         "device": device_description(device),
+        "task_descriptions": {"card": task_descriptions_card().name,
+                              "hash": task_descriptions_card().hash},
     }
-    body = _run_mtrl(ctx) if request.protocol.kind == "mtrl" else run_transfer(ctx)
+    if request.protocol.kind == "mtrl":
+        body = _run_mtrl(ctx)
+    else:
+        sources = _source_policies(ctx)
+        body = run_transfer(ctx, sources, _scratch_targets(ctx))
     record = {
-        **{k: ctx.common[k] for k in ("schema_version", "protocol", "budget", "seed",
-                                      "overrides", "overridden", "versions", "git", "device")},
+        **{k: ctx.common[k] for k in (*_COMMON_FIELDS, "task_descriptions")},
         "method": {"name": request.method.name, "hash": body.pop("method_hash"),
                    "distribution": request.method.distribution,
                    "card": body.pop("method_card")},

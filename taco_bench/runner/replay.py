@@ -9,29 +9,16 @@ always the one evicted, and the per-task queues stay in step with the buffer.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
+from taco_bench.methods.base import Batch
 from taco_bench.runner.layout import BatchLayout
 
 # The per-transition stores, in the order ``ReplayBuffer.add`` takes them.
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
-
-
-@dataclass
-class Batch:
-    """A task-grouped batch: ``C`` chunks of ``c`` transitions of one task each."""
-
-    obs: torch.Tensor  # [C, c, obs_dim]
-    action: torch.Tensor  # [C, c, action_dim]
-    reward: torch.Tensor  # [C, c]
-    next_obs: torch.Tensor  # [C, c, obs_dim]
-    terminated: torch.Tensor  # [C, c], 1.0 where the episode really ended (never truncation)
-    chunk_task: torch.Tensor  # [C] long
-    chunk_valid: torch.Tensor  # [C] 1.0, or 0.0 for a task with no data yet (filler rows)
 
 
 class ReplayBuffer:

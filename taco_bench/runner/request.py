@@ -1,0 +1,130 @@
+"""A run request (one seed of a method through a protocol) and the folder it owns.
+
+Layout of ``--out``::
+
+    <out>/<protocol>/<method>/<budget>/seed-<n>/      run.json, result.json
+        metrics.jsonl, checkpoint.pt, best.pt            (MTRL: the one stage)
+        <target>/metrics.jsonl, checkpoint.pt, ...       (transfer: one stage per target)
+    <out>/sources/<method>/<task-set>/<budget>/seed-<n>-<key>/   source MTRL runs
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from taco_bench.cards.protocols import ProtocolCard, load_protocol
+from taco_bench.envs.vector import VectorMode
+from taco_bench.methods.registry import MethodEntry, get_method
+from taco_bench.results import RESULT_FILE, read_record
+
+REQUEST_FILE = "run.json"
+
+
+class RunDirError(RuntimeError):
+    """A run directory is not in the state the command expects."""
+
+
+class DeviceError(RuntimeError):
+    """The asked-for device is not there."""
+
+
+@dataclass(frozen=True)
+class RunRequest:
+    method: MethodEntry
+    protocol: ProtocolCard
+    budget: str
+    seed: int
+    out: Path
+    device: str = "auto"
+    vector_mode: VectorMode = "async"
+    overrides: tuple[str, ...] = ()  # the --set items, as typed
+    source: Path | None = None  # transfer: an existing MTRL run to transfer from
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"method": self.method.name, "protocol": self.protocol.name,
+                "budget": self.budget, "seed": self.seed, "out": str(self.out),
+                "device": self.device, "vector_mode": self.vector_mode,
+                "overrides": list(self.overrides),
+                "source": None if self.source is None else str(self.source)}
+
+
+def folder_name(method: str) -> str:
+    """A method's name as a folder name (plugin names carry a ':')."""
+    return method.replace(":", "__")
+
+
+def run_dir_for(request: RunRequest) -> Path:
+    return (Path(request.out) / request.protocol.name / folder_name(request.method.name)
+            / request.budget / f"seed-{request.seed}")
+
+
+def _saved_request(run_dir: Path) -> dict[str, Any]:
+    path = Path(run_dir) / REQUEST_FILE
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise RunDirError(f"{run_dir} is not a run folder (no {REQUEST_FILE})") from None
+    except json.JSONDecodeError as err:
+        raise RunDirError(f"{path} is corrupt ({err}); it was left untouched") from None
+
+
+# What makes two requests the same run (device and vector mode give the same numbers).
+_SAME_RUN_KEYS = ("method", "protocol", "budget", "seed", "overrides", "source")
+
+
+def holds_request(run_dir: Path, request: RunRequest) -> bool:
+    """Whether ``run_dir`` (which has a run.json) was started by this very request."""
+    saved, wanted = _saved_request(run_dir), request.as_dict()
+    return all(saved.get(key) == wanted[key] for key in _SAME_RUN_KEYS)
+
+
+def finished_record(request: RunRequest) -> dict[str, Any] | None:
+    """The result record of this request's run if it has finished, else None.
+
+    A transfer protocol runs SAC-scratch for its costs, and ``--method sac`` may ask
+    for the same run later: both reuse the finished one. A record made by another
+    request is not this run's (None); one made under an older protocol card is an
+    error, never passed off as current.
+    """
+    run_dir = run_dir_for(request)
+    path = run_dir / RESULT_FILE
+    if not path.exists() or not holds_request(run_dir, request):
+        return None
+    record = read_record(path)
+    if record["protocol"]["hash"] != request.protocol.hash:
+        raise RunDirError(
+            f"{run_dir} holds a finished run of an older {request.protocol.name} card "
+            f"(hash {record['protocol']['hash']}, the card is now {request.protocol.hash}): "
+            "choose another --out to run the current card")
+    return record
+
+
+def request_from_run_dir(run_dir: Path) -> RunRequest:
+    saved = _saved_request(run_dir)
+    return RunRequest(
+        method=get_method(saved["method"]), protocol=load_protocol(saved["protocol"]),
+        budget=saved["budget"], seed=saved["seed"], out=Path(saved["out"]),
+        device=saved["device"], vector_mode=saved["vector_mode"],
+        overrides=tuple(saved["overrides"]),
+        source=None if saved["source"] is None else Path(saved["source"]),
+    )
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise DeviceError(f"--device cuda asked for, but this torch ({torch.__version__}) sees "
+                          "no CUDA device; use --device cpu, or install a CUDA build of torch")
+    return torch.device(name)
+
+
+def method_fields(cls: type) -> list[str]:
+    """The hyper-parameters of a method (its Config's fields): what --set may name."""
+    return [f.name for f in dataclasses.fields(cls.Config)]

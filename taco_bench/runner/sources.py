@@ -1,0 +1,92 @@
+"""The source policy a transfer starts from: the best checkpoint of an MTRL run.
+
+By default it is the method's own source run under ``<out>/sources/``, trained
+first when absent (or resumed when it was stopped); ``--source RUN_DIR`` names an
+existing one instead. A source run is keyed by the method card, the task set and
+the stage it trained with, so transfer protocols that share a source
+(transfer-mt10 and transfer-12) share its run, and a changed card never reuses a
+stale one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from taco_bench.cards.methods import MethodCard
+from taco_bench.cards.protocols import Stage
+from taco_bench.cards.schema import content_hash, to_plain
+from taco_bench.cards.tasksets import TaskSetCard
+from taco_bench.envs.registration import task_set_id
+from taco_bench.methods.base import TransferSource
+from taco_bench.runner.agents import build_agent, task_spec
+from taco_bench.runner.checkpoint import load_checkpoint
+from taco_bench.runner.request import REQUEST_FILE, RunDirError, folder_name
+from taco_bench.runner.seeding import derive_seeds
+from taco_bench.runner.stages import Context, say, train
+from taco_bench.runner.train import BEST, CHECKPOINT
+
+
+@dataclass(frozen=True)
+class SourcePolicy:
+    """A source run's best policy, and what the result record says about it."""
+
+    source: TransferSource
+    info: dict[str, Any]  # dir, task set, tasks, best evaluation: the record's source_run
+
+
+def source_dir(ctx: Context, source_set: TaskSetCard, stage: Stage, card: MethodCard) -> Path:
+    key = content_hash({"method": card.hash, "tasks": source_set.hash,
+                        "stage": to_plain(stage)}).split(":")[1][:12]
+    return (Path(ctx.request.out) / "sources" / folder_name(ctx.request.method.name)
+            / source_set.name / ctx.request.budget / f"seed-{ctx.request.seed}-{key}")
+
+
+def source_policy(ctx: Context, source_set: TaskSetCard, stage: Stage, card: MethodCard,
+                  mode: str) -> SourcePolicy:
+    """The best policy of the method's MTRL run on ``source_set`` under ``stage``,
+    trained (or finished) first if need be; ``--source`` names the run instead."""
+    if ctx.request.source is not None:
+        return _given_source(Path(ctx.request.source), source_set, mode)
+    folder = source_dir(ctx, source_set, stage, card)
+    finished = False
+    if (folder / CHECKPOINT).exists():
+        finished = load_checkpoint(folder / CHECKPOINT).get("finished", False)
+    if not finished:
+        verb = "resuming" if (folder / CHECKPOINT).exists() else "training it first"
+        say(f"no finished source policy of {ctx.request.method.name} on {source_set.name} "
+            f"in {folder}: {verb} (MTRL, {stage.total_env_steps} env steps)")
+        seeds = derive_seeds(ctx.request.seed, stage.num_envs)
+        agent = build_agent(card, task_spec(source_set.tasks), ctx.device, seeds.method)
+        train(ctx, agent, stage, card, folder, task_set_id(source_set), source_set.tasks,
+              {}, "source", f"source {source_set.name} s{ctx.request.seed}")
+    return _best_of(folder, source_set, mode)
+
+
+def _given_source(folder: Path, source_set: TaskSetCard, mode: str) -> SourcePolicy:
+    """``--source RUN_DIR``: a finished MTRL run of this method on the pair's source set."""
+    if not (folder / CHECKPOINT).exists():
+        raise RunDirError(f"--source {folder} holds no MTRL run ({CHECKPOINT} missing)")
+    if not load_checkpoint(folder / CHECKPOINT).get("finished", False):
+        if (folder / REQUEST_FILE).exists():
+            how = f"resume it first: python -m taco_bench.evaluate --resume {folder}"
+        else:
+            how = ("it is the source run of a transfer: run that transfer again without "
+                   "--source, and it finishes the source run first")
+        raise RunDirError(f"--source {folder} has not finished: {how}")
+    return _best_of(folder, source_set, mode)
+
+
+def _best_of(folder: Path, source_set: TaskSetCard, mode: str) -> SourcePolicy:
+    best = load_checkpoint(folder / BEST)
+    trained_on = sorted(best["eval"]["success"])
+    if set(trained_on) != set(source_set.tasks):
+        raise RunDirError(f"{folder} was trained on {', '.join(trained_on)}, not on the "
+                          f"source set {source_set.name} ({', '.join(source_set.tasks)})")
+    info = {"dir": str(folder), "task_set": source_set.name,
+            "tasks": list(source_set.tasks), "best_env_steps": best["eval"]["env_steps"],
+            "best_mean_success": best["eval"]["mean_success"]}
+    say(f"source policy: {folder} (best evaluation {info['best_mean_success']:.3f} at "
+        f"{info['best_env_steps']} env steps)")
+    return SourcePolicy(TransferSource(best["agent"], task_spec(source_set.tasks), mode), info)

@@ -33,7 +33,7 @@ from taco_bench.metrics import (
     success_normalized_steps,
     transfer_cost,
 )
-from taco_bench.results import ResultError, read_record
+from taco_bench.results import ResultError, folder_name, read_record
 
 REPO = Path(__file__).resolve().parent.parent
 REPORTED = Path(__file__).resolve().parent / "data" / "reported.toml"
@@ -51,7 +51,7 @@ def load_results(results_dir: Path) -> dict[str, dict[str, list[dict[str, Any]]]
         if record["budget"] != FULL_BUDGET:
             raise ResultError(path, "budget", "smoke-budget records never enter the "
                               "leaderboard; remove the file")
-        expected = (record["protocol"]["name"], record["method"]["name"].replace(":", "__"),
+        expected = (record["protocol"]["name"], folder_name(record["method"]["name"]),
                     f"seed-{record['seed']}")
         if (protocol, method, path.stem) != expected:
             raise ResultError(path, "protocol/method/seed", f"the record says {expected}; "

@@ -31,6 +31,12 @@ class ResultError(ValueError):
         super().__init__(f"{source}: {field}: {reason}")
 
 
+def folder_name(method: str) -> str:
+    """A method's name as a folder name, in run folders and results/ (a plugin's name
+    carries a ':')."""
+    return method.replace(":", "__")
+
+
 def now_iso() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
@@ -160,6 +166,11 @@ def validate_record(record: Any, source: str = "<record>") -> None:
             _curve(target.get("curve"), source, f"{prefix}curve")
 
 
+def _scratch_n(scratch: Mapping[str, Any]) -> str:
+    return (f"n = {scratch['n']} env steps" if scratch["reached"]
+            else "did not reach the threshold")
+
+
 def _cost(value: float | None, unset: str) -> str:
     return f"n/a ({unset})" if value is None else f"{value:.3f}"
 
@@ -184,6 +195,6 @@ def summary_lines(record: Mapping[str, Any]) -> list[str]:
             line += (f"; transfer cost {_cost(target['transfer_cost'], 'needs both to reach it')}"
                      f", relative transfer cost "
                      f"{_cost(target['relative_transfer_cost'], 'neither reached it')}"
-                     f" (SAC-scratch n = {target['scratch']['n']})")
+                     f" (SAC-scratch: {_scratch_n(target['scratch'])})")
         lines.append(line)
     return lines

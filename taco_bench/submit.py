@@ -23,7 +23,7 @@ from taco_bench.atomic import atomic_write_bytes
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.protocols import FULL_BUDGET, load_protocol
 from taco_bench.methods.registry import get_method
-from taco_bench.results import RESULT_FILE, ResultError, read_record
+from taco_bench.results import RESULT_FILE, ResultError, folder_name, read_record
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -54,7 +54,8 @@ def check_record(path: Path, record: dict[str, Any], pins: dict[str, str]) -> li
         problem("budget", f"is '{record['budget']}'; only full-budget runs are submitted "
                 "(rerun with --budget full)")
     if record["overridden"]:
-        problem("overridden", f"the run changed card values ({record['overrides']}); rerun "
+        changed = ", ".join(f"{key}={value}" for key, value in record["overrides"].items())
+        problem("overridden", f"the run changed card values ({changed or 'by --set'}); rerun "
                 "without --set so that it is comparable")
     try:
         card = load_protocol(record["protocol"]["name"])
@@ -74,8 +75,9 @@ def check_record(path: Path, record: dict[str, Any], pins: dict[str, str]) -> li
     for package, version in pins.items():
         ran = record["versions"].get(package)
         if ran != version:
-            problem(f"versions.{package}", f"the run used {ran}, the benchmark pins {version}; "
-                    f"rerun with {package}=={version}")
+            used = "no recorded version" if ran is None else ran
+            problem(f"versions.{package}", f"the run used {used}, the benchmark pins "
+                    f"{version}; rerun with {package}=={version}")
     return problems
 
 
@@ -106,7 +108,8 @@ def collect(run_dir: Path) -> tuple[dict[tuple[str, str], dict[int, tuple]], lis
             continue  # already reported per record
         if len(seeds) < needed:
             problems.append(f"{run_dir}: {protocol}/{method}: {len(seeds)} seed(s) "
-                            f"({sorted(seeds)}), the protocol needs {needed}; run the others "
+                            f"({', '.join(map(str, sorted(seeds)))}), the protocol needs "
+                            f"{needed}; run the others "
                             f"with --seeds 0-{needed - 1}")
     return groups, problems
 
@@ -123,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     writes = []
     for (protocol, method), seeds in sorted(groups.items()):
         for seed, (path, record) in sorted(seeds.items()):
-            target = (Path(args.results) / protocol / method.replace(":", "__")
+            target = (Path(args.results) / protocol / folder_name(method)
                       / f"seed-{seed}.json")
             text = json.dumps(record, indent=2, sort_keys=True) + "\n"
             if target.exists() and target.read_text() != text and not args.replace:

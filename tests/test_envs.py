@@ -251,3 +251,24 @@ def test_balanced_placement_is_a_permutation_that_evens_the_workers():
     assert max(loads) < max(sum(costs[:5]), sum(costs[5:]))  # better than as drawn
     with pytest.raises(ValueError, match="3 costs"):
         balanced_placement([1.0, 2.0, 3.0], [2, 2])
+
+
+def test_every_member_the_episode_interface_names_is_a_task_set_env_member():
+    """envs/episodes.py reaches sub-envs by member name (gymnasium's vector API); a
+    renamed member would only fail inside a worker process, mid-run."""
+    from taco_bench.envs import episodes
+
+    env = TaskSetEnv(tasks=("reach", "push"))
+    env.reset(seed=0)
+    for name in episodes.MEMBERS:
+        assert hasattr(env, name), name
+    envs = gym.vector.SyncVectorEnv([lambda: TaskSetEnv(tasks=("reach", "push"))] * 2)
+    envs.reset(seed=[1, 2])
+    episodes.force_episodes(envs, [(1, 7), (0, 3)])
+    envs.reset()
+    assert episodes.current_episodes(envs) == [(1, 7), (0, 3)]
+    upcoming = episodes.settle_next_episodes(envs)
+    envs.reset()
+    assert episodes.current_episodes(envs) == upcoming  # settled, then started as drawn
+    envs.close()
+    env.close()

@@ -45,7 +45,8 @@ def balanced_placement(costs: Sequence[float], sizes: Sequence[int]) -> np.ndarr
     few percent of the best split for MT10's costs.
     """
     if sum(sizes) != len(costs):
-        raise ValueError(f"{len(costs)} costs for workers of sizes {list(sizes)}")
+        raise ValueError(f"{len(costs)} costs for workers of sizes "
+                         + ", ".join(map(str, sizes)))
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
     filled = np.zeros(len(sizes), dtype=int)
     load = np.zeros(len(sizes))

@@ -28,9 +28,10 @@ ACTION_DIM = 4  # every Meta-World v3 task's action: end-effector xyz and grippe
 def check_task_probs(probs: Sequence[float], num_tasks: int) -> np.ndarray:
     p = np.asarray(probs, dtype=np.float64)
     if p.shape != (num_tasks,):
-        raise ValueError(f"task_probs needs {num_tasks} entries (one per task), got {p.shape}")
+        raise ValueError(f"task_probs needs {num_tasks} entries (one per task), got {p.size}")
     if np.any(p < 0) or not np.isfinite(p).all() or p.sum() <= 0:
-        raise ValueError(f"task_probs must be finite, >= 0 and not all 0, got {list(probs)}")
+        raise ValueError("task_probs must be finite, >= 0 and not all 0, got "
+                         + ", ".join(str(x) for x in probs))
     return p / p.sum()
 
 
@@ -71,7 +72,8 @@ class TaskSetEnv(gym.Env):
             raise ValueError("task_indices needs one index per task")
         self.num_tasks = num_tasks if num_tasks is not None else max(self.task_indices) + 1
         if not all(0 <= i < self.num_tasks for i in self.task_indices):
-            raise ValueError(f"task_indices {self.task_indices} must lie in [0, {self.num_tasks})")
+            raise ValueError(f"task_indices {', '.join(map(str, self.task_indices))} must lie "
+                             f"in [0, {self.num_tasks})")
         self.goal_seed = int(goal_seed)
         self.one_hot = bool(one_hot)
         self.render_mode = render_mode
@@ -157,7 +159,8 @@ class TaskSetEnv(gym.Env):
             self.forced_episode = None
         if "task" in options:
             if options["task"] not in self.tasks:
-                raise ValueError(f"task {options['task']!r} is not in this env's {self.tasks}")
+                raise ValueError(f"task '{options['task']}' is not one of this env's tasks: "
+                                 + ", ".join(self.tasks))
             slot = self.tasks.index(options["task"])
         elif "slot" in options:
             slot = int(options["slot"])

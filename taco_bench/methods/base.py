@@ -99,6 +99,9 @@ class Method(abc.ABC):
     transfer_modes: ClassVar[frozenset[str]] = frozenset({"finetune"})
     needs_source: ClassVar[bool] = False
     learns: ClassVar[bool] = True
+    # -- what the runner reads from an agent ---------------------------------------------
+    spec: TaskSpec  # set by __init__
+    config: Any  # the Config instance, set by __init__
     trains_during_exploration: bool = False
     updates: int = 0
 
@@ -175,6 +178,8 @@ CONTRACT: tuple[Member, ...] = (
     Member("name", "class attribute", True, "str",
            "the method's name in records and on the leaderboard; a plugin's is "
            "'<package>:<method>'"),
+    Member("__doc__", "class attribute", False, "str",
+           "a plugin's description: its first line, in --list and in its card"),
     Member("Config", "class attribute", True, "frozen dataclass type",
            "its defaults are the method card (plugins) and every result records its hash; "
            "the registry builds it from baselines/<name>.toml (reference methods)"),
@@ -227,7 +232,12 @@ CONTRACT: tuple[Member, ...] = (
 
 
 def _overrides(cls: type, name: str) -> bool:
-    return getattr(cls, name) is not getattr(Method, name)
+    """Whether ``cls`` defines its own ``name`` (for a classmethod: its own function)."""
+    def function(owner: type) -> Any:
+        member = getattr(owner, name)
+        return getattr(member, "__func__", member)
+
+    return function(cls) is not function(Method)
 
 
 def _accepts(function: Any, arguments: int) -> bool:

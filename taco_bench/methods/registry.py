@@ -67,6 +67,9 @@ def load_method_class(name: str, target: str) -> type[Method]:
     module_name, _, attr = target.partition(":")
     cls = getattr(importlib.import_module(module_name), attr)
     problems = contract_problems(cls)
+    if not problems and cls.name != name:
+        problems = [f"its name is '{cls.name}' but it is registered as '{name}' (records and "
+                    "the leaderboard name a method by its registered name)"]
     if problems:
         raise MethodContractError(
             f"method '{name}' ({target}) does not meet the method contract: "

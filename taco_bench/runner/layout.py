@@ -59,7 +59,8 @@ def make_layout(probs: Sequence[float], batch_size: int, max_chunks: int | None 
     """
     p = np.asarray(probs, dtype=np.float64)
     if p.ndim != 1 or len(p) == 0 or np.any(p < 0) or p.sum() <= 0:
-        raise ValueError(f"a task distribution needs non-negative weights, got {list(probs)}")
+        raise ValueError("a task distribution needs non-negative weights, not all 0, got "
+                         + ", ".join(str(x) for x in np.ravel(p)))
     p = p / p.sum()
     active = int((p > 0).sum())
     if batch_size < active:

@@ -21,7 +21,7 @@ import torch
 from taco_bench.cards.protocols import ProtocolCard, load_protocol
 from taco_bench.envs.vector import VectorMode
 from taco_bench.methods.registry import MethodEntry, get_method
-from taco_bench.results import RESULT_FILE, read_record
+from taco_bench.results import RESULT_FILE, folder_name, read_record
 
 REQUEST_FILE = "run.json"
 
@@ -52,11 +52,6 @@ class RunRequest:
                 "device": self.device, "vector_mode": self.vector_mode,
                 "overrides": list(self.overrides),
                 "source": None if self.source is None else str(self.source)}
-
-
-def folder_name(method: str) -> str:
-    """A method's name as a folder name (plugin names carry a ':')."""
-    return method.replace(":", "__")
 
 
 def run_dir_for(request: RunRequest) -> Path:

@@ -20,9 +20,10 @@ from taco_bench.cards.schema import content_hash, to_plain
 from taco_bench.cards.tasksets import TaskSetCard
 from taco_bench.envs.registration import task_set_id
 from taco_bench.methods.base import TransferSource
+from taco_bench.results import folder_name
 from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.checkpoint import load_checkpoint
-from taco_bench.runner.request import REQUEST_FILE, RunDirError, folder_name
+from taco_bench.runner.request import REQUEST_FILE, RunDirError
 from taco_bench.runner.seeding import derive_seeds
 from taco_bench.runner.stages import Context, say, train
 from taco_bench.runner.train import BEST, CHECKPOINT

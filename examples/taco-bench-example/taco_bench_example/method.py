@@ -1,6 +1,6 @@
 """Multi-task SAC whose hidden layers are layer-normalised (a plugin example).
 
-A method is one class that satisfies the protocol in ``taco_bench/methods/base.py``.
+A method is one class that meets the contract in ``taco_bench/methods/base.py``.
 Building on taco-bench's SAC core keeps it short: a network family and a config.
 Everything the runner needs (act, update, state_dict, load_state_dict) is inherited.
 """

@@ -135,3 +135,38 @@ def test_layout_refuses_bad_input():
         make_layout([1.0, -1.0], 100)
     with pytest.raises(ValueError, match="smaller than"):
         make_layout([1.0] * 10, 5)
+
+
+@settings(max_examples=25, deadline=None)
+@given(capacity=st.integers(1, 30), tasks=st.lists(st.integers(0, 2), min_size=1, max_size=90),
+       chunk=st.integers(1, 5))
+def test_the_device_sampler_draws_only_what_each_task_holds(capacity, tasks, chunk):
+    """The sampler an accelerator uses (run here on CPU tensors): its mirrored queues
+    follow the host's through FIFO eviction, and every sampled row is one the buffer
+    still holds, of the chunk's task; tasks with no data give filler chunks."""
+    buffer = ReplayBuffer(capacity, 2, 1, 3, torch.device("cpu"), seed=0, sampler="device")
+    serial = 0
+    for i in range(0, len(tasks), chunk):
+        serial = fill(buffer, tasks[i:i + chunk], serial)
+    assert np.array_equal(buffer._queue_dev.numpy(), buffer.queue)
+    kept = set(range(max(0, len(tasks) - capacity), len(tasks)))
+    layout = make_layout([1, 1, 1], 30)
+    batch = buffer.sample(layout)
+    for k, task in enumerate(layout.chunk_task):
+        held = buffer.count[task] > 0
+        assert batch.chunk_valid[k].item() == float(held)
+        if held:
+            assert torch.all(batch.obs[k, :, 1] == task)
+            assert set(batch.obs[k, :, 0].long().tolist()) <= kept
+
+
+def test_the_device_sampler_resumes_its_stream_from_a_checkpoint(tmp_path):
+    make = lambda: ReplayBuffer(50, 2, 1, 3, torch.device("cpu"), seed=3, sampler="device")  # noqa: E731
+    buffer = make()
+    fill(buffer, np.random.default_rng(0).integers(0, 3, 80))
+    layout = make_layout([1, 1, 1], 12)
+    buffer.sample(layout)
+    save_checkpoint(tmp_path / "r.pt", {"replay": buffer.state_dict()})
+    resumed = make()
+    resumed.load_state_dict(load_checkpoint(tmp_path / "r.pt")["replay"])
+    assert torch.equal(buffer.sample(layout).obs, resumed.sample(layout).obs)

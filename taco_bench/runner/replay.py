@@ -5,11 +5,17 @@ first, whatever its task), plus a FIFO of positions per task so that a batch can
 take a fixed number of samples from each task, uniformly within the task. Because
 eviction is FIFO overall, the oldest position of the evicted transition's task is
 always the one evicted, and the per-task queues stay in step with the buffer.
+
+Sampling runs where the buffer lives. On the CPU (``sampler="host"``) numpy draws
+each chunk's offsets, as it always has (the CPU numbers of every run rest on it). On
+an accelerator (``sampler="device"``, the default there) the per-task queues are
+mirrored on the device and a device generator draws all offsets in one kernel, so
+that an update never waits for the host: no index array crosses to the device.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -21,9 +27,12 @@ from taco_bench.runner.layout import BatchLayout
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
 
 
+Sampler = Literal["host", "device"]
+
+
 class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, num_tasks: int,
-                 device: torch.device, seed: int):
+                 device: torch.device, seed: int, sampler: Sampler | None = None):
         if capacity <= 0:
             raise ValueError(f"replay capacity must be positive, got {capacity}")
         self.capacity, self.num_tasks, self.device = capacity, num_tasks, device
@@ -45,6 +54,15 @@ class ReplayBuffer:
         self.pos = 0
         self.size = 0
         self.rng = np.random.default_rng(seed)
+        self.sampler: Sampler = sampler or ("host" if device.type == "cpu" else "device")
+        if self.sampler == "device":
+            long = {"dtype": torch.long, "device": device}
+            # int32 as on the host: num_tasks x capacity entries (MT50, 1e6: 200 MB)
+            self._queue_dev = torch.zeros(num_tasks, capacity, dtype=torch.int32, device=device)
+            self._head_dev = torch.zeros(num_tasks, **long)
+            self._count_dev = torch.zeros(num_tasks, **long)
+            self.generator = torch.Generator(device=device).manual_seed(seed)
+        self._chunk_tasks: dict[tuple[int, ...], torch.Tensor] = {}  # layout -> [C] on device
 
     def __len__(self) -> int:
         return self.size
@@ -81,8 +99,11 @@ class ReplayBuffer:
         order = np.argsort(task, kind="stable")
         ranks = np.empty(n, dtype=np.int64)
         ranks[order] = np.arange(n) - np.searchsorted(task[order], task[order], side="left")
-        self.queue[task, (self.head[task] + self.count[task] + ranks) % self.capacity] = positions
+        slots = (self.head[task] + self.count[task] + ranks) % self.capacity
+        self.queue[task, slots] = positions
         np.add.at(self.count, task, 1)
+        if self.sampler == "device":
+            self._mirror_queues(task, slots, positions)
         self.task_of[positions] = task
         rows = slice(self.pos, self.pos + n) if self.pos + n <= self.capacity else positions
         if self._host_views is not None:
@@ -96,10 +117,32 @@ class ReplayBuffer:
         self.pos = int((self.pos + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
 
+    def _mirror_queues(self, task: np.ndarray, slots: np.ndarray, positions: np.ndarray
+                       ) -> None:
+        """Copy this add's queue entries, heads and counts to the device sampler's
+        mirror (a few small host-to-device copies, on the loop's store, not in an update)."""
+        dev = self.device
+        self._queue_dev[torch.as_tensor(task, device=dev), torch.as_tensor(slots, device=dev)] = (
+            torch.as_tensor(positions, dtype=torch.int32, device=dev))
+        self._head_dev.copy_(torch.from_numpy(self.head))
+        self._count_dev.copy_(torch.from_numpy(self.count))
+
+    def _device_chunk_task(self, layout: BatchLayout) -> torch.Tensor:
+        cached = self._chunk_tasks.get(layout.chunk_task)
+        if cached is None:
+            cached = torch.as_tensor(layout.chunk_task, dtype=torch.long, device=self.device)
+            self._chunk_tasks[layout.chunk_task] = cached
+        return cached
+
     def task_sizes(self) -> np.ndarray:
         return self.count.copy()
 
     def sample(self, layout: BatchLayout) -> Batch:
+        """``layout.num_chunks`` chunks of ``layout.chunk_size`` transitions, chunk k
+        drawn uniformly from task ``layout.chunk_task[k]`` (with replacement); a task
+        with no data yet gives a filler chunk (``chunk_valid`` 0)."""
+        if self.sampler == "device":
+            return self._sample_on_device(layout)
         c = layout.chunk_size
         chunk_task = np.asarray(layout.chunk_task, dtype=np.int64)
         indices = np.zeros((layout.num_chunks, c), dtype=np.int64)
@@ -111,15 +154,33 @@ class ReplayBuffer:
             offsets = self.rng.integers(0, self.count[t], size=c)
             indices[k] = self.queue[t, (self.head[t] + offsets) % self.capacity]
         index = torch.as_tensor(indices.reshape(-1), device=self.device)
-        shape = (layout.num_chunks, c)
+        return self._gather(index, layout, torch.as_tensor(chunk_task, device=self.device),
+                            torch.as_tensor(valid, device=self.device))
+
+    def _sample_on_device(self, layout: BatchLayout) -> Batch:
+        chunk_task = self._device_chunk_task(layout)
+        counts = self._count_dev[chunk_task]  # [C]
+        # floor(U * n) for U in [0, 1): uniform over a task's n transitions (0 when n = 0)
+        draws = torch.rand((layout.num_chunks, layout.chunk_size), generator=self.generator,
+                           device=self.device)
+        offsets = (draws * counts.unsqueeze(1)).long()
+        # float32 rounding must never give n itself (it cannot below 2^24 rows; be sure)
+        offsets = torch.minimum(offsets, (counts - 1).clamp_min(0).unsqueeze(1))
+        slots = (self._head_dev[chunk_task].unsqueeze(1) + offsets) % self.capacity
+        index = self._queue_dev[chunk_task.unsqueeze(1), slots].reshape(-1).long()
+        return self._gather(index, layout, chunk_task, (counts > 0).float())
+
+    def _gather(self, index: torch.Tensor, layout: BatchLayout, chunk_task: torch.Tensor,
+                valid: torch.Tensor) -> Batch:
+        shape = (layout.num_chunks, layout.chunk_size)
         return Batch(
             obs=self.obs[index].view(*shape, -1),
             action=self.action[index].view(*shape, -1),
             reward=self.reward[index].view(shape),
             next_obs=self.next_obs[index].view(*shape, -1),
             terminated=self.terminated[index].view(shape),
-            chunk_task=torch.as_tensor(chunk_task, device=self.device),
-            chunk_valid=torch.as_tensor(valid, device=self.device),
+            chunk_task=chunk_task,
+            chunk_valid=valid,
         )
 
     # -- checkpoints: tensors and plain Python only (torch.load(weights_only=True)) ---
@@ -134,6 +195,7 @@ class ReplayBuffer:
             "count": torch.from_numpy(self.count.copy()),
             "pos": self.pos, "size": self.size,
             "rng": self.rng.bit_generator.state,
+            **({"device_rng": self.generator.get_state()} if self.sampler == "device" else {}),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -149,3 +211,9 @@ class ReplayBuffer:
         self.count[:] = state["count"].numpy()
         self.pos, self.size = state["pos"], n
         self.rng.bit_generator.state = state["rng"]
+        if self.sampler == "device":
+            self._queue_dev.copy_(torch.from_numpy(self.queue))
+            self._head_dev.copy_(torch.from_numpy(self.head))
+            self._count_dev.copy_(torch.from_numpy(self.count))
+            if "device_rng" in state:  # absent in a checkpoint of a host-sampled buffer
+                self.generator.set_state(state["device_rng"])

@@ -1,0 +1,83 @@
+"""What the accelerator path rests on, checked on the CPU: an update never reads a
+tensor back to the host."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+from taco_bench.methods.base import TransferSource
+from taco_bench.methods.registry import get_method
+from taco_bench.runner.agents import build_agent, task_spec
+from taco_bench.runner.layout import make_layout
+from taco_bench.runner.replay import ReplayBuffer
+
+MT3 = ("reach", "push", "door-open")
+# Ops that hand a tensor's value to Python (item(), bool(), int()) or whose output
+# shape depends on the data: on a GPU each one waits for every kernel queued before it.
+HOST_READS = ("_local_scalar_dense", "is_nonzero", "nonzero", "masked_select", "unique",
+              "_unique", "_unique2", "unique_consecutive", "repeat_interleave", "item")
+
+
+class HostReads(TorchDispatchMode):
+    def __init__(self):
+        super().__init__()
+        self.seen: list[str] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = func.__name__.split(".")[0]
+        masks = name in ("index", "index_put", "index_put_") and any(
+            isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in args[1])
+        if name in HOST_READS or masks:  # a boolean-mask index has a data-dependent size
+            self.seen.append(str(func))
+        return func(*args, **(kwargs or {}))
+
+
+def small_card(method: str):
+    return get_method(method).card().with_config(
+        {"batch_size": 24, "hidden_sizes": [16, 16], "replay_capacity": 200}, "test")
+
+
+def filled_replay(num_tasks: int, sampler: str = "device") -> ReplayBuffer:
+    replay = ReplayBuffer(200, 39, 4, num_tasks, torch.device("cpu"), seed=0, sampler=sampler)
+    rng = np.random.default_rng(0)
+    replay.add(rng.normal(size=(60, 39)), rng.uniform(-1, 1, (60, 4)), rng.normal(size=60),
+               rng.normal(size=(60, 39)), np.zeros(60), np.arange(60) % num_tasks)
+    return replay
+
+
+@pytest.mark.parametrize("method", ["sac", "mtsac", "mhsac", "paco", "taco", "taco-online",
+                                    "anil"])
+def test_an_update_reads_nothing_back_to_the_host(method):
+    card = small_card(method)
+    spec = task_spec(MT3[:1] if method == "sac" else MT3)
+    agent = build_agent(card, spec, torch.device("cpu"), 0)
+    replay = filled_replay(spec.num_tasks)
+    layout = make_layout(np.ones(spec.num_tasks), card.config.batch_size)
+    agent.update(replay.sample(layout))  # first step: optimiser state is created
+    with HostReads() as reads:
+        for _ in range(3):
+            stats = agent.update(replay.sample(layout))
+    assert reads.seen == []
+    assert all(torch.is_tensor(v) and v.dim() == 0 for v in stats.values())
+
+
+@pytest.mark.parametrize(("method", "mode"), [("paco", "finetune"), ("paco", "fixed-phi"),
+                                              ("anil", "finetune")])
+def test_a_transfer_update_reads_nothing_back_to_the_host(method, mode):
+    card = small_card(method)
+    source_spec = task_spec(MT3)
+    source = build_agent(card, source_spec, torch.device("cpu"), 0)
+    spec = source_spec.with_task("sweep", "")
+    agent = build_agent(card, spec, torch.device("cpu"), 1,
+                        source=TransferSource(source.state_dict(), source_spec, mode))
+    replay = filled_replay(spec.num_tasks)
+    layout = make_layout([0, 0, 0, 1], card.config.batch_size)
+    agent.update(replay.sample(layout))
+    with HostReads() as reads:
+        agent.update(replay.sample(layout))  # the exploration stage (critic only)
+        agent.end_exploration()
+        agent.update(replay.sample(layout))
+    assert reads.seen == []

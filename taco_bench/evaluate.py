@@ -25,7 +25,7 @@ from taco_bench.cards.protocols import (
 from taco_bench.cards.schema import CardError
 from taco_bench.methods.registry import available_methods, get_method
 from taco_bench.runner.checkpoint import CheckpointError
-from taco_bench.runner.request import DeviceError, RunDirError, method_fields
+from taco_bench.runner.request import COMPILE_MODES, DeviceError, RunDirError, method_fields
 
 EXIT_USAGE = 2  # the command line named something that does not exist
 EXIT_RUN = 3  # a run folder or checkpoint is not in a state to continue
@@ -74,6 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: the method's own source run, trained first if absent)")
     parser.add_argument("--vector-mode", default="async", choices=["async", "sync"],
                         help="async: one subprocess per env (default); sync: in-process")
+    parser.add_argument("--compile", nargs="?", const="auto", default=None,
+                        choices=COMPILE_MODES, metavar="MODE",
+                        help="compile each update with torch.compile (speed only: the record "
+                        "notes it and submit accepts it); MODE is torch.compile's, and auto "
+                        "(the default) is reduce-overhead, i.e. CUDA graphs, on CUDA")
     parser.add_argument("--list", action="store_true", help="list methods and protocols")
     return parser
 
@@ -135,7 +140,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             RunRequest(method=entry, protocol=protocol, budget=args.budget, seed=seed,
                        out=Path(args.out), device=args.device, vector_mode=args.vector_mode,
                        overrides=tuple(args.overrides),
-                       source=None if args.source is None else Path(args.source))
+                       source=None if args.source is None else Path(args.source),
+                       compile=args.compile)
             for seed in seeds
         ]
         parse_overrides(args.overrides, method_fields(entry.load()))  # fail before any run

@@ -81,3 +81,44 @@ def test_a_transfer_update_reads_nothing_back_to_the_host(method, mode):
         agent.end_exploration()
         agent.update(replay.sample(layout))
     assert reads.seen == []
+
+
+# -- --compile: the compiled step computes what the eager one does ----------------------------
+COMPILE_STEPS = 5
+# float32 kernels fused and reordered by inductor: losses agree to ~1e-7 relative after
+# 5 steps (measured); 1e-5 leaves room for another CPU, and any real error is far larger.
+RTOL, ATOL = 1e-5, 1e-6
+
+
+def eager_and_compiled(card, spec, source=None):
+    pair = [build_agent(card, spec, torch.device("cpu"), 0, source=source) for _ in range(2)]
+    assert pair[1].compile_update("default")
+    return pair
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("method", "transfer"), [("mtsac", None), ("mhsac", None),
+                                                  ("paco", None), ("taco-online", None),
+                                                  ("paco", "fixed-phi"), ("anil", "finetune")])
+def test_the_compiled_update_gives_the_eager_losses_and_parameters(method, transfer):
+    card = small_card(method)
+    spec, source = task_spec(MT3), None
+    if transfer is not None:
+        trained = build_agent(card, spec, torch.device("cpu"), 0)
+        source = TransferSource(trained.state_dict(), spec, transfer)
+        spec = spec.with_task("sweep", "")
+    eager, compiled = eager_and_compiled(card, spec, source)
+    replay = filled_replay(spec.num_tasks, sampler="host")
+    layout = make_layout(np.ones(spec.num_tasks), card.config.batch_size)
+    for step in range(COMPILE_STEPS):
+        if transfer is not None and step == 2:
+            for agent in (eager, compiled):
+                agent.end_exploration()  # the graph is guarded on it: recompiled here
+        batch = replay.sample(layout)
+        a, b = eager.update(batch), compiled.update(batch)
+        for key in a:
+            torch.testing.assert_close(b[key], a[key], rtol=RTOL, atol=ATOL, msg=key)
+    for (name, x), (_, y) in zip(eager.state_dict()["modules"]["actor"].items(),
+                                 compiled.state_dict()["modules"]["actor"].items()):
+        torch.testing.assert_close(y, x, rtol=RTOL, atol=ATOL, msg=name)
+    assert eager.updates == compiled.updates == COMPILE_STEPS

@@ -20,6 +20,7 @@ import pytest
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.methods.base import CONTRACT, Method, TaskSpec, contract_problems
 from taco_bench.methods.registry import MethodContractError, load_method_class
+from taco_bench.runner.stages import CompileWarning
 
 SUBMITTING = Path(__file__).resolve().parent.parent / "SUBMITTING.md"
 
@@ -265,8 +266,9 @@ def test_a_minimal_method_runs_and_the_suite_touches_exactly_the_contract(minima
     assert evaluate_main(["--resume", str(run_dir)]) == 0  # loads its state back
     assert evaluate_main(["--method", "minimal_plugin:minimal", "--protocol", "transfer",
                           *common]) == 0
-    assert evaluate_main(["--method", "minimal_plugin:minimal-source", "--protocol",
-                          "transfer", *common]) == 0
+    with pytest.warns(CompileWarning, match="'minimal_plugin:minimal-source' has no compiled"):
+        assert evaluate_main(["--method", "minimal_plugin:minimal-source", "--protocol",
+                              "transfer", "--compile", *common]) == 0
     touched = minimal_plugin.TOUCHED
     contract = {member.name for member in CONTRACT}
     assert touched - contract == set(), "the suite touches members the contract lacks"

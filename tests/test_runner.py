@@ -44,26 +44,27 @@ def agent_tensors(run_dir: Path) -> dict:
     return {f"{m}.{k}": v for m, state in modules.items() for k, v in state.items()}
 
 
-def smoke(method, protocol, out, seed=0, mode="sync", overrides=()):
+def smoke(method, protocol, out, seed=0, mode="sync", overrides=(), compile=None):
     request = RunRequest(method=get_method(method), protocol=load_protocol(protocol),
                          budget="smoke", seed=seed, out=out, device="cpu", vector_mode=mode,
-                         overrides=tuple(overrides))
+                         overrides=tuple(overrides), compile=compile)
     record = run_protocol(request)
     return run_dir_for(request), record
 
 
-@pytest.mark.parametrize(("method", "protocol"), [
-    ("mtsac", "mtrl"), ("mhsac", "mtrl"), ("sac", "transfer-mt10")])
-def test_same_seed_same_numbers(method, protocol, tmp_path):
-    first, record_a = smoke(method, protocol, tmp_path / "a")
-    second, _ = smoke(method, protocol, tmp_path / "b")
+@pytest.mark.parametrize(("method", "protocol", "compile"), [
+    ("mtsac", "mtrl", None), ("mhsac", "mtrl", None), ("sac", "transfer-mt10", None),
+    ("paco", "mtrl", "default")])
+def test_same_seed_same_numbers(method, protocol, compile, tmp_path):
+    first, record_a = smoke(method, protocol, tmp_path / "a", compile=compile)
+    second, _ = smoke(method, protocol, tmp_path / "b", compile=compile)
     if protocol == "transfer-mt10":
         target = record_a["targets"][0]["task"]
         first, second = first / target, second / target
     assert comparable_metrics(first) == comparable_metrics(second)
     a, b = agent_tensors(first), agent_tensors(second)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    other, _ = smoke(method, protocol, tmp_path / "c", seed=1)
+    other, _ = smoke(method, protocol, tmp_path / "c", seed=1, compile=compile)
     if protocol == "transfer-mt10":
         other = other / target
     assert comparable_metrics(other) != comparable_metrics(first)
@@ -84,11 +85,12 @@ def cli(out, *extra):
             "mtrl", "--budget", "smoke", "--out", str(out), *LONGER, *extra]
 
 
-def test_a_killed_run_resumes_to_the_same_metrics(tmp_path):
-    reference = subprocess.run(cli(tmp_path / "ref"), capture_output=True, text=True,
+@pytest.mark.parametrize("extra", [[], ["--compile"]], ids=["eager", "compiled"])
+def test_a_killed_run_resumes_to_the_same_metrics(tmp_path, extra):
+    reference = subprocess.run(cli(tmp_path / "ref", *extra), capture_output=True, text=True,
                                timeout=600)
     assert reference.returncode == 0, reference.stderr
-    victim = subprocess.Popen(cli(tmp_path / "killed"), stdout=subprocess.DEVNULL,
+    victim = subprocess.Popen(cli(tmp_path / "killed", *extra), stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)
     run_dir = tmp_path / "killed" / "mtrl-mt10" / "mtsac" / "smoke" / "seed-0"
     deadline = time.time() + 300

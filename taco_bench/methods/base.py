@@ -154,6 +154,11 @@ class Method(abc.ABC):
         """At each episode boundary: a new P and a record for the metrics, or None."""
         return None
 
+    def compile_update(self, mode: str) -> bool:
+        """``--compile``: compile the update (``mode`` is torch.compile's: 'default', or
+        'reduce-overhead' for CUDA graphs). False: this method cannot, and runs eager."""
+        return False
+
     def temperatures(self) -> Sequence[float]:
         """Per-task SAC temperatures for the metrics' train lines (empty: none)."""
         return ()
@@ -224,6 +229,9 @@ CONTRACT: tuple[Member, ...] = (
            "when a stage starts: the task distribution of resets and batches"),
     Member("propose_task_probs", "method", False, "(env_steps) -> (P, record) or None",
            "at every episode boundary: a new P (TaCo-online)"),
+    Member("compile_update", "method", False, "(mode) -> bool",
+           "with --compile, once per trained agent before its first update; False (the "
+           "default) means the method runs eager, with one warning"),
     Member("temperatures", "method", False, "() -> per-task floats",
            "at every metrics train line"),
     Member("diagnostics", "method", False, "() -> dict",

@@ -92,6 +92,8 @@ class SACAgent(Method):
         self.generator = torch.Generator(device=device).manual_seed(seed + 1)
         self.optimizers = self.make_optimizers()
         self.updates = 0
+        self._compiled_step: Any = None  # set by compile_update
+        self._compile_mode = ""
 
     # -- construction (hooks) ---------------------------------------------------------
     def network_size(self) -> int:
@@ -231,6 +233,19 @@ class SACAgent(Method):
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One gradient step; returns detached scalar diagnostics (no host sync)."""
         noise = self.noise((2, *batch.action.shape))
+        if self._compiled_step is None:
+            stats = self.step(batch, noise)
+        else:
+            if self._compile_mode == "reduce-overhead":
+                torch.compiler.cudagraph_mark_step_begin()  # a new iteration of the graphs
+            stats = self._compiled_step(batch, noise)
+        self.updates += 1
+        return stats
+
+    def step(self, batch: Batch, noise: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The whole gradient step, given its noise: zero the gradients, losses and
+        backward, the optimisers, Polyak, the after-update hook. What ``--compile``
+        compiles (and, on CUDA, replays as CUDA graphs)."""
         for optimizer in self.optimizers.values():
             optimizer.zero_grad(set_to_none=True)
         losses, weights = self.loss_and_backward(batch, noise)
@@ -238,9 +253,16 @@ class SACAgent(Method):
             optimizer.step()
         self.soft_update_targets()
         self.after_update(batch, losses, weights)
-        self.updates += 1
         norm = weights.sum().clamp_min(1.0)
         return {key: (weights * value.detach()).sum() / norm for key, value in losses.items()}
+
+    def compile_update(self, mode: str) -> bool:
+        """Compile :meth:`step` with ``torch.compile(mode=mode)``; it is compiled at the
+        first update, and again where its Python state changes (a transfer's end of
+        exploration, a new batch layout)."""
+        self._compile_mode = mode
+        self._compiled_step = torch.compile(self.step, mode=None if mode == "default" else mode)
+        return True
 
     # -- diagnostics and checkpoints ------------------------------------------------------
     def temperatures(self) -> list[float]:

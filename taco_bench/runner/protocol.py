@@ -33,6 +33,7 @@ from taco_bench.runner.request import (
     REQUEST_FILE,
     RunDirError,
     RunRequest,
+    compile_mode,
     finished_record,
     holds_request,
     method_fields,
@@ -151,7 +152,8 @@ def run_protocol(request: RunRequest, resume: bool = False) -> dict[str, Any]:
         _report(finished)
         return finished
     run_dir = run_dir_for(request)
-    ctx = Context(request, card, overrides, device, run_dir)
+    ctx = Context(request, card, overrides, device, run_dir,
+                  compile=compile_mode(request, device))
     ctx.common = {
         "schema_version": SCHEMA_VERSION,
         "protocol": {"name": request.protocol.name, "version": request.protocol.version,
@@ -161,6 +163,8 @@ def run_protocol(request: RunRequest, resume: bool = False) -> dict[str, Any]:
         "device": device_description(device),
         "task_descriptions": {"card": task_descriptions_card().name,
                               "hash": task_descriptions_card().hash},
+        # How the run was executed: speed only, never its numbers (submit accepts it).
+        "execution": {"compile": ctx.compile},
     }
     if request.protocol.kind == "mtrl":
         body = _run_mtrl(ctx)
@@ -168,7 +172,7 @@ def run_protocol(request: RunRequest, resume: bool = False) -> dict[str, Any]:
         sources = _source_policies(ctx)
         body = run_transfer(ctx, sources, _scratch_targets(ctx))
     record = {
-        **{k: ctx.common[k] for k in (*_COMMON_FIELDS, "task_descriptions")},
+        **{k: ctx.common[k] for k in (*_COMMON_FIELDS, "task_descriptions", "execution")},
         "method": {"name": request.method.name, "hash": body.pop("method_hash"),
                    "distribution": request.method.distribution,
                    "card": body.pop("method_card")},

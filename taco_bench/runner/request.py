@@ -14,7 +14,7 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 import torch
 
@@ -24,6 +24,9 @@ from taco_bench.methods.registry import MethodEntry, get_method
 from taco_bench.results import RESULT_FILE, folder_name, read_record
 
 REQUEST_FILE = "run.json"
+# torch.compile's modes; "auto" is reduce-overhead (CUDA graphs) on CUDA, else default
+CompileMode = Literal["auto", "default", "reduce-overhead", "max-autotune"]
+COMPILE_MODES: tuple[str, ...] = get_args(CompileMode)
 
 
 class RunDirError(RuntimeError):
@@ -45,13 +48,15 @@ class RunRequest:
     vector_mode: VectorMode = "async"
     overrides: tuple[str, ...] = ()  # the --set items, as typed
     source: Path | None = None  # transfer: an existing MTRL run to transfer from
+    compile: CompileMode | None = None  # --compile: speed only, never results
 
     def as_dict(self) -> dict[str, Any]:
         return {"method": self.method.name, "protocol": self.protocol.name,
                 "budget": self.budget, "seed": self.seed, "out": str(self.out),
                 "device": self.device, "vector_mode": self.vector_mode,
                 "overrides": list(self.overrides),
-                "source": None if self.source is None else str(self.source)}
+                "source": None if self.source is None else str(self.source),
+                "compile": self.compile}
 
 
 def run_dir_for(request: RunRequest) -> Path:
@@ -108,6 +113,7 @@ def request_from_run_dir(run_dir: Path) -> RunRequest:
         device=saved["device"], vector_mode=saved["vector_mode"],
         overrides=tuple(saved["overrides"]),
         source=None if saved["source"] is None else Path(saved["source"]),
+        compile=saved.get("compile"),  # absent in run folders made before --compile
     )
 
 
@@ -118,6 +124,13 @@ def resolve_device(name: str) -> torch.device:
         raise DeviceError(f"--device cuda asked for, but this torch ({torch.__version__}) sees "
                           "no CUDA device; use --device cpu, or install a CUDA build of torch")
     return torch.device(name)
+
+
+def compile_mode(request: RunRequest, device: torch.device) -> str | None:
+    """The torch.compile mode a run's updates use (None: eager)."""
+    if request.compile == "auto":
+        return "reduce-overhead" if device.type == "cuda" else "default"
+    return request.compile
 
 
 def method_fields(cls: type) -> list[str]:

@@ -8,6 +8,7 @@ killed before its first checkpoint, and resumes it otherwise.
 from __future__ import annotations
 
 import contextlib
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,8 @@ class Context:
     device: torch.device
     run_dir: Path
     common: dict[str, Any] = field(default_factory=dict)  # fields of every header/record
+    compile: str | None = None  # torch.compile mode of the updates (None: eager)
+    warned_eager: bool = False  # said once that the method cannot compile
 
     def header(self, stage: Stage, card: MethodCard, env_id: str, env_kwargs: dict,
                role: str) -> dict[str, Any]:
@@ -65,9 +68,24 @@ def say(text: str) -> None:
     print(text, flush=True)
 
 
+def compile_agent(ctx: Context, agent: Method) -> None:
+    """``--compile``: the agent's update compiled, or eager with one warning per run."""
+    if ctx.compile is None or agent.compile_update(ctx.compile) or ctx.warned_eager:
+        return
+    ctx.warned_eager = True
+    warnings.warn(f"method '{ctx.request.method.name}' has no compiled update "
+                  "(its compile_update returns False): --compile is ignored, it runs eager",
+                  CompileWarning, stacklevel=2)
+
+
+class CompileWarning(UserWarning):
+    """--compile was asked for a method that cannot compile its update."""
+
+
 def train(ctx: Context, agent: Method, stage: Stage, card: MethodCard, stage_dir: Path,
           env_id: str, tasks: tuple[str, ...], env_kwargs: dict, role: str, label: str,
           threshold: float | None = None, stop_when_reached: bool = False) -> StageOutcome:
+    compile_agent(ctx, agent)
     seeds = derive_seeds(ctx.request.seed, stage.num_envs)
     header = ctx.header(stage, card, env_id, env_kwargs, role)
     run = StageRun(agent=agent, env_id=env_id, tasks=tasks, stage=stage, seeds=seeds,

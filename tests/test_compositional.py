@@ -155,13 +155,14 @@ def test_maskout_gradient_equals_the_masked_sum_of_task_losses():
     data = batch()
     data.reward[2] = 1e4
     noise = torch.randn(2, 3, 8, 4)
-    agent.loss_and_backward(data, noise)
-    assert bool(agent._masked[2])
+    first, _ = agent.loss_and_backward(data, noise)
+    exploding, _ = agent.exploding_tasks(data, first)
+    assert bool(exploding[2])
     masked = [p.grad.clone() for p in agent.actor.parameters()]
     for p in agent.actor.parameters():
         p.grad = None
     losses = agent.losses(data, noise)
-    keep = (~agent._masked).double()
+    keep = (~exploding).double()
     ((losses["critic"] + losses["actor"] + losses["alpha"]) * keep).sum().div(3).backward()
     for got, expected in zip(masked, [p.grad for p in agent.actor.parameters()]):
         torch.testing.assert_close(got, expected)

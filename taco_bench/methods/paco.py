@@ -30,7 +30,7 @@ from torch import nn
 
 from taco_bench.cards.schema import CardError, param
 from taco_bench.methods.base import Batch, TaskSpec, TransferSource
-from taco_bench.methods.sac import SACAgent, SACConfig, make_adam
+from taco_bench.methods.sac import SACAgent, SACConfig, make_adam, network
 from taco_bench.nn.layers import TaskContext
 from taco_bench.nn.mlp import COMPOSITIONAL, Family
 
@@ -83,7 +83,6 @@ class PaCo(SACAgent):
         super().__init__(config, spec, device, seed)
         self.maskouts = torch.zeros(spec.num_tasks, dtype=torch.long, device=device)
         self.resets = torch.zeros(spec.num_tasks, dtype=torch.long, device=device)
-        self._masked: torch.Tensor | None = None
 
     # -- construction -------------------------------------------------------------------
     def network_size(self) -> int:
@@ -92,9 +91,12 @@ class PaCo(SACAgent):
     def build_networks(self) -> None:
         super().build_networks()
         shape = (self.spec.num_tasks, self.config.num_param_sets)
-        self.w = nn.Parameter(torch.randn(shape).to(self.device))
-        self.critic_w = self.w if self.config.share_w else nn.Parameter(
+        self.nets.w = nn.Parameter(torch.randn(shape).to(self.device))
+        self.nets.critic_w = self.w if self.config.share_w else nn.Parameter(
             torch.randn(shape).to(self.device))
+
+    w = network("w")  # [T, K] each task's compositional vector (actor; and critics if shared)
+    critic_w = network("critic_w")  # the critics' (the same Parameter as w when shared)
 
     def w_parameters(self) -> list[nn.Parameter]:
         return [self.w] if self.config.share_w else [self.w, self.critic_w]
@@ -116,22 +118,30 @@ class PaCo(SACAgent):
         """([T] mean total loss per task over its valid chunks, [T] task present)."""
         total = (losses["critic"] + losses["actor"] + losses["alpha"]).detach()
         tasks = self.spec.num_tasks
-        sums = torch.zeros(tasks, device=total.device).index_add_(
+        # Out of place (index_add, not index_add_): the stacked update runs this under
+        # torch.func.vmap, which cannot write batched values into an unbatched zeros.
+        sums = torch.zeros(tasks, device=total.device).index_add(
             0, batch.chunk_task, total * batch.chunk_valid)
-        counts = torch.zeros(tasks, device=total.device).index_add_(
+        counts = torch.zeros(tasks, device=total.device).index_add(
             0, batch.chunk_task, batch.chunk_valid)
         present = counts > 0
         return sums / counts.clamp_min(1.0), present
 
-    def chunk_weights(self, batch: Batch, losses: dict[str, torch.Tensor]) -> torch.Tensor:
+    def exploding_tasks(self, batch: Batch, losses: dict[str, torch.Tensor]
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+        """([T] the tasks whose loss exceeds the threshold, [T] the tasks in the batch)."""
         per_task, present = self.task_losses(batch, losses)
-        exploding = present & (per_task > self.config.loss_threshold)
-        self._masked, self._present = exploding, present
+        return present & (per_task > self.config.loss_threshold), present
+
+    def chunk_weights(self, batch: Batch, losses: dict[str, torch.Tensor]) -> torch.Tensor:
+        exploding, _ = self.exploding_tasks(batch, losses)
         return batch.chunk_valid * (~exploding[batch.chunk_task]).to(batch.chunk_valid.dtype)
 
     def after_update(self, batch: Batch, losses: dict[str, torch.Tensor],
                      weights: torch.Tensor) -> None:
-        exploding, present = self._masked, self._present
+        # Decided again from the same (pre-step) losses rather than kept from
+        # chunk_weights: that one may run inside vmap, and must leave nothing behind.
+        exploding, present = self.exploding_tasks(batch, losses)
         self.maskouts += exploding.long()
         if self.fixed_phi or self.exploring:
             return  # transfer stages: only w_new (or only the critic) trains; keep w

@@ -69,6 +69,12 @@ class SACConfig:
             raise CardError(source, "hidden_sizes", "widths must be positive")
 
 
+def network(name: str) -> property:
+    """An agent attribute that reads ``agent.nets.<name>``: while the stacked update
+    swaps the tensors of ``nets`` for batched ones, the agent's code sees those."""
+    return property(lambda agent: getattr(agent.nets, name), doc=f"``nets.{name}``")
+
+
 def make_adam(params, lr: float, device: torch.device) -> torch.optim.Adam:
     # The fused kernel is one call for all tensors (CPU and CUDA); the for-loop
     # default costs a launch per tensor per step.
@@ -103,17 +109,25 @@ class SACAgent(Method):
     def build_networks(self) -> None:
         cfg, spec, size = self.config, self.spec, self.network_size()
         hidden = cfg.hidden_sizes
-        self.actor = TaskMLP(self.family, spec.obs_dim, hidden, 2 * spec.action_dim, size)
-        self.critics = nn.ModuleList(
+        nets = self.nets = nn.Module()
+        nets.actor = TaskMLP(self.family, spec.obs_dim, hidden, 2 * spec.action_dim, size)
+        nets.critics = nn.ModuleList(
             TaskMLP(self.family, spec.obs_dim + spec.action_dim, hidden, 1, size)
             for _ in range(2)
         )
-        self.targets = copy.deepcopy(self.critics).requires_grad_(False)
-        self.log_alpha = nn.Parameter(
+        nets.targets = copy.deepcopy(nets.critics).requires_grad_(False)
+        nets.log_alpha = nn.Parameter(
             torch.full((spec.num_tasks,), math.log(cfg.init_temperature), device=self.device)
         )
-        for module in (self.actor, self.critics, self.targets):
+        for module in (nets.actor, nets.critics, nets.targets):
             module.to(self.device)  # built on the CPU: the same weights on every device
+
+    # Every tensor the agent trains or averages lives in ``nets``, one module, so that
+    # the stacked update (methods/stacking.py) can swap them all for batched ones.
+    actor = network("actor")
+    critics = network("critics")
+    targets = network("targets")
+    log_alpha = network("log_alpha")  # [T] the log temperature of each task
 
     def make_optimizers(self) -> dict[str, torch.optim.Optimizer]:
         """One Adam per part, over its trainable parameters (frozen ones get none)."""
@@ -221,13 +235,21 @@ class SACAgent(Method):
     def stepped_optimizers(self) -> list[torch.optim.Optimizer]:
         return list(self.optimizers.values())
 
-    def loss_and_backward(self, batch: Batch, noise: torch.Tensor
-                          ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Losses, chunk weights and the backward pass of the weighted total."""
+    def objective(self, batch: Batch, noise: torch.Tensor
+                  ) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
+        """(the scalar a step minimises, the per-chunk losses, the chunk weights): the
+        trained losses, weighted per chunk and averaged over the chunks. Pure in its
+        inputs and the agent's tensors, so the stacked update can vmap it over seeds."""
         losses = self.losses(batch, noise)
         weights = self.chunk_weights(batch, losses)
         total = sum(losses[name] for name in self.trained_losses())
-        ((weights * total).sum() / weights.numel()).backward()
+        return (weights * total).sum() / weights.numel(), losses, weights
+
+    def loss_and_backward(self, batch: Batch, noise: torch.Tensor
+                          ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Losses, chunk weights and the backward pass of the weighted total."""
+        loss, losses, weights = self.objective(batch, noise)
+        loss.backward()
         return losses, weights
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:

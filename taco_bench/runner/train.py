@@ -245,6 +245,25 @@ class StageLoop:
 
     # -- the loop -------------------------------------------------------------------------
     def run_stage(self, resume: bool) -> StageOutcome:
+        """Train the stage to its end (or resume it and do so), and close its envs."""
+        self.open(resume)
+        try:
+            while self.running():
+                self.begin_step()
+                with self.timed("update"):
+                    self._learn(self.exploring)
+                self.end_step()
+            if not self.finished:
+                self.finish()
+        finally:
+            self.close()
+        return self.outcome()
+
+    # -- the loop's phases: run_stage runs them for one stage, runner/stacked.py for
+    # several stages in lockstep whose updates are one -----------------------------------
+    def open(self, resume: bool) -> None:
+        """Build the envs and the log, and either start the stage (header, resets, the
+        step-0 evaluation) or restore it from its checkpoint."""
         keep_freed_memory()
         run_dir = self.run.run_dir
         if not resume and ((run_dir / CHECKPOINT).exists() or (run_dir / METRICS).exists()):
@@ -265,31 +284,99 @@ class StageLoop:
         if prebuild or (prebuild is None and episodes_per_env >= 10 * len(self.run.tasks)):
             episodes.build_task_envs(self.envs)
         self.progress = Progress(self.stage.total_env_steps, self.run.label)
-        try:
-            if resume:
-                obs, task_ids = self.restore()
-                self.progress.resume_at(self.vstep * self.num_envs)
-                if self.finished:  # nothing left to do: report what it reached
-                    return self._outcome()
-            else:
-                self.log.write("header", **self.run.header)
-                obs, info = self.envs.reset(seed=list(self.run.seeds.env_seeds))
-                task_ids = np.asarray(info["task_index"])
-                self.evaluate(0)
-            self._loop(obs, task_ids)
-        finally:
-            self.progress.close()
-            self.envs.close()
-            self.eval_envs.close()
-            self.log.close()
-        return self._outcome()
+        self.asynchronous = hasattr(self.envs, "step_async")
+        self.episode_success = np.zeros(self.num_envs, dtype=bool)
+        self.stopped = False  # reached the threshold, and told to stop there
+        if resume:
+            self.obs, self.task_ids = self.restore()
+            self.progress.resume_at(self.vstep * self.num_envs)
+        else:
+            self.finished = False
+            self.log.write("header", **self.run.header)
+            obs, info = self.envs.reset(seed=list(self.run.seeds.env_seeds))
+            self.obs, self.task_ids = obs, np.asarray(info["task_index"])
+            self.evaluate(0)
 
-    def _outcome(self) -> StageOutcome:
+    def running(self) -> bool:
+        """Whether the stage has vector steps left (and was not stopped or finished)."""
+        return not (self.finished or self.stopped) and self.vstep < self.total_vector_steps
+
+    def begin_step(self) -> None:
+        """Act, set the envs stepping (async envs), and store the last step's transitions."""
+        self.exploring = self.vstep < self.explore_vector_steps
+        with self.timed("act"):
+            self.actions = self._actions(self.obs, self.task_ids, self.exploring)
+        if self.asynchronous:  # the envs step while the agent learns
+            self.envs.step_async(self.actions)
+        with self.timed("replay"):
+            self._store_pending()
+
+    def end_step(self) -> None:
+        """Wait for the envs' step (or take it, sync envs), then what follows a step:
+        episode ends, the train line, evaluation, P's regrouping, checkpoints."""
+        stage, n = self.stage, self.num_envs
+        obs, task_ids, actions = self.obs, self.task_ids, self.actions
+        with self.timed("env"):
+            result = self.envs.step_wait() if self.asynchronous else self.envs.step(actions)
+        next_obs, reward, terminated, truncated, info = result
+        done = terminated | truncated
+        with self.timed("replay"):
+            step_success = np.asarray(info.get("success", np.zeros(n))) > 0
+            real_next = next_obs
+            if done.any():  # bootstrap from the real last observation, not the reset
+                real_next = next_obs.copy()
+                real_next[done] = np.stack(info["final_obs"][done])
+                step_success = np.where(done, info["final_info"]["success"] > 0, step_success)
+            self.episode_success |= step_success
+            if self.learns:
+                self.pending = (obs, actions, reward, real_next, terminated, task_ids)
+            if done.any():
+                self._finished_episodes(done, task_ids, self.episode_success)
+        self.obs, self.task_ids = next_obs, np.asarray(info["task_index"])
+        self.vstep += 1
+        env_steps = self.vstep * n
+        self.progress.advance(n, self.agent.updates)
+        if self.exploring and self.vstep == self.explore_vector_steps:
+            self.agent.end_exploration()
+        last = self.vstep == self.total_vector_steps
+        if done.all() and (env_steps - self.window.start_steps >= LOG_EVERY_ENV_STEPS or last):
+            self.log_train(env_steps)
+        if env_steps % stage.eval_interval == 0 or last:
+            with self.timed("eval"):
+                self.evaluate(env_steps)
+            if self.reached_at is not None and self.run.stop_when_reached:
+                self.stopped = True
+                return
+        if done.all():
+            self._maybe_regroup()
+            if checkpoint_due(env_steps, n * stage.episode_length,
+                              stage.checkpoint_interval) and not last:
+                with self.timed("checkpoint"):
+                    self.save()
+
+    def finish(self) -> None:
+        """The stage's last train line and its final checkpoint."""
+        if not self.window.is_empty():
+            self.log_train(self.vstep * self.num_envs)
+        self.save(finished=True)
+        self.finished = True
+
+    def close(self) -> None:
+        self.progress.close()
+        self.envs.close()
+        self.eval_envs.close()
+        self.log.close()
+
+    def outcome(self) -> StageOutcome:
         return StageOutcome(
             evals=self.evals, final=self.evals[-1], best=self.best, reached_at=self.reached_at,
             env_steps=self.vstep * self.num_envs, updates=self.agent.updates,
             wall_time=self.wall_time(),
         )
+
+    def updates_now(self) -> int:
+        """Gradient steps this vector step takes (after begin_step)."""
+        return self._updates_now(self.exploring)
 
     def _updates_now(self, exploring: bool) -> int:
         if not self.learns or self.run.collect_only or len(self.replay) == 0:
@@ -315,62 +402,6 @@ class StageLoop:
                                  episode_success[done])
         episode_success[done] = False
         self.agent.new_episodes(done)
-
-    def _loop(self, obs: np.ndarray, task_ids: np.ndarray) -> None:
-        stage, n = self.stage, self.num_envs
-        asynchronous = hasattr(self.envs, "step_async")
-        episode_success = np.zeros(n, dtype=bool)
-        while self.vstep < self.total_vector_steps:
-            exploring = self.vstep < self.explore_vector_steps
-            with self.timed("act"):
-                actions = self._actions(obs, task_ids, exploring)
-            if asynchronous:  # the envs step while the agent learns
-                self.envs.step_async(actions)
-            with self.timed("replay"):
-                self._store_pending()
-            with self.timed("update"):
-                self._learn(exploring)
-            with self.timed("env"):
-                result = self.envs.step_wait() if asynchronous else self.envs.step(actions)
-            next_obs, reward, terminated, truncated, info = result
-            done = terminated | truncated
-            with self.timed("replay"):
-                step_success = np.asarray(info.get("success", np.zeros(n))) > 0
-                real_next = next_obs
-                if done.any():  # bootstrap from the real last observation, not the reset
-                    real_next = next_obs.copy()
-                    real_next[done] = np.stack(info["final_obs"][done])
-                    step_success = np.where(done, info["final_info"]["success"] > 0,
-                                            step_success)
-                episode_success |= step_success
-                if self.learns:
-                    self.pending = (obs, actions, reward, real_next, terminated, task_ids)
-                if done.any():
-                    self._finished_episodes(done, task_ids, episode_success)
-            obs, task_ids = next_obs, np.asarray(info["task_index"])
-            self.vstep += 1
-            env_steps = self.vstep * n
-            self.progress.advance(n, self.agent.updates)
-            if exploring and self.vstep == self.explore_vector_steps:
-                self.agent.end_exploration()
-            last = self.vstep == self.total_vector_steps
-            if done.all() and (env_steps - self.window.start_steps >= LOG_EVERY_ENV_STEPS
-                               or last):
-                self.log_train(env_steps)
-            if env_steps % stage.eval_interval == 0 or last:
-                with self.timed("eval"):
-                    self.evaluate(env_steps)
-                if self.reached_at is not None and self.run.stop_when_reached:
-                    break
-            if done.all():
-                self._maybe_regroup()
-                if checkpoint_due(env_steps, n * stage.episode_length,
-                                  stage.checkpoint_interval) and not last:
-                    with self.timed("checkpoint"):
-                        self.save()
-        if not self.window.is_empty():
-            self.log_train(self.vstep * n)
-        self.save(finished=True)
 
     def _store_pending(self) -> None:
         """Store the last step's transitions. The loop calls this once the envs are

@@ -8,6 +8,7 @@ command line named something that does not exist; the message lists what does.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -79,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="compile each update with torch.compile (speed only: the record "
                         "notes it and submit accepts it); MODE is torch.compile's, and auto "
                         "(the default) is reduce-overhead, i.e. CUDA graphs, on CUDA")
+    parser.add_argument("--stack", action="store_true",
+                        help="train the --seeds together, as one batched update (speed only: "
+                        "each seed writes the files and record of a lone run of it)")
     parser.add_argument("--list", action="store_true", help="list methods and protocols")
     return parser
 
@@ -119,11 +123,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.list:
             print_listing()
             return 0
-        from taco_bench.runner.protocol import RunRequest, request_from_run_dir, run_protocol
+        from taco_bench.runner.protocol import (
+            RunRequest,
+            request_from_run_dir,
+            run_protocol,
+            run_protocols,
+        )
+        from taco_bench.runner.request import stack_requests
 
         if args.resume is not None:
-            request = request_from_run_dir(Path(args.resume))
-            run_protocol(request, resume=True)
+            run_protocols(stack_requests(request_from_run_dir(Path(args.resume))), resume=True)
             return 0
         if args.method is None or args.protocol is None:
             parser.error("--method and --protocol are required (or --resume RUN_DIR, or --list)")
@@ -144,14 +153,25 @@ def main(argv: Sequence[str] | None = None) -> int:
                        compile=args.compile)
             for seed in seeds
         ]
+        stack = args.stack and len(requests) > 1
+        if stack and not entry.load().stackable:
+            print(f"method '{entry.name}' cannot stack its seeds (it is not stackable): "
+                  f"running seeds {', '.join(map(str, seeds))} one after another")
+            stack = False
+        if stack:
+            stacked = tuple(seeds)
+            requests = [dataclasses.replace(r, stack=stacked) for r in requests]
         parse_overrides(args.overrides, method_fields(entry.load()))  # fail before any run
         if args.source is not None and len({p.source for p in protocol.transfers}) != 1:
             print(f"error: --source names one MTRL run, and {protocol.name} transfers from "
                   f"{len({p.source for p in protocol.transfers})} source sets (or none)",
                   file=sys.stderr)
             return EXIT_USAGE
-        for request in requests:
-            run_protocol(request)
+        if stack:
+            run_protocols(requests)
+        else:
+            for request in requests:
+                run_protocol(request)
         return 0
     except UnknownNameError as err:
         print(f"error: {err}", file=sys.stderr)

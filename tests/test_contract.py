@@ -265,11 +265,14 @@ def test_a_minimal_method_runs_and_the_suite_touches_exactly_the_contract(minima
     run_dir = Path(out) / "mtrl-mt10" / "minimal_plugin__minimal" / "smoke" / "seed-0"
     assert evaluate_main(["--resume", str(run_dir)]) == 0  # loads its state back
     assert evaluate_main(["--method", "minimal_plugin:minimal", "--protocol", "transfer",
-                          *common]) == 0
+                          "--seeds", "0-1", "--stack", *common]) == 0  # runs them in turn
     with pytest.warns(CompileWarning, match="'minimal_plugin:minimal-source' has no compiled"):
         assert evaluate_main(["--method", "minimal_plugin:minimal-source", "--protocol",
                               "transfer", "--compile", *common]) == 0
     touched = minimal_plugin.TOUCHED
     contract = {member.name for member in CONTRACT}
+    # Called for stackable methods only (the minimal one is not): tests/test_stacking.py
+    # runs it through the reference methods.
+    contract -= {"stack"}
     assert touched - contract == set(), "the suite touches members the contract lacks"
     assert contract - touched == set(), "the contract lists members the suite never touches"

@@ -1,5 +1,11 @@
-"""Which cores the env worker processes run on: one worker per usable core, pinned
-when they take every core."""
+"""Which cores the env worker processes run on.
+
+A run's envs get the cores the process may use but one, which the learner keeps
+(on a GPU box it launches the update's kernels; on a CPU it runs them), and a stack
+of S seeds deals those cores out over its seeds' envs, each worker pinned to its own
+core: a lockstep step wakes every worker at once, and unpinned the scheduler tends
+to wake them on the parent's core (measured on 2 cores: 1.1x pinned against 1.8x).
+"""
 
 from __future__ import annotations
 
@@ -15,6 +21,22 @@ def _usable_cores() -> list[int]:
 def default_workers(num_envs: int) -> int:
     cores = len(_usable_cores()) or os.cpu_count() or 1
     return max(1, min(num_envs, cores))
+
+
+def stack_cores(stack_size: int, index: int) -> list[int] | None:
+    """The cores (one per worker) of seed ``index`` in a stack of ``stack_size`` (1: a
+    lone run): all usable cores but the first, split into contiguous shares, one or
+    more per seed (seeds share cores when there are fewer cores than seeds). None
+    where the platform has no affinity control."""
+    cores = _usable_cores()
+    if not cores:
+        return None
+    for_envs = cores[1:] or cores
+    if len(for_envs) < stack_size:
+        return [for_envs[index % len(for_envs)]]
+    base, extra = divmod(len(for_envs), stack_size)
+    start = index * base + min(index, extra)
+    return for_envs[start: start + base + (1 if index < extra else 0)]
 
 
 def worker_cores(workers: int, pin: bool | None = None) -> list[int | None]:

@@ -47,7 +47,9 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
     """``num_envs`` copies of ``env_id`` spread over ``workers`` processes.
 
     ``workers`` defaults to one per usable core (at most one per env); ``pin``
-    (default: when the workers fill every core) fixes worker i to core i.
+    (default: when the workers fill every core) fixes worker i to core i. ``cores``
+    instead names the core of each worker (a run's share of the machine,
+    :func:`taco_bench.envs.cores.stack_cores`).
     ``slot_costs`` (cost per step of each task slot of a TaskSetEnv) turns on the
     placement of episodes by cost at resets that every sub-env takes together: an
     explicit ``reset()`` without seeds or options, and, in SAME_STEP mode, the step
@@ -61,11 +63,14 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
         *,
         workers: int | None = None,
         pin: bool | None = None,
+        cores: Sequence[int] | None = None,
         autoreset_mode: gym.vector.AutoresetMode = gym.vector.AutoresetMode.NEXT_STEP,
         slot_costs: Sequence[float] | None = None,
         **env_kwargs: Any,
     ):
         self.num_envs = num_envs
+        if cores is not None:  # one worker per given core, pinned to it
+            workers, pinned = min(len(cores), num_envs), list(cores)
         self.sizes = shard_sizes(num_envs, workers or default_workers(num_envs))
         self._offsets = np.concatenate([[0], np.cumsum(self.sizes)])
         # The spaces size the shared buffers, which a worker must get at its start;
@@ -87,13 +92,14 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
         ctx.set_forkserver_preload(["taco_bench.envs.task_set_env", "metaworld.env_dict"])
         self._conns, self._procs = [], []
         self._closed = False
-        cores = worker_cores(len(self.sizes), pin)
+        pins = pinned[: len(self.sizes)] if cores is not None else worker_cores(
+            len(self.sizes), pin)
         for i, size in enumerate(self.sizes):
             parent, child = ctx.Pipe()
             proc = ctx.Process(
                 target=serve_shard,
                 args=(child, env_id, env_kwargs, size,
-                      gym.vector.AutoresetMode(autoreset_mode).value, cores[i],
+                      gym.vector.AutoresetMode(autoreset_mode).value, pins[i],
                       self._buffers, int(self._offsets[i])),
                 daemon=True,
             )

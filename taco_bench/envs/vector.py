@@ -31,6 +31,7 @@ def make_vector_env(
     autoreset: gym.vector.AutoresetMode = gym.vector.AutoresetMode.SAME_STEP,
     workers: int | None = None,
     pin: bool | None = None,
+    cores: Sequence[int] | None = None,
     balance: bool = True,
     **env_kwargs: Any,
 ) -> gym.vector.VectorEnv:
@@ -52,7 +53,7 @@ def make_vector_env(
                       disable_env_checker=True)
     if mode == "async":
         costs = [step_cost(task) for task in tasks] if balance and len(tasks) > 1 else None
-        return ShardedVectorEnv(env_id, num_envs, workers=workers, pin=pin,
+        return ShardedVectorEnv(env_id, num_envs, workers=workers, pin=pin, cores=cores,
                                 autoreset_mode=autoreset, slot_costs=costs, **env_kwargs)
     return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync",
                         vector_kwargs={"autoreset_mode": autoreset}, **env_kwargs)

@@ -25,7 +25,7 @@ import dataclasses
 import inspect
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import torch
@@ -84,6 +84,22 @@ class TransferSource:
     mode: str  # the protocol's transfer mode: 'finetune' or 'fixed-phi'
 
 
+class StackedUpdate(Protocol):
+    """What ``Method.stack(agents)`` returns: one update for S agents (S seeds) at once.
+
+    After ``stack``, each agent still acts, evaluates, checkpoints and resumes on its
+    own; only its updates go through here.
+    """
+
+    def update(self, batches: Sequence[Batch], active: Sequence[bool]
+               ) -> list[Mapping[str, torch.Tensor | float]]:
+        """One gradient step of every agent on its batch; per-agent diagnostics. An
+        inactive agent (its stage has finished) must not affect the others."""
+
+    def compile_update(self, mode: str) -> bool:
+        """As ``Method.compile_update``, for the stacked update."""
+
+
 # Hyper-parameters the runner reads from the config of a method that learns: the
 # replay buffer's size, the batch it lays out per update, and updates per vector step.
 LEARNER_CONFIG_FIELDS = ("batch_size", "replay_capacity", "updates_per_vector_step")
@@ -99,6 +115,7 @@ class Method(abc.ABC):
     transfer_modes: ClassVar[frozenset[str]] = frozenset({"finetune"})
     needs_source: ClassVar[bool] = False
     learns: ClassVar[bool] = True
+    stackable: ClassVar[bool] = False
     # -- what the runner reads from an agent ---------------------------------------------
     spec: TaskSpec  # set by __init__
     config: Any  # the Config instance, set by __init__
@@ -113,6 +130,10 @@ class Method(abc.ABC):
                     device: torch.device, seed: int) -> Method:
         raise NotImplementedError(
             f"method '{cls.name}' sets needs_source but does not implement from_source")
+
+    @classmethod
+    def stack(cls, agents: Sequence[Method]) -> StackedUpdate:
+        raise NotImplementedError(f"method '{cls.name}' does not stack its seeds")
 
     # -- required ----------------------------------------------------------------------
     @abc.abstractmethod
@@ -197,6 +218,10 @@ CONTRACT: tuple[Member, ...] = (
            "instead of from scratch"),
     Member("learns", "class attribute", False, "bool",
            "False: no replay and no updates; the method is evaluated once (random)"),
+    Member("stackable", "class attribute", False, "bool",
+           "--stack: whether the seeds of a run can train as one update (Method.stack)"),
+    Member("stack", "classmethod", False, "(agents) -> StackedUpdate",
+           "--stack, stackable only: once per stage, over the agents of all its seeds"),
     Member("__init__", "method", True, "(config, spec, device, seed)",
            "the runner builds every agent this way (runner.agents.build_agent)"),
     Member("from_source", "classmethod", False,
@@ -293,11 +318,13 @@ def contract_problems(cls: type) -> list[str]:
         if not isinstance(value, frozenset) or not value or not value <= set(allowed):
             problems.append(f"{attribute} must be a non-empty frozenset of "
                             f"{' / '.join(allowed)}")
-    for flag in ("needs_source", "learns"):
+    for flag in ("needs_source", "learns", "stackable"):
         if not isinstance(getattr(cls, flag), bool):
             problems.append(f"{flag} must be True or False")
     if cls.needs_source and not _overrides(cls, "from_source"):
         problems.append("needs_source is set but from_source is not implemented")
+    if cls.stackable is True and not _overrides(cls, "stack"):
+        problems.append("stackable is set but stack is not implemented")
     for member in CONTRACT:
         if member.kind not in ("method", "classmethod") or member.name == "__init__":
             continue

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -29,6 +30,7 @@ from torch import nn
 
 from taco_bench.cards.schema import CardError, param
 from taco_bench.methods.base import Batch, Method, TaskSpec
+from taco_bench.methods.stacking import StackedSAC
 from taco_bench.nn.layers import TaskContext
 from taco_bench.nn.mlp import PLAIN, Family, TaskMLP
 
@@ -88,6 +90,12 @@ class SACAgent(Method):
     Config: ClassVar[type] = SACConfig
     family: ClassVar[Family] = PLAIN
     protocol_kinds: ClassVar[frozenset[str]] = frozenset()
+    stackable: ClassVar[bool] = True
+
+    @classmethod
+    def stack(cls, agents: Sequence[SACAgent]) -> StackedSAC:
+        """S seeds' agents as one update (see :mod:`taco_bench.methods.stacking`)."""
+        return StackedSAC(agents)
 
     def __init__(self, config: SACConfig, spec: TaskSpec, device: torch.device, seed: int):
         super().__init__(config, spec, device, seed)

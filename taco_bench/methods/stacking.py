@@ -66,8 +66,10 @@ class OptimizerSlice:
             target = self.stacked.state[param]
             for key, value in entry.items():
                 value = value.to(param.device)
-                if key == "step":  # one count for all the seeds: they step together
-                    target[key] = value.clone()
+                if key == "step":  # one count for all the seeds: they step together (a
+                    # seed that finished early has the lower count; the live ones count)
+                    if "step" not in target or bool(value > target["step"]):
+                        target[key] = value.clone()
                     continue
                 if key not in target:
                     target[key] = torch.zeros_like(param, memory_format=torch.preserve_format)
@@ -94,8 +96,10 @@ class StackedSAC:
             raise ValueError("stacking takes two or more agents of one method")
         self.agents = list(agents)
         template = self.agents[0]
-        self.objective = _Objective(template)
-        tensors = self.objective.tensors()
+        # Each agent's objective module; the step runs a live one's (its Python state,
+        # e.g. a transfer's exploration stage, is every live seed's: they are in step).
+        self.objectives = [_Objective(agent) for agent in self.agents]
+        tensors = self.objectives[0].tensors()
         self.names = list(tensors)
         # each optimiser's parameters by name, in its order, before the agents' tensors
         # become views (after that the optimisers would hold tensors no longer used)
@@ -105,10 +109,10 @@ class StackedSAC:
                  for part, opt in template.optimizers.items()}
         self.stacked: dict[str, torch.Tensor] = {}
         for name, tensor in tensors.items():
-            stacked = torch.stack([_Objective(a).tensors()[name].detach() for a in self.agents])
+            stacked = torch.stack([o.tensors()[name].detach() for o in self.objectives])
             self.stacked[name] = stacked.requires_grad_(tensor.requires_grad)
-        for seed, agent in enumerate(self.agents):
-            self._alias(agent, seed)
+        for seed, objective in enumerate(self.objectives):
+            self._alias(objective, seed)
         self.optimizers = {part: torch.optim.Adam([self.stacked[n] for n in names], **group)
                            for part, (names, group) in parts.items()}
         for seed, agent in enumerate(self.agents):
@@ -121,9 +125,8 @@ class StackedSAC:
         self._compiled: Any = None
         self._compile_mode = ""
 
-    def _alias(self, agent: Any, seed: int) -> None:
-        """Make every tensor of ``agent.nets`` a view of its seed's stacked slice."""
-        module = _Objective(agent)
+    def _alias(self, module: _Objective, seed: int) -> None:
+        """Make every tensor of an agent's ``nets`` a view of its seed's stacked slice."""
         holders = _holders(module)
         for name, tensor in module.tensors().items():
             view = self.stacked[name].detach()[seed]
@@ -147,7 +150,7 @@ class StackedSAC:
         step = self.step if self._compiled is None else self._compiled
         if self._compile_mode == "reduce-overhead":
             torch.compiler.cudagraph_mark_step_begin()
-        losses, weights = step(fields, noise, mask)
+        losses, weights = step(fields, noise, mask, active.index(True))
         stats = []
         for seed, (agent, batch) in enumerate(zip(self.agents, batches)):
             mine = {key: value[seed] for key, value in losses.items()}
@@ -159,22 +162,24 @@ class StackedSAC:
                           for key, value in mine.items()})
         return stats
 
-    def step(self, fields: tuple[torch.Tensor, ...], noise: torch.Tensor, mask: torch.Tensor
-             ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Losses and backward of every seed at once, the stacked optimisers, Polyak."""
+    def step(self, fields: tuple[torch.Tensor, ...], noise: torch.Tensor, mask: torch.Tensor,
+             live: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Losses and backward of every seed at once, the stacked optimisers, Polyak;
+        ``live`` is a seed still training, whose stage (hooks' state) all live share."""
         for optimizer in self.optimizers.values():
             optimizer.zero_grad(set_to_none=True)
         params = {name: self.stacked[name] for name in self.names}
+        objective = self.objectives[live]
 
         def seed_objective(tensors, seed_fields, seed_noise):
-            return torch.func.functional_call(self.objective, tensors, (seed_fields, seed_noise))
+            return torch.func.functional_call(objective, tensors, (seed_fields, seed_noise))
 
         loss, losses, weights = torch.func.vmap(seed_objective)(params, fields, noise)
         (loss * mask).sum().backward()
-        for optimizer in self.agents[0].stepped_optimizers():
+        for optimizer in self.agents[live].stepped_optimizers():
             optimizer.stacked.step()
         with torch.no_grad():
-            torch._foreach_lerp_(self.targets, self.online, self.agents[0].config.tau)
+            torch._foreach_lerp_(self.targets, self.online, self.agents[live].config.tau)
         return losses, weights
 
     def compile_update(self, mode: str) -> bool:

@@ -80,6 +80,9 @@ class TaCoOnline(PaCo):
 
     name: ClassVar[str] = "taco-online"
     Config: ClassVar[type] = TaCoOnlineConfig
+    # Each seed regroups P on its own, so its batch layout (the number of chunks per
+    # task) drifts from the others': seeds of different shapes cannot be one update.
+    stackable: ClassVar[bool] = False
 
     def __init__(self, *args: Any, **kwargs: Any):
         super().__init__(*args, **kwargs)

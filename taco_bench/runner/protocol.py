@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Sequence
 from typing import Any
 
 from taco_bench.atomic import atomic_write_text
@@ -42,80 +43,100 @@ from taco_bench.runner.request import (
     run_dir_for,
 )
 from taco_bench.runner.seeding import derive_seeds
-from taco_bench.runner.sources import SourcePolicy, source_policy
-from taco_bench.runner.stages import Context, evaluate_only, say, train
+from taco_bench.runner.sources import SourcePolicy, source_policies
+from taco_bench.runner.stages import Context, StageJob, evaluate_only, say, train
 from taco_bench.runner.transfer import run_transfer
 
-__all__ = ["RunRequest", "request_from_run_dir", "run_dir_for", "run_protocol"]
+__all__ = ["RunRequest", "request_from_run_dir", "run_dir_for", "run_protocol", "run_protocols"]
 
 # The fields every record shares with its stages' headers, in the record's order.
 _COMMON_FIELDS = ("schema_version", "protocol", "budget", "seed", "overrides", "overridden",
                   "versions", "git", "device")
 
 
-def _run_mtrl(ctx: Context) -> dict[str, Any]:
-    protocol = ctx.request.protocol
+def _run_mtrl(ctxs: Sequence[Context]) -> list[dict[str, Any]]:
+    first = ctxs[0]
+    protocol = first.request.protocol
     task_set = load_task_set(protocol.task_set)
-    stage = apply_to_budget(protocol.budget(ctx.request.budget), ctx.overrides).train
-    card = method_card_for(ctx.card, stage, ctx.overrides)
-    seeds = derive_seeds(ctx.request.seed, stage.num_envs)
-    agent = build_agent(card, task_spec(task_set.tasks), ctx.device, seeds.method)
+    stage = apply_to_budget(protocol.budget(first.request.budget), first.overrides).train
+    card = method_card_for(first.card, stage, first.overrides)
+    spec = task_spec(task_set.tasks)
+    agents = [build_agent(card, spec, ctx.device,
+                          derive_seeds(ctx.request.seed, stage.num_envs).method)
+              for ctx in ctxs]
     env_id, env_kwargs = task_set_id(task_set), {}
-    label = f"{ctx.request.method.name} {protocol.name} s{ctx.request.seed}"
-    if agent.learns:
-        outcome = train(ctx, agent, stage, card, ctx.run_dir, env_id, task_set.tasks,
-                        env_kwargs, "mtrl", label)
-        curve, wall = outcome.evals, outcome.wall_time
+    if agents[0].learns:
+        jobs = [StageJob(ctx, agent, card, ctx.run_dir,
+                         f"{ctx.request.method.name} {protocol.name} s{ctx.request.seed}")
+                for ctx, agent in zip(ctxs, agents)]
+        outcomes = train(jobs, stage, env_id, task_set.tasks, env_kwargs, "mtrl")
+        runs = [(outcome.evals, outcome.wall_time) for outcome in outcomes]
     else:
-        curve, wall = evaluate_only(ctx, agent, stage, env_id, task_set.tasks, env_kwargs), 0.0
-    final = curve[-1]
-    return {
-        "kind": "mtrl", "env": {"id": env_id, "tasks": list(task_set.tasks),
-                                "episode_length": stage.episode_length},
-        "stage": to_plain(stage), "method_card": card.as_dict(), "method_hash": card.hash,
-        "curve": [{"env_steps": p["env_steps"], "success": p["success"]} for p in curve],
-        "metrics": {"success": dict(final["success"]), "mean_success": final["mean_success"]},
-        "wall_time": wall,
-    }
+        runs = [(evaluate_only(ctx, agent, stage, env_id, task_set.tasks, env_kwargs), 0.0)
+                for ctx, agent in zip(ctxs, agents)]
+    bodies = []
+    for curve, wall in runs:
+        final = curve[-1]
+        bodies.append({
+            "kind": "mtrl", "env": {"id": env_id, "tasks": list(task_set.tasks),
+                                    "episode_length": stage.episode_length},
+            "stage": to_plain(stage), "method_card": card.as_dict(), "method_hash": card.hash,
+            "curve": [{"env_steps": p["env_steps"], "success": p["success"]} for p in curve],
+            "metrics": {"success": dict(final["success"]),
+                        "mean_success": final["mean_success"]},
+            "wall_time": wall,
+        })
+    return bodies
 
 
-def _source_policies(ctx: Context) -> dict[str, SourcePolicy]:
-    """Each source set's policy, trained first where absent (methods that transfer
-    from a source run only; the others start every target from scratch)."""
-    if not ctx.request.method.load().needs_source:
-        return {}
-    protocol = ctx.request.protocol
-    stage = apply_to_budget(protocol.budget(ctx.request.budget), ctx.overrides).source
-    card = method_card_for(ctx.card, stage, ctx.overrides)
-    sources: dict[str, SourcePolicy] = {}
+def _source_policies(ctxs: Sequence[Context]) -> list[dict[str, SourcePolicy]]:
+    """Each seed's policy of each source set, trained first where absent (methods that
+    transfer from a source run only; the others start every target from scratch)."""
+    if not ctxs[0].request.method.load().needs_source:
+        return [{} for _ in ctxs]
+    first = ctxs[0]
+    protocol = first.request.protocol
+    stage = apply_to_budget(protocol.budget(first.request.budget), first.overrides).source
+    card = method_card_for(first.card, stage, first.overrides)
+    sources: list[dict[str, SourcePolicy]] = [{} for _ in ctxs]
     for pair in protocol.transfers:
-        if pair.source not in sources:
-            sources[pair.source] = source_policy(ctx, load_task_set(pair.source), stage, card,
-                                                 protocol.transfer_mode)
+        if pair.source in sources[0]:
+            continue
+        policies = source_policies(ctxs, load_task_set(pair.source), stage, card,
+                                   protocol.transfer_mode)
+        for mine, policy in zip(sources, policies):
+            mine[pair.source] = policy
     return sources
 
 
-def _scratch_targets(ctx: Context) -> dict[str, dict[str, Any]] | None:
-    """SAC-scratch's targets for this protocol, budget and seed, by task: its finished
-    record, or the record of running it now. None when this run is SAC-scratch."""
-    protocol = ctx.request.protocol
+def _scratch_targets(ctxs: Sequence[Context]) -> list[dict[str, dict[str, Any]] | None]:
+    """SAC-scratch's targets for this protocol, budget and each seed, by task: its
+    finished record, or the record of running it now (the seeds that lack one, as one
+    stack when this run is one). None for each seed when this run is SAC-scratch."""
+    first = ctxs[0]
+    protocol = first.request.protocol
     scratch = protocol.scratch_method
-    if ctx.request.method.name == scratch:
-        return None
+    if first.request.method.name == scratch:
+        return [None for _ in ctxs]
     # Same target stage as this run, but its own card: the method's hyper-parameter
     # overrides are not the baseline's.
-    stage_items = target_stage_items(ctx.request.overrides,
-                                     method_fields(ctx.request.method.load()))
-    request = dataclasses.replace(ctx.request, method=get_method(scratch), source=None,
-                                  overrides=stage_items)
-    record = finished_record(request)
-    if record is None:
-        run_dir = run_dir_for(request)
-        resume = (run_dir / REQUEST_FILE).exists()
-        say(f"the transfer cost needs {scratch} (SAC-scratch) on {protocol.name} seed "
-            f"{ctx.request.seed}: {'resuming' if resume else 'running'} it in {run_dir}")
-        record = run_protocol(request, resume=resume)
-    return {target["task"]: target for target in record["targets"]}
+    stage_items = target_stage_items(first.request.overrides,
+                                     method_fields(first.request.method.load()))
+    entry = get_method(scratch)
+    requests = [dataclasses.replace(ctx.request, method=entry, source=None,
+                                    overrides=stage_items) for ctx in ctxs]
+    records = [finished_record(request) for request in requests]
+    missing = [i for i, record in enumerate(records) if record is None]
+    if missing:
+        resumes = [(run_dir_for(requests[i]) / REQUEST_FILE).exists() for i in missing]
+        for i, resume in zip(missing, resumes):
+            say(f"the transfer cost needs {scratch} (SAC-scratch) on {protocol.name} seed "
+                f"{requests[i].seed}: {'resuming' if resume else 'running'} it in "
+                f"{run_dir_for(requests[i])}")
+        done = run_protocols([requests[i] for i in missing], resumes)
+        for i, record in zip(missing, done):
+            records[i] = record
+    return [{target["task"]: target for target in record["targets"]} for record in records]
 
 
 def _claim_run_dir(request: RunRequest, resume: bool) -> dict[str, Any] | None:
@@ -143,45 +164,65 @@ def _claim_run_dir(request: RunRequest, resume: bool) -> dict[str, Any] | None:
 
 def run_protocol(request: RunRequest, resume: bool = False) -> dict[str, Any]:
     """Run (or, with ``resume``, continue) one seed; returns the result record."""
-    cls = request.method.load()
-    overrides = parse_overrides(request.overrides, method_fields(cls))
-    card = request.method.card()
-    device = resolve_device(request.device)
-    finished = _claim_run_dir(request, resume)
-    if finished is not None:
-        _report(finished)
-        return finished
-    run_dir = run_dir_for(request)
-    ctx = Context(request, card, overrides, device, run_dir,
-                  compile=compile_mode(request, device))
-    ctx.common = {
-        "schema_version": SCHEMA_VERSION,
-        "protocol": {"name": request.protocol.name, "version": request.protocol.version,
-                     "hash": request.protocol.hash},
-        "budget": request.budget, "seed": request.seed, "overrides": overrides.as_dict(),
-        "overridden": bool(overrides), "versions": package_versions(), "git": git_state(),
-        "device": device_description(device),
-        "task_descriptions": {"card": task_descriptions_card().name,
-                              "hash": task_descriptions_card().hash},
-        # How the run was executed: speed only, never its numbers (submit accepts it).
-        "execution": {"compile": ctx.compile},
-    }
-    if request.protocol.kind == "mtrl":
-        body = _run_mtrl(ctx)
-    else:
-        sources = _source_policies(ctx)
-        body = run_transfer(ctx, sources, _scratch_targets(ctx))
-    record = {
-        **{k: ctx.common[k] for k in (*_COMMON_FIELDS, "task_descriptions", "execution")},
-        "method": {"name": request.method.name, "hash": body.pop("method_hash"),
-                   "distribution": request.method.distribution,
-                   "card": body.pop("method_card")},
-        "created": now_iso(),
-        **body,
-    }
-    write_record(run_dir / RESULT_FILE, record)
-    _report(record)
-    return record
+    return run_protocols([request], [resume])[0]
+
+
+def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool = False
+                  ) -> list[dict[str, Any]]:
+    """Run (or continue) seeds of one method, protocol and budget as one stack (a
+    single request: a lone run); returns each seed's result record. Every seed's
+    folder, files and record are those of a lone run of it, plus ``execution.stacked``."""
+    resumes = [resume] * len(requests) if isinstance(resume, bool) else list(resume)
+    first = requests[0]
+    cls = first.method.load()
+    overrides = parse_overrides(first.overrides, method_fields(cls))
+    card = first.method.card()
+    device = resolve_device(first.device)
+    records: list[dict[str, Any] | None] = [None] * len(requests)
+    ctxs = []
+    for i, (request, again) in enumerate(zip(requests, resumes)):
+        finished = _claim_run_dir(request, again)
+        if finished is not None:
+            _report(finished)
+            records[i] = finished
+            continue
+        ctx = Context(request, card, overrides, device, run_dir_for(request),
+                      compile=compile_mode(request, device))
+        ctx.common = {
+            "schema_version": SCHEMA_VERSION,
+            "protocol": {"name": request.protocol.name, "version": request.protocol.version,
+                         "hash": request.protocol.hash},
+            "budget": request.budget, "seed": request.seed, "overrides": overrides.as_dict(),
+            "overridden": bool(overrides), "versions": package_versions(), "git": git_state(),
+            "device": device_description(device),
+            "task_descriptions": {"card": task_descriptions_card().name,
+                                  "hash": task_descriptions_card().hash},
+            # How the run was executed: speed only, never its numbers (submit accepts it).
+            "execution": {"compile": ctx.compile,
+                          "stacked": len(requests) if len(requests) > 1 else None},
+        }
+        ctxs.append((i, ctx))
+    if ctxs:
+        group = [ctx for _, ctx in ctxs]
+        if first.protocol.kind == "mtrl":
+            bodies = _run_mtrl(group)
+        else:
+            sources = _source_policies(group)
+            bodies = run_transfer(group, sources, _scratch_targets(group))
+        for (i, ctx), body in zip(ctxs, bodies):
+            record = {
+                **{k: ctx.common[k] for k in (*_COMMON_FIELDS, "task_descriptions",
+                                              "execution")},
+                "method": {"name": ctx.request.method.name, "hash": body.pop("method_hash"),
+                           "distribution": ctx.request.method.distribution,
+                           "card": body.pop("method_card")},
+                "created": now_iso(),
+                **body,
+            }
+            write_record(ctx.run_dir / RESULT_FILE, record)
+            _report(record)
+            records[i] = record
+    return records
 
 
 def _report(record: dict[str, Any]) -> None:

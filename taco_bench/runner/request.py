@@ -49,6 +49,7 @@ class RunRequest:
     overrides: tuple[str, ...] = ()  # the --set items, as typed
     source: Path | None = None  # transfer: an existing MTRL run to transfer from
     compile: CompileMode | None = None  # --compile: speed only, never results
+    stack: tuple[int, ...] = ()  # --stack: the seeds trained with this one (itself included)
 
     def as_dict(self) -> dict[str, Any]:
         return {"method": self.method.name, "protocol": self.protocol.name,
@@ -56,7 +57,7 @@ class RunRequest:
                 "device": self.device, "vector_mode": self.vector_mode,
                 "overrides": list(self.overrides),
                 "source": None if self.source is None else str(self.source),
-                "compile": self.compile}
+                "compile": self.compile, "stack": list(self.stack)}
 
 
 def run_dir_for(request: RunRequest) -> Path:
@@ -114,7 +115,16 @@ def request_from_run_dir(run_dir: Path) -> RunRequest:
         overrides=tuple(saved["overrides"]),
         source=None if saved["source"] is None else Path(saved["source"]),
         compile=saved.get("compile"),  # absent in run folders made before --compile
+        stack=tuple(saved.get("stack", ())),
     )
+
+
+def stack_requests(request: RunRequest) -> list[RunRequest]:
+    """The requests of every seed stacked with ``request`` (it alone when it is lone),
+    for ``--resume`` of one seed's folder: a stack continues as the stack it was."""
+    if len(request.stack) < 2:
+        return [request]
+    return [dataclasses.replace(request, seed=seed) for seed in request.stack]
 
 
 def resolve_device(name: str) -> torch.device:

@@ -5,11 +5,12 @@ first when absent (or resumed when it was stopped); ``--source RUN_DIR`` names a
 existing one instead. A source run is keyed by the method card, the task set and
 the stage it trained with, so transfer protocols that share a source
 (transfer-mt10 and transfer-12) share its run, and a changed card never reuses a
-stale one.
+stale one. The seeds of a stacked run train their missing source runs as one stack.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,7 @@ from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.checkpoint import load_checkpoint
 from taco_bench.runner.request import REQUEST_FILE, RunDirError
 from taco_bench.runner.seeding import derive_seeds
-from taco_bench.runner.stages import Context, say, train
+from taco_bench.runner.stages import Context, StageJob, say, train
 from taco_bench.runner.train import BEST, CHECKPOINT
 
 
@@ -44,32 +45,40 @@ def source_dir(ctx: Context, source_set: TaskSetCard, stage: Stage, card: Method
             / source_set.name / ctx.request.budget / f"seed-{ctx.request.seed}-{key}")
 
 
-def source_policy(ctx: Context, source_set: TaskSetCard, stage: Stage, card: MethodCard,
-                  mode: str) -> SourcePolicy:
-    """The best policy of the method's MTRL run on ``source_set`` under ``stage``,
-    trained (or finished) first if need be; ``--source`` names the run instead."""
-    if ctx.request.source is not None:
-        return _given_source(Path(ctx.request.source), source_set, mode)
-    folder = source_dir(ctx, source_set, stage, card)
-    finished = False
-    if (folder / CHECKPOINT).exists():
-        finished = load_checkpoint(folder / CHECKPOINT).get("finished", False)
-    if not finished:
+def _finished(folder: Path) -> bool:
+    return (folder / CHECKPOINT).exists() and load_checkpoint(folder / CHECKPOINT).get(
+        "finished", False)
+
+
+def source_policies(ctxs: Sequence[Context], source_set: TaskSetCard, stage: Stage,
+                    card: MethodCard, mode: str) -> list[SourcePolicy]:
+    """Each seed's best policy of the method's MTRL run on ``source_set`` under
+    ``stage``, trained (or finished) first where need be; ``--source`` names the run."""
+    given = [ctx.request.source for ctx in ctxs]
+    if given[0] is not None:
+        return [_given_source(Path(folder), source_set, mode) for folder in given]
+    folders = [source_dir(ctx, source_set, stage, card) for ctx in ctxs]
+    jobs = []
+    for ctx, folder in zip(ctxs, folders):
+        if _finished(folder):
+            continue
         verb = "resuming" if (folder / CHECKPOINT).exists() else "training it first"
         say(f"no finished source policy of {ctx.request.method.name} on {source_set.name} "
             f"in {folder}: {verb} (MTRL, {stage.total_env_steps} env steps)")
         seeds = derive_seeds(ctx.request.seed, stage.num_envs)
         agent = build_agent(card, task_spec(source_set.tasks), ctx.device, seeds.method)
-        train(ctx, agent, stage, card, folder, task_set_id(source_set), source_set.tasks,
-              {}, "source", f"source {source_set.name} s{ctx.request.seed}")
-    return _best_of(folder, source_set, mode)
+        jobs.append(StageJob(ctx, agent, card, folder,
+                             f"source {source_set.name} s{ctx.request.seed}"))
+    if jobs:
+        train(jobs, stage, task_set_id(source_set), source_set.tasks, {}, "source")
+    return [_best_of(folder, source_set, mode) for folder in folders]
 
 
 def _given_source(folder: Path, source_set: TaskSetCard, mode: str) -> SourcePolicy:
     """``--source RUN_DIR``: a finished MTRL run of this method on the pair's source set."""
     if not (folder / CHECKPOINT).exists():
         raise RunDirError(f"--source {folder} holds no MTRL run ({CHECKPOINT} missing)")
-    if not load_checkpoint(folder / CHECKPOINT).get("finished", False):
+    if not _finished(folder):
         if (folder / REQUEST_FILE).exists():
             how = f"resume it first: python -m taco_bench.evaluate --resume {folder}"
         else:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,12 +21,14 @@ from taco_bench.cards.methods import MethodCard
 from taco_bench.cards.overrides import Overrides
 from taco_bench.cards.protocols import Stage
 from taco_bench.cards.schema import content_hash, to_plain
+from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import make_vector_env
 from taco_bench.methods.base import Method
 from taco_bench.runner.evaluation import evaluate, evaluation_goals
 from taco_bench.runner.policy import agent_policy
 from taco_bench.runner.request import RunRequest
 from taco_bench.runner.seeding import derive_seeds
+from taco_bench.runner.stacked import StackedStages, reconcile_pending
 from taco_bench.runner.train import CHECKPOINT, METRICS, StageOutcome, StageRun, train_stage
 
 
@@ -82,27 +85,55 @@ class CompileWarning(UserWarning):
     """--compile was asked for a method that cannot compile its update."""
 
 
-def train(ctx: Context, agent: Method, stage: Stage, card: MethodCard, stage_dir: Path,
-          env_id: str, tasks: tuple[str, ...], env_kwargs: dict, role: str, label: str,
-          threshold: float | None = None, stop_when_reached: bool = False) -> StageOutcome:
-    compile_agent(ctx, agent)
-    seeds = derive_seeds(ctx.request.seed, stage.num_envs)
-    header = ctx.header(stage, card, env_id, env_kwargs, role)
-    run = StageRun(agent=agent, env_id=env_id, tasks=tasks, stage=stage, seeds=seeds,
-                   run_dir=stage_dir, device=ctx.device,
-                   vector_mode=ctx.request.vector_mode, header=header,
-                   env_kwargs=env_kwargs, task_probs=env_probs(agent, env_kwargs, len(tasks)),
-                   success_threshold=threshold, stop_when_reached=stop_when_reached,
-                   label=label)
-    with stage_lock(stage_dir):  # e.g. two transfer protocols sharing one source run
-        resume = (stage_dir / CHECKPOINT).exists()
-        if not resume and (stage_dir / METRICS).exists():
-            # Started but killed before its first checkpoint: nothing to continue from.
-            stale = stage_dir / f"{METRICS}.abandoned"
-            (stage_dir / METRICS).replace(stale)
-            say(f"{stage_dir}: no checkpoint was written before the stop; restarting the "
-                f"stage (its partial metrics are kept as {stale.name})")
-        return train_stage(run, resume=resume)
+@dataclass
+class StageJob:
+    """One seed's share of a stage: its run, its agent and card, and its folder."""
+
+    ctx: Context
+    agent: Method
+    card: MethodCard
+    stage_dir: Path
+    label: str
+
+
+def train(jobs: Sequence[StageJob], stage: Stage, env_id: str, tasks: tuple[str, ...],
+          env_kwargs: dict, role: str, threshold: float | None = None,
+          stop_when_reached: bool = False) -> list[StageOutcome]:
+    """Train one stage for each job's seed: a lone stage for one job, and for several
+    (``--stack``) their stages in lockstep with one stacked update."""
+    runs = []
+    for index, job in enumerate(jobs):
+        ctx = job.ctx
+        runs.append(StageRun(
+            agent=job.agent, env_id=env_id, tasks=tasks, stage=stage,
+            seeds=derive_seeds(ctx.request.seed, stage.num_envs), run_dir=job.stage_dir,
+            device=ctx.device, vector_mode=ctx.request.vector_mode,
+            header=ctx.header(stage, job.card, env_id, env_kwargs, role),
+            env_kwargs=env_kwargs, task_probs=env_probs(job.agent, env_kwargs, len(tasks)),
+            success_threshold=threshold, stop_when_reached=stop_when_reached,
+            label=job.label, env_cores=stack_cores(len(jobs), index)))
+    with contextlib.ExitStack() as held:
+        for job in jobs:  # e.g. two transfer protocols sharing one source run
+            held.enter_context(stage_lock(job.stage_dir))
+        reconcile_pending([job.stage_dir for job in jobs])
+        resumes = [_resumable(job.stage_dir) for job in jobs]
+        if len(jobs) == 1:
+            compile_agent(jobs[0].ctx, jobs[0].agent)
+            return [train_stage(runs[0], resume=resumes[0])]
+        return StackedStages(runs, jobs[0].ctx.compile).run(resumes)
+
+
+def _resumable(stage_dir: Path) -> bool:
+    """Whether the stage has a checkpoint to resume from (else it starts afresh)."""
+    if (stage_dir / CHECKPOINT).exists():
+        return True
+    if (stage_dir / METRICS).exists():
+        # Started but killed before its first checkpoint: nothing to continue from.
+        stale = stage_dir / f"{METRICS}.abandoned"
+        (stage_dir / METRICS).replace(stale)
+        say(f"{stage_dir}: no checkpoint was written before the stop; restarting the "
+            f"stage (its partial metrics are kept as {stale.name})")
+    return False
 
 
 @contextlib.contextmanager

@@ -29,6 +29,7 @@ import torch
 
 from taco_bench.cards.protocols import Stage
 from taco_bench.envs import episodes
+from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import VectorMode, make_vector_env
 from taco_bench.methods.base import Method
 from taco_bench.runner.allocator import keep_freed_memory
@@ -75,6 +76,9 @@ class StageRun:
     # its threshold is finished short of its budget and must stay finished.
     continue_finished: bool = False
     collect_only: bool = False  # act, step and store, never update (the collect bench)
+    # The cores of the env workers (one each); None: a lone run's share of the machine,
+    # every usable core but the learner's (envs/cores.py)
+    env_cores: Sequence[int] | None = None
 
 
 @dataclass
@@ -135,6 +139,7 @@ class StageLoop:
         self.eval_policy = agent_policy(self.agent, run.device, deterministic=True)
         self.pending: tuple | None = None  # the last step's transitions, not yet stored
         self.window = TrainWindow(run.tasks, 0)
+        self.checkpoint_name = CHECKPOINT  # a stack writes its rounds aside first
 
     # -- helpers ------------------------------------------------------------------------
     def set_probs(self, probs: Sequence[float] | None) -> None:
@@ -147,6 +152,9 @@ class StageLoop:
 
     def _make_envs(self, autoreset):
         kwargs = dict(self.run.env_kwargs, info_keys=INFO_KEYS)
+        if self.run.vector_mode == "async":
+            cores = self.run.env_cores
+            kwargs["cores"] = stack_cores(1, 0) if cores is None else cores
         return make_vector_env(self.run.env_id, self.num_envs, mode=self.run.vector_mode,
                                episode_length=self.stage.episode_length,
                                goal_seed=self.run.seeds.goal_seed, autoreset=autoreset,
@@ -208,7 +216,7 @@ class StageLoop:
             "env_rngs": episodes.rng_states(self.envs),
             "fingerprint": self.run.header.get("fingerprint"),
         }
-        save_checkpoint(self.run.run_dir / CHECKPOINT, state)
+        save_checkpoint(self.run.run_dir / self.checkpoint_name, state)
 
     def restore(self) -> tuple[np.ndarray, np.ndarray]:
         state = load_checkpoint(self.run.run_dir / CHECKPOINT)

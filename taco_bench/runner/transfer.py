@@ -10,11 +10,12 @@ record exist first and hands them in.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from taco_bench.cards.methods import MethodCard
 from taco_bench.cards.overrides import apply_to_budget, method_card_for
+from taco_bench.cards.protocols import Stage
 from taco_bench.cards.schema import to_plain
 from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
 from taco_bench.envs.registration import single_task_id
@@ -23,7 +24,7 @@ from taco_bench.metrics import seed_transfer_costs
 from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.seeding import derive_seeds
 from taco_bench.runner.sources import SourcePolicy
-from taco_bench.runner.stages import Context, evaluate_only, index_kwargs, train
+from taco_bench.runner.stages import Context, StageJob, evaluate_only, index_kwargs, train
 
 
 def _target_agent(ctx: Context, card: MethodCard, task: str, source: SourcePolicy | None,
@@ -34,54 +35,71 @@ def _target_agent(ctx: Context, card: MethodCard, task: str, source: SourcePolic
     return build_agent(card, spec, ctx.device, seed, source=source.source)
 
 
-def run_transfer(ctx: Context, sources: Mapping[str, SourcePolicy],
-                 scratch_targets: Mapping[str, dict[str, Any]] | None) -> dict[str, Any]:
-    """The transfer record's body. ``sources``: each pair's source policy by source
-    set (empty for methods that start from scratch); ``scratch_targets``: SAC-scratch's
-    targets by task (None when this run is SAC-scratch itself)."""
-    protocol = ctx.request.protocol
-    budget = apply_to_budget(protocol.budget(ctx.request.budget), ctx.overrides)
+def run_transfer(ctxs: Sequence[Context], sources: Sequence[Mapping[str, SourcePolicy]],
+                 scratch_targets: Sequence[Mapping[str, dict[str, Any]] | None]
+                 ) -> list[dict[str, Any]]:
+    """The transfer record's body of each seed (one, or a stack). ``sources[i]``: seed
+    i's source policy by source set (empty for methods that start from scratch);
+    ``scratch_targets[i]``: SAC-scratch's targets by task (None for SAC-scratch)."""
+    first = ctxs[0]
+    protocol = first.request.protocol
+    budget = apply_to_budget(protocol.budget(first.request.budget), first.overrides)
     stage = budget.train
-    card = method_card_for(ctx.card, stage, ctx.overrides)
-    seeds = derive_seeds(ctx.request.seed, stage.num_envs)
+    card = method_card_for(first.card, stage, first.overrides)
     finetune = protocol.transfer_mode == "finetune"
-    targets, wall = [], 0.0
+    targets: list[list[dict[str, Any]]] = [[] for _ in ctxs]
+    walls = [0.0 for _ in ctxs]
     for pair in protocol.transfers:
-        source = sources.get(pair.source)
         for task in load_task_set(pair.targets).tasks[: budget.max_targets]:
-            agent = _target_agent(ctx, card, task, source, seeds.method)
-            index = agent.spec.task_names.index(task)
+            pair_sources = [mine.get(pair.source) for mine in sources]
+            agents = [_target_agent(ctx, card, task, source,
+                                    derive_seeds(ctx.request.seed, stage.num_envs).method)
+                      for ctx, source in zip(ctxs, pair_sources)]
+            index = agents[0].spec.task_names.index(task)
             env_id = single_task_id(task)
-            env_kwargs = index_kwargs((task,), [index], agent.spec.num_tasks)
-            if agent.learns:
-                outcome = train(ctx, agent, stage, card, ctx.run_dir / task, env_id, (task,),
-                                env_kwargs, "target", f"{pair.source}->{task} "
-                                f"s{ctx.request.seed}", threshold=protocol.success_threshold,
-                                stop_when_reached=finetune)
-                curve, reached_at = outcome.evals, outcome.reached_at
-                wall += outcome.wall_time
+            env_kwargs = index_kwargs((task,), [index], agents[0].spec.num_tasks)
+            if agents[0].learns:
+                jobs = [StageJob(ctx, agent, card, ctx.run_dir / task,
+                                 f"{pair.source}->{task} s{ctx.request.seed}")
+                        for ctx, agent in zip(ctxs, agents)]
+                outcomes = train(jobs, stage, env_id, (task,), env_kwargs, "target",
+                                 threshold=protocol.success_threshold,
+                                 stop_when_reached=finetune)
+                curves = [outcome.evals for outcome in outcomes]
+                reached = [outcome.reached_at for outcome in outcomes]
+                walls = [wall + outcome.wall_time for wall, outcome in zip(walls, outcomes)]
             else:
-                curve = evaluate_only(ctx, agent, stage, env_id, (task,), env_kwargs)
-                reached_at = 0 if curve[-1]["mean_success"] >= protocol.success_threshold else None
-            target = {
-                "task": task, "source": pair.source, "reached": reached_at is not None,
-                "n": reached_at, "step_cap": stage.total_env_steps,
-                "final_success": curve[-1]["mean_success"],
-                "env": {"id": env_id, "kwargs": env_kwargs,
-                        "episode_length": stage.episode_length},
-                "curve": [{"env_steps": p["env_steps"], "success": p["success"]}
-                          for p in curve],
-                "source_run": None if source is None else source.info,
-            }
-            if scratch_targets is not None and task in scratch_targets:
-                base = scratch_targets[task]
-                cost, relative = seed_transfer_costs(reached_at, base["n"])
-                target.update(scratch={"n": base["n"], "reached": base["reached"]},
-                              transfer_cost=cost, relative_transfer_cost=relative)
-            targets.append(target)
-    return {"kind": "transfer", "stage": to_plain(stage), "source_stage": (
+                curves = [evaluate_only(ctx, agent, stage, env_id, (task,), env_kwargs)
+                          for ctx, agent in zip(ctxs, agents)]
+                reached = [0 if curve[-1]["mean_success"] >= protocol.success_threshold
+                           else None for curve in curves]
+            for i, (curve, reached_at) in enumerate(zip(curves, reached)):
+                targets[i].append(_target_record(
+                    task, pair.source, curve, reached_at, stage, env_id, env_kwargs,
+                    pair_sources[i], scratch_targets[i]))
+    return [{"kind": "transfer", "stage": to_plain(stage), "source_stage": (
         None if budget.source is None else to_plain(budget.source)),
         "method_card": card.as_dict(), "method_hash": card.hash,
         "transfer_mode": protocol.transfer_mode,
-        "success_threshold": protocol.success_threshold, "targets": targets,
-        "wall_time": wall}
+        "success_threshold": protocol.success_threshold, "targets": seed_targets,
+        "wall_time": wall} for seed_targets, wall in zip(targets, walls)]
+
+
+def _target_record(task: str, source_set: str, curve: list[dict[str, Any]],
+                   reached_at: int | None, stage: Stage, env_id: str, env_kwargs: dict,
+                   source: SourcePolicy | None,
+                   scratch: Mapping[str, dict[str, Any]] | None) -> dict[str, Any]:
+    target = {
+        "task": task, "source": source_set, "reached": reached_at is not None,
+        "n": reached_at, "step_cap": stage.total_env_steps,
+        "final_success": curve[-1]["mean_success"],
+        "env": {"id": env_id, "kwargs": env_kwargs, "episode_length": stage.episode_length},
+        "curve": [{"env_steps": p["env_steps"], "success": p["success"]} for p in curve],
+        "source_run": None if source is None else source.info,
+    }
+    if scratch is not None and task in scratch:
+        base = scratch[task]
+        cost, relative = seed_transfer_costs(reached_at, base["n"])
+        target.update(scratch={"n": base["n"], "reached": base["reached"]},
+                      transfer_cost=cost, relative_transfer_cost=relative)
+    return target

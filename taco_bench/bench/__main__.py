@@ -8,6 +8,7 @@ import os
 import sys
 
 from taco_bench import bench
+from taco_bench.bench.accel import bench_accel
 from taco_bench.bench.envs import bench_single_env, bench_vector_env
 from taco_bench.bench.learn import evaluate_learned, learn_mtrl, learn_single_task
 from taco_bench.bench.loop import bench_collection
@@ -19,7 +20,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", nargs="*", default=["env"],
                         choices=["env", "update", "paco-cost", "collect", "learn",
-                                 "learn-mtrl", "eval-learned"],
+                                 "learn-mtrl", "eval-learned", "accel"],
                         help="which figures to measure")
     parser.add_argument("--methods", default="mtsac,mhsac", help="methods for 'update'")
     parser.add_argument("--device", default="cpu")
@@ -35,6 +36,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=50_000, help="env steps for 'learn'")
     parser.add_argument("--out", default="runs/bench", help="run folders for 'learn'")
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--compile", default=None, metavar="MODE",
+                        help="'learn': compile the update (torch.compile's mode, e.g. default)")
+    parser.add_argument("--stacks", default="1,10", help="stack sizes for 'accel'")
+    parser.add_argument("--modes", default="eager,compiled,graph",
+                        help="update modes for 'accel' (graph: CUDA only)")
+    parser.add_argument("--real-steps", type=int, default=60_000,
+                        help="'accel': env steps a seed of the short real run (0: none)")
+    parser.add_argument("--real-stack", type=int, default=10,
+                        help="'accel': seeds stacked in the short real run")
     parser.add_argument("--json", default=None, help="also write the figures to this file")
     args = parser.parse_args(argv)
     figures: dict[str, dict] = {}
@@ -59,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     if "learn" in args.what:
         for seed in (int(x) for x in args.seeds.split(",")):
             key = f"learn_{args.task}_seed{seed}"
-            figures[key] = learn_single_task(args.task, seed, args.steps, args.out)
+            figures[key] = learn_single_task(args.task, seed, args.steps, args.out,
+                                             compile_mode=args.compile)
             print(json.dumps(figures[key]), flush=True)
     if "learn-mtrl" in args.what:
         for seed in (int(x) for x in args.seeds.split(",")):
@@ -73,6 +84,11 @@ def main(argv: list[str] | None = None) -> int:
             figures[key] = evaluate_learned(args.method, args.task_set, seed, args.out,
                                             args.goals, args.untrained)
             print(json.dumps(figures[key]), flush=True)
+    if "accel" in args.what:
+        os.makedirs(args.out, exist_ok=True)
+        figures["accel"] = bench_accel(
+            args.device, args.methods.split(","), [int(s) for s in args.stacks.split(",")],
+            args.modes.split(","), args.real_steps, args.real_stack, args.out, args.json)
     if args.json:
         with open(args.json, "w") as handle:
             json.dump(figures, handle, indent=2)

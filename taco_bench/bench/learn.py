@@ -6,7 +6,8 @@ from taco_bench.bench.envs import EPISODE
 
 
 def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size: int = 256,
-                      eval_interval: int = 2500, vector_mode: str = "async") -> dict:
+                      eval_interval: int = 2500, vector_mode: str = "async",
+                      compile_mode: str | None = None) -> dict:
     """SAC-core check: ``sac`` on one task, 1 env, one update per env step.
 
     Independent of any protocol's scale: if SAC itself is right, reach is solved
@@ -30,15 +31,19 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
     seeds = derive_seeds(seed, 1)
     device = torch.device("cpu")
     agent = build_agent(card, task_spec((task,)), device, seeds.method)
+    if compile_mode is not None:
+        agent.compile_update(compile_mode)
+    suffix = "" if compile_mode is None else f"-compiled-{compile_mode}"
     run = StageRun(agent=agent, env_id=single_task_id(task), tasks=(task,), stage=stage,
-                   seeds=seeds, run_dir=Path(out) / f"sac-{task}-seed{seed}", device=device,
+                   seeds=seeds, run_dir=Path(out) / f"sac-{task}-seed{seed}{suffix}",
+                   device=device,
                    vector_mode=vector_mode, header={"bench": "learn", "seed": seed},
                    success_threshold=0.9, stop_when_reached=True,
                    label=f"sac {task} s{seed}")
     outcome = train_stage(run)
     curve = [(e["env_steps"], e["mean_success"]) for e in outcome.evals]
     return {"task": task, "seed": seed, "steps_to_0.9": outcome.reached_at, "curve": curve,
-            "wall_time_s": outcome.wall_time}
+            "wall_time_s": outcome.wall_time, "compile": compile_mode}
 
 
 def _mtrl_agent(method: str, task_set: str, seed: int, stage):

@@ -51,7 +51,7 @@ def replay_matmuls(calls: list[tuple], device) -> Callable[[], None]:
 
 
 def _agent_and_batch(method: str, batch_size: int, width: int, num_tasks: int,
-                     device, **config: object):
+                     device, seed: int = 0, **config: object):
     """``method``'s agent at the given shapes, and one MT-style batch for it."""
     from taco_bench.envs.task_set_env import ACTION_DIM, OBS_DIM
     from taco_bench.methods.base import TaskSpec
@@ -65,9 +65,9 @@ def _agent_and_batch(method: str, batch_size: int, width: int, num_tasks: int,
     card = get_method(method).card().with_config(
         {"batch_size": batch_size, "hidden_sizes": (width,) * 3, **config}, "bench")
     spec = TaskSpec(OBS_DIM, ACTION_DIM, tuple(f"task{i}" for i in range(num_tasks)))
-    agent = build_agent(card, spec, device, 0)
-    replay = ReplayBuffer(20_000, OBS_DIM, ACTION_DIM, num_tasks, device, 0)
-    rng = np.random.default_rng(0)
+    agent = build_agent(card, spec, device, seed)
+    replay = ReplayBuffer(20_000, OBS_DIM, ACTION_DIM, num_tasks, device, seed)
+    rng = np.random.default_rng(seed)
     for _ in range(200):
         replay.add(rng.normal(size=(100, OBS_DIM)), rng.uniform(-1, 1, (100, ACTION_DIM)),
                    rng.normal(size=100), rng.normal(size=(100, OBS_DIM)), np.zeros(100),

@@ -40,3 +40,24 @@ class Progress:
 
     def close(self) -> None:
         self.bar.close()
+
+
+class SeedProgress:
+    """One seed's view of a stack's bar: the bar counts every seed's env steps, and
+    shows the mean of the seeds' last evaluations."""
+
+    def __init__(self, bar: Progress, seed: int, successes: dict[int, float]):
+        self.bar, self.seed, self.successes = bar, seed, successes
+
+    def resume_at(self, env_steps: int) -> None:
+        self.bar.bar.update(env_steps)
+
+    def advance(self, env_steps: int, updates: int) -> None:
+        self.bar.advance(env_steps, updates)
+
+    def update_success(self, success: float) -> None:
+        self.successes[self.seed] = success
+        self.bar.update_success(sum(self.successes.values()) / len(self.successes))
+
+    def close(self) -> None:
+        """The stack closes its bar."""

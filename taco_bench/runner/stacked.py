@@ -22,6 +22,7 @@ from pathlib import Path
 
 from taco_bench.methods.base import Method
 from taco_bench.runner.checkpoint import load_checkpoint
+from taco_bench.runner.progress import Progress, SeedProgress
 from taco_bench.runner.train import CHECKPOINT, StageLoop, StageOutcome, StageRun
 
 PENDING = CHECKPOINT + ".pending"
@@ -67,8 +68,14 @@ class StackedStages:
         if compile_mode is not None:
             self.learner.compile_update(compile_mode)
         self.loops = [StageLoop(run) for run in runs]
-        for loop in self.loops:
+        labels = [run.label for run in runs]
+        self.progress = Progress(sum(run.stage.total_env_steps for run in runs),
+                                 f"{labels[0]} .. {labels[-1]} (stack of {len(runs)})")
+        successes: dict[int, float] = {}
+        for seed, loop in enumerate(self.loops):
             loop.checkpoint_name = PENDING  # renamed by _commit once the round is written
+            loop.make_progress = (lambda seed=seed: SeedProgress(self.progress, seed,
+                                                                 successes))
 
     def run(self, resumes: Sequence[bool]) -> list[StageOutcome]:
         opened = []
@@ -94,6 +101,7 @@ class StackedStages:
         finally:
             for loop in opened:
                 loop.close()
+            self.progress.close()
         return [loop.outcome() for loop in self.loops]
 
     def _learn(self, updates: int) -> None:

@@ -291,7 +291,7 @@ class StageLoop:
         prebuild = self.run.prebuild_envs
         if prebuild or (prebuild is None and episodes_per_env >= 10 * len(self.run.tasks)):
             episodes.build_task_envs(self.envs)
-        self.progress = Progress(self.stage.total_env_steps, self.run.label)
+        self.progress = self.make_progress()
         self.asynchronous = hasattr(self.envs, "step_async")
         self.episode_success = np.zeros(self.num_envs, dtype=bool)
         self.stopped = False  # reached the threshold, and told to stop there
@@ -304,6 +304,10 @@ class StageLoop:
             obs, info = self.envs.reset(seed=list(self.run.seeds.env_seeds))
             self.obs, self.task_ids = obs, np.asarray(info["task_index"])
             self.evaluate(0)
+
+    def make_progress(self):
+        """The stage's progress bar (a stack gives each of its loops a share of one)."""
+        return Progress(self.stage.total_env_steps, self.run.label)
 
     def running(self) -> bool:
         """Whether the stage has vector steps left (and was not stopped or finished)."""

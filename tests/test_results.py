@@ -154,6 +154,16 @@ def test_a_complete_submission_is_accepted(tmp_path, smoke_records):
     leaderboard.render(results)  # and the leaderboard takes them
 
 
+def test_compiled_and_stacked_records_are_accepted(tmp_path, smoke_records):
+    """--compile and --stack change speed, not numbers: unlike --set, submit takes them."""
+    runs = tmp_path / "runs"
+    for seed in range(10):
+        record = as_full(smoke_records["mtrl-mt10"], seed, "mtsac", 0.5)
+        record["execution"] = {"compile": "reduce-overhead", "stacked": 10}
+        write(runs, record)
+    assert submit.main([str(runs), "--results", str(tmp_path / "results")]) == 0
+
+
 def test_one_bad_record_refuses_everything(tmp_path, smoke_records, capsys):
     runs = full_run_dir(tmp_path / "runs", smoke_records)
     bad = as_full(smoke_records["mtrl-mt10"], 3, "mtsac", 0.5)

@@ -171,6 +171,17 @@ def test_stacked_seeds_reproduce_lone_seeds_and_write_lone_files(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_stack_gives_the_same_numbers_with_sync_and_async_envs(tmp_path):
+    common = ["--method", "mhsac", "--protocol", "mtrl", "--budget", "smoke", "--seeds",
+              "0-1", "--stack"]
+    assert evaluate_main([*common, "--vector-mode", "sync", "--out", str(tmp_path / "s")]) == 0
+    assert evaluate_main([*common, "--out", str(tmp_path / "a")]) == 0  # async: workers
+    for seed in (0, 1):
+        assert comparable(run_dir(tmp_path / "s", seed, "mhsac")) == comparable(
+            run_dir(tmp_path / "a", seed, "mhsac"))
+
+
+@pytest.mark.slow
 def test_a_transfer_protocol_stacks(tmp_path, capsys):
     common = ["--method", "paco", "--protocol", "transfer-mt10", "--budget", "smoke",
               "--seeds", "0-1", "--vector-mode", "sync"]

@@ -12,7 +12,11 @@ baseline timed in the same process, interleaved round by round (medians reported
   a whole training loop vs the sum of its parts;
 * ``learn``: the SAC-core learning check (``sac`` on one task, 1 env);
 * ``learn-mtrl``: a reduced-budget MTRL run at the protocol's scale, and
-  ``eval-learned``: its final policy on all 50 goals of every task.
+  ``eval-learned``: its final policy on all 50 goals of every task;
+* ``accel``: on any device, the update eager / compiled / graph-replayed for one seed
+  and for S stacked, the vector step of S x 10 envs, the full mtrl-mt10 protocol's
+  wall clock projected from them, and a short real run beside its projection;
+  ``accel-ratios``: compiled over eager, and 2 stacked seeds over two lone updates.
 
 Benchmarks are numbers for notes and issues; nothing here passes or fails.
 """

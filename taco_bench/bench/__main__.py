@@ -8,7 +8,7 @@ import os
 import sys
 
 from taco_bench import bench
-from taco_bench.bench.accel import bench_accel
+from taco_bench.bench.accel import bench_accel, bench_ratios
 from taco_bench.bench.envs import bench_single_env, bench_vector_env
 from taco_bench.bench.learn import evaluate_learned, learn_mtrl, learn_single_task
 from taco_bench.bench.loop import bench_collection
@@ -20,7 +20,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", nargs="*", default=["env"],
                         choices=["env", "update", "paco-cost", "collect", "learn",
-                                 "learn-mtrl", "eval-learned", "accel"],
+                                 "learn-mtrl", "eval-learned", "accel", "accel-ratios"],
                         help="which figures to measure")
     parser.add_argument("--methods", default="mtsac,mhsac", help="methods for 'update'")
     parser.add_argument("--device", default="cpu")
@@ -89,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
         figures["accel"] = bench_accel(
             args.device, args.methods.split(","), [int(s) for s in args.stacks.split(",")],
             args.modes.split(","), args.real_steps, args.real_stack, args.out, args.json)
+    if "accel-ratios" in args.what:
+        figures["accel_ratios"] = bench_ratios(args.methods.split(","), args.device)
     if args.json:
         with open(args.json, "w") as handle:
             json.dump(figures, handle, indent=2)

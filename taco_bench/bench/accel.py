@@ -306,3 +306,39 @@ def table(figures: dict[str, Any], modes: list[str]) -> str:
                      f"(projected {r['projected_env_steps_per_s']:.0f}), {r['wall_s']:.0f} s "
                      "wall")
     return "\n".join(lines)
+
+
+def bench_ratios(methods: list[str], device_name: str, rounds: int = 8) -> dict[str, Any]:
+    """Per method, interleaved round by round on one device (a shared machine's speed
+    drifts; medians of per-round ratios do not): the compiled update's time over the
+    eager one's, and the throughput of 2 stacked seeds over two lone updates."""
+    import torch
+
+    device = torch.device(device_name)
+    figures: dict[str, Any] = {}
+    for method in methods:
+        _, _, eager = _learners(method, 1, device)
+        _, compiled_agent, compiled = _learners(method, 1, device)
+        compiled_agent.compile_update("reduce-overhead" if device.type == "cuda" else "default")
+        _, _, stacked = _learners(method, 2, device)
+        start = time.perf_counter()
+        compiled()
+        first = time.perf_counter() - start
+        for update in (eager, compiled, stacked):
+            _timed(update, device, 10)
+        times: dict[str, list[float]] = {"eager": [], "compiled": [], "stacked": []}
+        for _ in range(rounds):
+            for name, update in (("eager", eager), ("compiled", compiled),
+                                 ("stacked", stacked)):
+                times[name].append(_timed(update, device, 5))
+        figures[method] = {
+            "eager_ms": 1e3 * statistics.median(times["eager"]),
+            "compiled_ms": 1e3 * statistics.median(times["compiled"]),
+            "stacked2_ms": 1e3 * statistics.median(times["stacked"]),
+            "compiled_over_eager": statistics.median(
+                c / e for c, e in zip(times["compiled"], times["eager"])),
+            "stacked2_over_two_lone_throughput": statistics.median(
+                2 * e / s for e, s in zip(times["eager"], times["stacked"])),
+            "first_compiled_update_s": first, "rounds": rounds}
+        print(method, figures[method], flush=True)
+    return figures

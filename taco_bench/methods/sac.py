@@ -30,6 +30,7 @@ from torch import nn
 
 from taco_bench.cards.schema import CardError, param
 from taco_bench.methods.base import Batch, Method, TaskSpec
+from taco_bench.methods.compiled import compile_step
 from taco_bench.methods.stacking import StackedSAC
 from taco_bench.nn.layers import TaskContext
 from taco_bench.nn.mlp import PLAIN, Family, TaskMLP
@@ -118,10 +119,12 @@ class SACAgent(Method):
         cfg, spec, size = self.config, self.spec, self.network_size()
         hidden = cfg.hidden_sizes
         nets = self.nets = nn.Module()
-        nets.actor = TaskMLP(self.family, spec.obs_dim, hidden, 2 * spec.action_dim, size)
+        nets.actor = TaskMLP(self.family, spec.obs_dim, hidden, 2 * spec.action_dim, size,
+                             name="actor")
         nets.critics = nn.ModuleList(
-            TaskMLP(self.family, spec.obs_dim + spec.action_dim, hidden, 1, size)
-            for _ in range(2)
+            TaskMLP(self.family, spec.obs_dim + spec.action_dim, hidden, 1, size,
+                    name=f"critic{i}")
+            for i in range(2)
         )
         nets.targets = copy.deepcopy(nets.critics).requires_grad_(False)
         nets.log_alpha = nn.Parameter(
@@ -291,7 +294,7 @@ class SACAgent(Method):
         first update, and again where its Python state changes (a transfer's end of
         exploration, a new batch layout)."""
         self._compile_mode = mode
-        self._compiled_step = torch.compile(self.step, mode=None if mode == "default" else mode)
+        self._compiled_step = compile_step(self.step, mode)
         return True
 
     # -- diagnostics and checkpoints ------------------------------------------------------

@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from taco_bench.methods.base import Batch
+from taco_bench.methods.compiled import compile_step
 
 BATCH_FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "chunk_task",
                 "chunk_valid")
@@ -184,5 +185,5 @@ class StackedSAC:
 
     def compile_update(self, mode: str) -> bool:
         self._compile_mode = mode
-        self._compiled = torch.compile(self.step, mode=None if mode == "default" else mode)
+        self._compiled = compile_step(self.step, mode)
         return True

@@ -122,17 +122,22 @@ class CompositionalLinear(nn.Module):
         weight = torch.mm(w, self.phi_weight.view(sets, -1)).view(-1, fan_in, fan_out)
         return weight, (w @ self.phi_bias).unsqueeze(1)
 
+    cache_key: tuple[str, int] | None = None  # set by a named TaskMLP
+
     def forward(self, x: torch.Tensor, ctx: TaskContext, detach: bool = False) -> torch.Tensor:
         assert ctx.w is not None, "a compositional layer needs each chunk's w"
         if ctx.cache is None:
             weight, bias = self.compose(ctx.w)
         else:
-            if id(self) not in ctx.cache:
+            # Not id(self) where a name is given: torch.compile would guard on the id and
+            # recompile the update for every new agent.
+            key = id(self) if self.cache_key is None else self.cache_key
+            if key not in ctx.cache:
                 # Composed with autograd on even if the first use is a no-grad one (the
                 # next-state actions): a later use in the same update needs the graph.
                 with torch.enable_grad():
-                    ctx.cache[id(self)] = self.compose(ctx.w)
-            weight, bias = ctx.cache[id(self)]
+                    ctx.cache[key] = self.compose(ctx.w)
+            weight, bias = ctx.cache[key]
         if detach:  # the same values, cut from Phi and w
             weight, bias = weight.detach(), bias.detach()
         return torch.baddbmm(bias, x, weight)

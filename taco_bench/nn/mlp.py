@@ -42,7 +42,11 @@ class TaskMLP(nn.Module):
     """ReLU MLP whose layers take ``(x [C, c, in], ctx)``; returns ``[C, c, out]``."""
 
     def __init__(self, family: Family, in_dim: int, hidden: Sequence[int], out_dim: int,
-                 size: int):
+                 size: int, name: str | None = None):
+        """``name`` tells this network apart from the others that share a TaskContext
+        (an agent's two critics): its compositional layers cache their weights in the
+        context under (name, index), a key that is the same in every agent, so that a
+        compiled update serves a new agent without recompiling."""
         super().__init__()
         dims = [in_dim, *hidden, out_dim]
         kinds = [family.first] + [family.middle] * (len(dims) - 3) + [family.last]
@@ -52,6 +56,9 @@ class TaskMLP(nn.Module):
             kind(d_in, d_out, size) for kind, d_in, d_out in zip(kinds, dims[:-1], dims[1:])
         )
         self.compositional = family.compositional
+        if name is not None:
+            for index, layer in enumerate(self.layers):
+                layer.cache_key = (name, index)
 
     def forward(self, x: torch.Tensor, ctx: TaskContext, detach: bool = False) -> torch.Tensor:
         last = len(self.layers) - 1

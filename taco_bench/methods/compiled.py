@@ -1,0 +1,22 @@
+"""``torch.compile`` of an update step, as ``--compile`` asks for it."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+# A protocol builds an agent per stage and per seed (a transfer: per target, and the
+# SAC-scratch baseline's too), and each new agent's optimisers make torch.compile
+# recompile the same step; past dynamo's default limit of 8 it would silently run the
+# rest of the process eager.
+RECOMPILE_LIMIT = 256
+
+
+def compile_step(step: Callable[..., Any], mode: str) -> Callable[..., Any]:
+    """``step`` compiled in torch.compile's ``mode`` ('default': its default mode)."""
+    config = torch._dynamo.config
+    name = "recompile_limit" if hasattr(config, "recompile_limit") else "cache_size_limit"
+    setattr(config, name, max(getattr(config, name), RECOMPILE_LIMIT))
+    return torch.compile(step, mode=None if mode == "default" else mode)

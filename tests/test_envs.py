@@ -272,3 +272,20 @@ def test_every_member_the_episode_interface_names_is_a_task_set_env_member():
     assert episodes.current_episodes(envs) == upcoming  # settled, then started as drawn
     envs.close()
     env.close()
+
+
+@pytest.mark.parametrize(("action", "message"), [
+    (np.array([0.0, np.nan, 0.0, 0.0]), "must be finite"),
+    (np.array([np.inf, 0.0, 0.0, 0.0]), "must be finite"),
+    (np.zeros(3), "got shape \\(3,\\)"),
+    (np.zeros((1, 4)), "got shape \\(1, 4\\)"),
+])
+def test_bad_actions_are_refused_before_mujoco_sees_them(action, message):
+    env = TaskSetEnv(tasks=("reach",))
+    env.reset(seed=0)
+    before = env._envs[0].data.qpos.copy()
+    with pytest.raises(ValueError, match=message):
+        env.step(action)
+    assert np.array_equal(env._envs[0].data.qpos, before)  # the physics never stepped
+    env.step(np.zeros(4, dtype=np.float32))  # and the env goes on
+    env.close()

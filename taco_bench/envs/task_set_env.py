@@ -199,6 +199,18 @@ class TaskSetEnv(gym.Env):
     def step(self, action):
         if self._current is None:
             raise gym.error.ResetNeeded("call reset() before step()")
+        action = np.asarray(action)
+        # Checked here, not left to MuJoCo: a NaN or Inf action resets its physics
+        # mid-episode and the step still returns a plausible observation and reward,
+        # and Meta-World checks the shape with an assert (gone under python -O).
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"an action is {ACTION_DIM} numbers (end-effector x, y, z and "
+                             f"the gripper); got shape {action.shape} for task "
+                             f"'{self.tasks[self._current]}'")
+        if not np.isfinite(action).all():
+            raise ValueError(f"an action must be finite; got {action.tolist()} for task "
+                             f"'{self.tasks[self._current]}' (a NaN or Inf often means a "
+                             "policy that diverged)")
         obs, reward, terminated, truncated, info = self._envs[self._current].step(action)
         return self._observe(obs), float(reward), bool(terminated), bool(truncated), self._info(
             info

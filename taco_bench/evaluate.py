@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "e.g. --set batch_size=256 --set num_envs=1; repeatable")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
                         help="continue a run that was stopped, from its last checkpoint")
+    parser.add_argument("--restart", action="store_true",
+                        help="with --resume: start over a stage that was started but has no "
+                        "checkpoint (else that is an error, so no compute is redone unasked)")
     parser.add_argument("--source", metavar="RUN_DIR", default=None,
                         help="transfer: the MTRL run whose best policy to transfer from "
                         "(default: the method's own source run, trained first if absent)")
@@ -131,8 +134,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         from taco_bench.runner.request import stack_requests
 
+        if args.restart and args.resume is None:
+            parser.error("--restart goes with --resume RUN_DIR")
         if args.resume is not None:
-            run_protocols(stack_requests(request_from_run_dir(Path(args.resume))), resume=True)
+            run_protocols(stack_requests(request_from_run_dir(Path(args.resume))), resume=True,
+                          restart=args.restart)
             return 0
         if args.method is None or args.protocol is None:
             parser.error("--method and --protocol are required (or --resume RUN_DIR, or --list)")

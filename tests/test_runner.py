@@ -219,3 +219,41 @@ def test_a_finished_run_trains_on_only_when_asked_for_more_steps_and_allowed_to(
         # protocol runs: a transfer stage stopped at its threshold stays finished
         assert still_finished(saved, asked_vector_steps, continue_finished=False) is True
     assert still_finished({"finished": False, "vstep": 200}, 400, True) is False
+
+
+def test_resume_continues_the_folder_it_is_given_wherever_it_is(tmp_path, monkeypatch):
+    import shutil
+
+    run_dir, _ = smoke("random", "mtrl", tmp_path / "a")
+    original = (run_dir / "result.json").read_bytes()
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    copy = tmp_path / "b" / run_dir.relative_to(tmp_path / "a")
+    (copy / "result.json").unlink()
+    monkeypatch.chdir(tmp_path / "b")  # and from another current directory
+    assert evaluate_main(["--resume", str(copy.relative_to(tmp_path / "b"))]) == 0
+    assert (copy / "result.json").exists()
+    assert (run_dir / "result.json").read_bytes() == original  # the original untouched
+
+
+def test_a_run_folder_out_of_its_layout_is_refused(tmp_path, capsys):
+    import shutil
+
+    run_dir, _ = smoke("random", "mtrl", tmp_path / "a")
+    shutil.copytree(run_dir, tmp_path / "loose")
+    assert evaluate_main(["--resume", str(tmp_path / "loose")]) == 3
+    assert "move it back" in capsys.readouterr().err
+
+
+def test_resume_without_a_checkpoint_is_an_error_unless_restart(tmp_path, capsys):
+    run_dir, record = smoke("mtsac", "mtrl", tmp_path)
+    (run_dir / "checkpoint.pt").unlink()
+    (run_dir / "result.json").unlink()
+    before = (run_dir / "metrics.jsonl").read_bytes()
+    assert evaluate_main(["--resume", str(run_dir)]) == 3
+    err = capsys.readouterr().err
+    assert "holds no checkpoint.pt" in err and f"--resume {run_dir} --restart" in err
+    assert (run_dir / "metrics.jsonl").read_bytes() == before  # nothing lost or redone
+    assert evaluate_main(["--resume", str(run_dir), "--restart"]) == 0
+    again = json.loads((run_dir / "result.json").read_text())
+    assert again["metrics"] == record["metrics"]  # the same run, from its start
+    assert (run_dir / "metrics.jsonl.abandoned").read_bytes() == before

@@ -133,7 +133,7 @@ def _scratch_targets(ctxs: Sequence[Context]) -> list[dict[str, dict[str, Any]] 
             say(f"the transfer cost needs {scratch} (SAC-scratch) on {protocol.name} seed "
                 f"{requests[i].seed}: {'resuming' if resume else 'running'} it in "
                 f"{run_dir_for(requests[i])}")
-        done = run_protocols([requests[i] for i in missing], resumes)
+        done = run_protocols([requests[i] for i in missing], resumes, first.restart)
         for i, record in zip(missing, done):
             records[i] = record
     return [{target["task"]: target for target in record["targets"]} for record in records]
@@ -167,8 +167,8 @@ def run_protocol(request: RunRequest, resume: bool = False) -> dict[str, Any]:
     return run_protocols([request], [resume])[0]
 
 
-def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool = False
-                  ) -> list[dict[str, Any]]:
+def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool = False,
+                  restart: bool = False) -> list[dict[str, Any]]:
     """Run (or continue) seeds of one method, protocol and budget as one stack (a
     single request: a lone run); returns each seed's result record. Every seed's
     folder, files and record are those of a lone run of it, plus ``execution.stacked``."""
@@ -187,7 +187,7 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
             records[i] = finished
             continue
         ctx = Context(request, card, overrides, device, run_dir_for(request),
-                      compile=compile_mode(request, device))
+                      compile=compile_mode(request, device), resuming=again, restart=restart)
         ctx.common = {
             "schema_version": SCHEMA_VERSION,
             "protocol": {"name": request.protocol.name, "version": request.protocol.version,

@@ -107,10 +107,23 @@ def finished_record(request: RunRequest) -> dict[str, Any] | None:
 
 
 def request_from_run_dir(run_dir: Path) -> RunRequest:
+    """The request that started the run in ``run_dir``, placed where ``run_dir`` is now:
+    a copied or moved run folder resumes itself (and the source and baseline runs
+    beside it), never the folder it was copied from, whatever the current directory."""
+    run_dir = Path(run_dir).resolve()
     saved = _saved_request(run_dir)
+    layout = (saved["protocol"], folder_name(saved["method"]), saved["budget"],
+              f"seed-{saved['seed']}")
+    found = (run_dir.parents[2].name, run_dir.parents[1].name, run_dir.parent.name,
+             run_dir.name) if len(run_dir.parents) >= 4 else ()
+    if found != layout:
+        raise RunDirError(
+            f"{run_dir} holds a run whose folder would be <out>/{'/'.join(layout)}; a run "
+            "folder resumes only where that layout holds (its source and SAC-scratch runs "
+            "live under the same <out>): move it back into such a place")
     return RunRequest(
         method=get_method(saved["method"]), protocol=load_protocol(saved["protocol"]),
-        budget=saved["budget"], seed=saved["seed"], out=Path(saved["out"]),
+        budget=saved["budget"], seed=saved["seed"], out=run_dir.parents[3],
         device=saved["device"], vector_mode=saved["vector_mode"],
         overrides=tuple(saved["overrides"]),
         source=None if saved["source"] is None else Path(saved["source"]),

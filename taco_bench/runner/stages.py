@@ -26,7 +26,7 @@ from taco_bench.envs.vector import make_vector_env
 from taco_bench.methods.base import Method
 from taco_bench.runner.evaluation import evaluate, evaluation_goals
 from taco_bench.runner.policy import agent_policy
-from taco_bench.runner.request import RunRequest
+from taco_bench.runner.request import RunDirError, RunRequest
 from taco_bench.runner.seeding import derive_seeds
 from taco_bench.runner.stacked import StackedStages, reconcile_pending
 from taco_bench.runner.train import CHECKPOINT, METRICS, StageOutcome, StageRun, train_stage
@@ -44,6 +44,8 @@ class Context:
     common: dict[str, Any] = field(default_factory=dict)  # fields of every header/record
     compile: str | None = None  # torch.compile mode of the updates (None: eager)
     warned_eager: bool = False  # said once that the method cannot compile
+    resuming: bool = False  # --resume: a started stage must have a checkpoint...
+    restart: bool = False  # ...unless --restart says to start it over
 
     def header(self, stage: Stage, card: MethodCard, env_id: str, env_kwargs: dict,
                role: str) -> dict[str, Any]:
@@ -116,19 +118,29 @@ def train(jobs: Sequence[StageJob], stage: Stage, env_id: str, tasks: tuple[str,
         for job in jobs:  # e.g. two transfer protocols sharing one source run
             held.enter_context(stage_lock(job.stage_dir))
         reconcile_pending([job.stage_dir for job in jobs])
-        resumes = [_resumable(job.stage_dir) for job in jobs]
+        resumes = [_resumable(job) for job in jobs]
         if len(jobs) == 1:
             compile_agent(jobs[0].ctx, jobs[0].agent)
             return [train_stage(runs[0], resume=resumes[0])]
         return StackedStages(runs, jobs[0].ctx.compile).run(resumes)
 
 
-def _resumable(stage_dir: Path) -> bool:
-    """Whether the stage has a checkpoint to resume from (else it starts afresh)."""
+def _resumable(job: StageJob) -> bool:
+    """Whether the stage has a checkpoint to resume from (else it starts afresh). A
+    stage started but without a checkpoint (killed before its first one, or the file
+    removed) is an error under --resume, which must not redo compute unasked; a fresh
+    command (a shared source run another run started) or --restart starts it over."""
+    stage_dir = job.stage_dir
     if (stage_dir / CHECKPOINT).exists():
         return True
     if (stage_dir / METRICS).exists():
-        # Started but killed before its first checkpoint: nothing to continue from.
+        if job.ctx.resuming and not job.ctx.restart:
+            held = ", ".join(sorted(p.name for p in stage_dir.iterdir()
+                                    if not p.name.startswith(".")))
+            raise RunDirError(
+                f"{stage_dir} was started but holds no {CHECKPOINT} (it holds {held}): "
+                "there is nothing to resume it from. Start it over with: python -m "
+                f"taco_bench.evaluate --resume {job.ctx.run_dir} --restart")
         stale = stage_dir / f"{METRICS}.abandoned"
         (stage_dir / METRICS).replace(stale)
         say(f"{stage_dir}: no checkpoint was written before the stop; restarting the "

@@ -26,10 +26,13 @@ from taco_bench.cards.protocols import (
 from taco_bench.cards.schema import CardError
 from taco_bench.methods.registry import available_methods, get_method
 from taco_bench.runner.checkpoint import CheckpointError
+from taco_bench.runner.checks import SeedError, check_seed
 from taco_bench.runner.request import COMPILE_MODES, DeviceError, RunDirError, method_fields
 
 EXIT_USAGE = 2  # the command line named something that does not exist
 EXIT_RUN = 3  # a run folder or checkpoint is not in a state to continue
+EXIT_OS = 1  # the operating system refused a read or write (permission, disk full, ...)
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -46,6 +49,11 @@ def parse_seeds(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"seeds look like 0,1,2 or 0-4, got {text!r}") from None
     if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
         raise argparse.ArgumentTypeError(f"seeds must be distinct and >= 0, got {text!r}")
+    try:
+        for seed in seeds:
+            check_seed(seed)
+    except SeedError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
     return seeds
 
 
@@ -119,6 +127,25 @@ def check_fit(method_cls: type, protocol: ProtocolCard) -> str | None:
     return None
 
 
+def _run(job, run_dir: Path) -> int:
+    """Run ``job`` (one run, or one stack) with a clean stop on SIGINT / SIGTERM: the
+    exit status, 0 when it ran to its end."""
+    from taco_bench.runner.stopping import Stopped, stop_on_signals
+
+    resume = f"python -m taco_bench.evaluate --resume {Path(run_dir).resolve()}"
+    try:
+        with stop_on_signals():
+            job()
+    except Stopped as stop:
+        print(f"{stop} at a checkpoint; continue with: {resume}", file=sys.stderr)
+        return stop.exit_status
+    except KeyboardInterrupt:
+        print(f"stopped at once; continue from its last checkpoint with: {resume}",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -129,7 +156,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from taco_bench.runner.protocol import (
             RunRequest,
             request_from_run_dir,
-            run_protocol,
+            run_dir_for,
             run_protocols,
         )
         from taco_bench.runner.request import stack_requests
@@ -137,9 +164,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.restart and args.resume is None:
             parser.error("--restart goes with --resume RUN_DIR")
         if args.resume is not None:
-            run_protocols(stack_requests(request_from_run_dir(Path(args.resume))), resume=True,
-                          restart=args.restart)
-            return 0
+            group = stack_requests(request_from_run_dir(Path(args.resume)))
+            return _run(lambda: run_protocols(group, resume=True, restart=args.restart),
+                        Path(args.resume))
         if args.method is None or args.protocol is None:
             parser.error("--method and --protocol are required (or --resume RUN_DIR, or --list)")
         entry = get_method(args.method)
@@ -173,11 +200,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"{len({p.source for p in protocol.transfers})} source sets (or none)",
                   file=sys.stderr)
             return EXIT_USAGE
-        if stack:
-            run_protocols(requests)
-        else:
-            for request in requests:
-                run_protocol(request)
+        groups = [requests] if stack else [[request] for request in requests]
+        for group in groups:
+            status = _run(lambda group=group: run_protocols(group), run_dir_for(group[0]))
+            if status:
+                return status
         return 0
     except UnknownNameError as err:
         print(f"error: {err}", file=sys.stderr)
@@ -191,6 +218,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DeviceError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as err:  # after the errors above, some of which are OSErrors too
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"error: {where}{err.strerror or err}; nothing was left half-written "
+              "(files are written whole or not at all)", file=sys.stderr)
+        return EXIT_OS
 
 
 if __name__ == "__main__":

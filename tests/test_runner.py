@@ -257,3 +257,77 @@ def test_resume_without_a_checkpoint_is_an_error_unless_restart(tmp_path, capsys
     again = json.loads((run_dir / "result.json").read_text())
     assert again["metrics"] == record["metrics"]  # the same run, from its start
     assert (run_dir / "metrics.jsonl.abandoned").read_bytes() == before
+
+
+BASE = ["--method", "mtsac", "--protocol", "mtrl", "--budget", "smoke", "--vector-mode", "sync"]
+
+
+def test_bad_values_are_refused_before_anything_is_written(tmp_path, capsys):
+    out = tmp_path / "runs"
+    assert evaluate_main([*BASE, "--out", str(out), "--set", "batch_size=0"]) == 2
+    assert "batch_size: must be positive" in capsys.readouterr().err
+    assert evaluate_main([*BASE, "--out", str(out), "--set", "num_envs=0"]) == 2
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate_main([*BASE, "--out", str(out), "--seeds", str(2**32)])
+    assert exit_info.value.code == 2
+    assert "out of range" in capsys.readouterr().err
+    assert not out.exists()  # nothing left behind...
+    assert evaluate_main([*BASE, "--out", str(out), "--set", "total_env_steps=200"]) == 0
+
+
+def test_an_out_that_is_a_file_is_a_clear_error(tmp_path, capsys):
+    (tmp_path / "taken").write_text("not a folder")
+    assert evaluate_main([*BASE, "--out", str(tmp_path / "taken")]) == 3
+    assert "is a file" in capsys.readouterr().err
+    assert (tmp_path / "taken").read_text() == "not a folder"
+
+
+@pytest.mark.parametrize(("value", "message"), [
+    ("batch_sise = 40", "did you mean 'batch_size'"),
+    ('batch_size = "big"', "expected an integer"),
+])
+def test_a_cards_method_overrides_are_checked_naming_the_file(card_root, tmp_path, capsys,
+                                                            value, message):
+    path = card_root / "protocols" / "mtrl-mt10.toml"
+    text = path.read_text().replace("batch_size = 40", value)
+    path.write_text(text)
+    assert evaluate_main([*BASE, "--out", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "mtrl-mt10.toml [smoke.train]" in err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_source_of_another_method_is_refused_before_the_transfer_starts(tmp_path, capsys):
+    source, _ = smoke("mtsac", "mtrl", tmp_path / "sources")
+    out = tmp_path / "runs"
+    assert evaluate_main(["--method", "taco", "--protocol", "transfer-mt10", "--budget",
+                          "smoke", "--source", str(source), "--out", str(out)]) == 3
+    err = capsys.readouterr().err
+    assert "was trained with 'mtsac'" in err and "method taco" in err
+    assert not out.exists()
+
+
+def test_a_signal_stops_a_run_cleanly_and_it_resumes_to_the_same_numbers(tmp_path):
+    reference = subprocess.run(cli(tmp_path / "ref"), capture_output=True, text=True,
+                               timeout=600)
+    assert reference.returncode == 0, reference.stderr
+    ref_dir = tmp_path / "ref" / "mtrl-mt10" / "mtsac" / "smoke" / "seed-0"
+    for signum, status in ((signal.SIGINT, 130), (signal.SIGTERM, 143)):
+        out = tmp_path / signal.Signals(signum).name
+        victim = subprocess.Popen(cli(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True, start_new_session=True)
+        run_dir = out / "mtrl-mt10" / "mtsac" / "smoke" / "seed-0"
+        deadline = time.time() + 300
+        while time.time() < deadline and not (run_dir / "checkpoint.pt").exists():
+            time.sleep(0.1)
+        os.killpg(victim.pid, signum)  # the whole group, as a terminal's Ctrl-C does
+        _, err = victim.communicate(timeout=300)
+        assert victim.returncode == status, err
+        assert "Traceback" not in err  # neither the parent nor a worker
+        resume_line = [line for line in err.splitlines() if "continue with:" in line]
+        assert len(resume_line) == 1 and str(run_dir.resolve()) in resume_line[0]
+        assert not load_checkpoint(run_dir / "checkpoint.pt")["finished"]
+        resumed = subprocess.run([sys.executable, "-m", "taco_bench.evaluate", "--resume",
+                                  str(run_dir)], capture_output=True, text=True, timeout=600)
+        assert resumed.returncode == 0, resumed.stderr
+        assert comparable_metrics(run_dir) == comparable_metrics(ref_dir)

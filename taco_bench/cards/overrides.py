@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -92,14 +92,17 @@ def apply_to_budget(budget: Budget, overrides: Overrides) -> Budget:
     return dataclasses.replace(budget, train=train, source=source)
 
 
-def method_card_for(card: MethodCard, stage: Stage, overrides: Overrides) -> MethodCard:
+def method_card_for(card: MethodCard, stage: Stage, overrides: Overrides,
+                    origin: str = "the stage's method_overrides") -> MethodCard:
     """The method card a stage runs with: the stage's own overrides (smoke budgets
     shrink networks; keys the method does not have are not its business), then the
-    command line's (which must all exist)."""
+    command line's (which must all exist). ``origin`` names where the stage's come
+    from (the protocol card's file and table), so a bad value names it, not --set."""
     known = {f.name for f in dataclasses.fields(card.config)}
     from_stage = {k: v for k, v in stage.method_overrides.items() if k in known}
-    changes: Mapping[str, Any] = {**from_stage, **overrides.method}
-    return card.with_config(changes, SOURCE) if changes else card
+    if from_stage:
+        card = card.with_config(from_stage, origin)
+    return card.with_config(overrides.method, SOURCE) if overrides.method else card
 
 
 def target_stage_items(items: Sequence[str], method_fields: Sequence[str]) -> tuple[str, ...]:

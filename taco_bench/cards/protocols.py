@@ -147,6 +147,10 @@ class ProtocolCard:
     def hash(self) -> str:
         return content_hash(self)
 
+    def stage_origin(self, budget: str, which: str) -> str:
+        """Where a stage's method_overrides come from, for errors: file and table."""
+        return f"{card_dir('protocols') / (self.name + '.toml')} [{budget}.{which}]"
+
     def budget(self, name: str) -> Budget:
         if name not in BUDGETS:
             raise UnknownNameError("budget", name, list(BUDGETS))

@@ -10,6 +10,7 @@ means on a gymnasium ``SyncVectorEnv`` over the shard.
 from __future__ import annotations
 
 import os
+import signal
 import traceback
 
 import gymnasium as gym
@@ -21,6 +22,13 @@ def serve_shard(conn, env_id: str, env_kwargs: dict, count: int, autoreset_mode:
             core: int | None, buffers: StepBuffers, first: int) -> None:
     """Serve one shard, physical envs ``first`` to ``first + count - 1``: build the
     envs and answer the parent's commands; a step's arrays go through ``buffers``."""
+    # Ctrl-C in a terminal (and a scheduler's SIGTERM) reaches every process of the
+    # group: the parent decides how the run stops (runner/stopping.py) and closes its
+    # workers; a worker that took the signal itself would die mid-step, with a
+    # traceback of its own, and break the parent's pipe. (A worker whose parent is
+    # gone ends at the closed pipe.)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     if core is not None:
         # Every step wakes all workers at once from the same parent; unpinned, the
         # scheduler tends to wake them on the parent's core and the step is over

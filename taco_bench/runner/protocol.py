@@ -30,6 +30,7 @@ from taco_bench.methods.registry import get_method
 from taco_bench.provenance import device_description, git_state, package_versions
 from taco_bench.results import RESULT_FILE, SCHEMA_VERSION, now_iso, summary_lines, write_record
 from taco_bench.runner.agents import build_agent, task_spec
+from taco_bench.runner.checks import check_requests
 from taco_bench.runner.request import (
     REQUEST_FILE,
     RunDirError,
@@ -59,7 +60,8 @@ def _run_mtrl(ctxs: Sequence[Context]) -> list[dict[str, Any]]:
     protocol = first.request.protocol
     task_set = load_task_set(protocol.task_set)
     stage = apply_to_budget(protocol.budget(first.request.budget), first.overrides).train
-    card = method_card_for(first.card, stage, first.overrides)
+    card = method_card_for(first.card, stage, first.overrides,
+                           protocol.stage_origin(first.request.budget, "train"))
     spec = task_spec(task_set.tasks)
     agents = [build_agent(card, spec, ctx.device,
                           derive_seeds(ctx.request.seed, stage.num_envs).method)
@@ -97,7 +99,8 @@ def _source_policies(ctxs: Sequence[Context]) -> list[dict[str, SourcePolicy]]:
     first = ctxs[0]
     protocol = first.request.protocol
     stage = apply_to_budget(protocol.budget(first.request.budget), first.overrides).source
-    card = method_card_for(first.card, stage, first.overrides)
+    card = method_card_for(first.card, stage, first.overrides,
+                           protocol.stage_origin(first.request.budget, "source"))
     sources: list[dict[str, SourcePolicy]] = [{} for _ in ctxs]
     for pair in protocol.transfers:
         if pair.source in sources[0]:
@@ -178,6 +181,7 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
     overrides = parse_overrides(first.overrides, method_fields(cls))
     card = first.method.card()
     device = resolve_device(first.device)
+    check_requests(requests, card, overrides)  # before anything is written
     records: list[dict[str, Any] | None] = [None] * len(requests)
     ctxs = []
     for i, (request, again) in enumerate(zip(requests, resumes)):

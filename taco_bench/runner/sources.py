@@ -24,10 +24,11 @@ from taco_bench.methods.base import TransferSource
 from taco_bench.results import folder_name
 from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.checkpoint import load_checkpoint
+from taco_bench.runner.metrics_log import read_metrics
 from taco_bench.runner.request import REQUEST_FILE, RunDirError
 from taco_bench.runner.seeding import derive_seeds
 from taco_bench.runner.stages import Context, StageJob, say, train
-from taco_bench.runner.train import BEST, CHECKPOINT
+from taco_bench.runner.train import BEST, CHECKPOINT, METRICS
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,10 @@ def source_policies(ctxs: Sequence[Context], source_set: TaskSetCard, stage: Sta
     ``stage``, trained (or finished) first where need be; ``--source`` names the run."""
     given = [ctx.request.source for ctx in ctxs]
     if given[0] is not None:
-        return [_given_source(Path(folder), source_set, mode) for folder in given]
+        method = ctxs[0].request.method.name
+        return [_best_of(Path(folder), source_set, mode,
+                         check_source(Path(folder), method, card, source_set, stage))
+                for folder in given]
     folders = [source_dir(ctx, source_set, stage, card) for ctx in ctxs]
     jobs = []
     for ctx, folder in zip(ctxs, folders):
@@ -74,8 +78,12 @@ def source_policies(ctxs: Sequence[Context], source_set: TaskSetCard, stage: Sta
     return [_best_of(folder, source_set, mode) for folder in folders]
 
 
-def _given_source(folder: Path, source_set: TaskSetCard, mode: str) -> SourcePolicy:
-    """``--source RUN_DIR``: a finished MTRL run of this method on the pair's source set."""
+def check_source(folder: Path, method: str, card: MethodCard, source_set: TaskSetCard,
+                 stage: Stage) -> dict[str, Any]:
+    """``--source RUN_DIR`` is what the transfer needs, checked like a record: a
+    finished MTRL run of this method under this very card, on the pair's source set,
+    with the protocol's source stage (the budget's, and no --set unless the transfer
+    has the same). Returns the run's header; raises naming what differs."""
     if not (folder / CHECKPOINT).exists():
         raise RunDirError(f"--source {folder} holds no MTRL run ({CHECKPOINT} missing)")
     if not _finished(folder):
@@ -85,18 +93,44 @@ def _given_source(folder: Path, source_set: TaskSetCard, mode: str) -> SourcePol
             how = ("it is the source run of a transfer: run that transfer again without "
                    "--source, and it finishes the source run first")
         raise RunDirError(f"--source {folder} has not finished: {how}")
-    return _best_of(folder, source_set, mode)
+    lines = read_metrics(folder / METRICS, "header")
+    if not lines:
+        raise RunDirError(f"--source {folder}: its {METRICS} has no header line")
+    header = lines[0]
+    ran = header.get("method", {})
+    wanted = {
+        "method": (ran.get("name"), method),
+        "method card": (ran.get("hash"), card.hash),
+        "tasks": (header.get("env", {}).get("id"), task_set_id(source_set)),
+        "stage": (header.get("stage"), to_plain(stage)),
+    }
+    for what, (got, need) in wanted.items():
+        if got != need:
+            shown = {"stage": "another stage (a smoke, other or overridden budget)"}.get(
+                what, f"'{got}'")
+            raise RunDirError(
+                f"--source {folder} was trained with {shown} where this transfer needs "
+                f"{what} {need if what != 'stage' else 'of its source stage'}: pass a source "
+                f"run of {method} on {source_set.name} under the current card and budget, "
+                "or leave --source out to train one")
+    return header
 
 
-def _best_of(folder: Path, source_set: TaskSetCard, mode: str) -> SourcePolicy:
+def _best_of(folder: Path, source_set: TaskSetCard, mode: str,
+             header: dict[str, Any] | None = None) -> SourcePolicy:
     best = load_checkpoint(folder / BEST)
     trained_on = sorted(best["eval"]["success"])
     if set(trained_on) != set(source_set.tasks):
         raise RunDirError(f"{folder} was trained on {', '.join(trained_on)}, not on the "
                           f"source set {source_set.name} ({', '.join(source_set.tasks)})")
+    if header is None:
+        header = read_metrics(folder / METRICS, "header")[0]
     info = {"dir": str(folder), "task_set": source_set.name,
             "tasks": list(source_set.tasks), "best_env_steps": best["eval"]["env_steps"],
-            "best_mean_success": best["eval"]["mean_success"]}
+            "best_mean_success": best["eval"]["mean_success"],
+            # what the source run was, from its own header (the transfer may name it)
+            "method": header["method"]["name"], "method_hash": header["method"]["hash"],
+            "budget": header.get("budget"), "stage": header.get("stage")}
     say(f"source policy: {folder} (best evaluation {info['best_mean_success']:.3f} at "
         f"{info['best_env_steps']} env steps)")
     return SourcePolicy(TransferSource(best["agent"], task_spec(source_set.tasks), mode), info)

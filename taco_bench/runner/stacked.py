@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from taco_bench.methods.base import Method
+from taco_bench.runner import stopping
 from taco_bench.runner.checkpoint import load_checkpoint
 from taco_bench.runner.progress import Progress, SeedProgress
 from taco_bench.runner.train import CHECKPOINT, StageLoop, StageOutcome, StageRun
@@ -97,6 +98,12 @@ class StackedStages:
                 for loop in live:
                     if not loop.running():
                         loop.finish()
+                asked = [loop for loop in live if loop.stop_asked()]
+                if asked:  # in lockstep: every live loop is at the same boundary
+                    for loop in asked:
+                        loop.checkpoint_now()
+                    self._commit()
+                    raise stopping.Stopped(stopping.requested())
                 self._commit()
         finally:
             for loop in opened:

@@ -32,6 +32,7 @@ from taco_bench.envs import episodes
 from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import VectorMode, make_vector_env
 from taco_bench.methods.base import Method
+from taco_bench.runner import stopping
 from taco_bench.runner.allocator import keep_freed_memory
 from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from taco_bench.runner.evaluation import EvalResult, evaluate, evaluation_goals
@@ -140,6 +141,8 @@ class StageLoop:
         self.pending: tuple | None = None  # the last step's transitions, not yet stored
         self.window = TrainWindow(run.tasks, 0)
         self.checkpoint_name = CHECKPOINT  # a stack writes its rounds aside first
+        self.saved_vstep = -1  # the vector step of the last checkpoint written
+        self.at_boundary = False
 
     # -- helpers ------------------------------------------------------------------------
     def set_probs(self, probs: Sequence[float] | None) -> None:
@@ -217,6 +220,7 @@ class StageLoop:
             "fingerprint": self.run.header.get("fingerprint"),
         }
         save_checkpoint(self.run.run_dir / self.checkpoint_name, state)
+        self.saved_vstep = self.vstep
 
     def restore(self) -> tuple[np.ndarray, np.ndarray]:
         state = load_checkpoint(self.run.run_dir / CHECKPOINT)
@@ -261,6 +265,9 @@ class StageLoop:
                 with self.timed("update"):
                     self._learn(self.exploring)
                 self.end_step()
+                if self.stop_asked():
+                    self.checkpoint_now()
+                    raise stopping.Stopped(stopping.requested())
             if not self.finished:
                 self.finish()
         finally:
@@ -272,6 +279,8 @@ class StageLoop:
     def open(self, resume: bool) -> None:
         """Build the envs and the log, and either start the stage (header, resets, the
         step-0 evaluation) or restore it from its checkpoint."""
+        if stopping.requested() is not None:  # asked to stop before this stage began
+            raise stopping.Stopped(stopping.requested())
         keep_freed_memory()
         run_dir = self.run.run_dir
         if not resume and ((run_dir / CHECKPOINT).exists() or (run_dir / METRICS).exists()):
@@ -328,6 +337,7 @@ class StageLoop:
         episode ends, the train line, evaluation, P's regrouping, checkpoints."""
         stage, n = self.stage, self.num_envs
         obs, task_ids, actions = self.obs, self.task_ids, self.actions
+        self.at_boundary = False  # every sub-env ended its episode with this step
         with self.timed("env"):
             result = self.envs.step_wait() if self.asynchronous else self.envs.step(actions)
         next_obs, reward, terminated, truncated, info = result
@@ -360,11 +370,23 @@ class StageLoop:
                 self.stopped = True
                 return
         if done.all():
+            self.at_boundary = True
             self._maybe_regroup()
             if checkpoint_due(env_steps, n * stage.episode_length,
                               stage.checkpoint_interval) and not last:
                 with self.timed("checkpoint"):
                     self.save()
+
+    def stop_asked(self) -> bool:
+        """Whether a signal asked to stop and this step ended at an episode boundary
+        (where a checkpoint resumes exactly), with the stage not yet at its end."""
+        return stopping.requested() is not None and self.at_boundary and self.running()
+
+    def checkpoint_now(self) -> None:
+        """A checkpoint at this boundary, unless the schedule has just written one."""
+        if self.saved_vstep != self.vstep:
+            with self.timed("checkpoint"):
+                self.save()
 
     def finish(self) -> None:
         """The stage's last train line and its final checkpoint."""

@@ -45,7 +45,8 @@ def run_transfer(ctxs: Sequence[Context], sources: Sequence[Mapping[str, SourceP
     protocol = first.request.protocol
     budget = apply_to_budget(protocol.budget(first.request.budget), first.overrides)
     stage = budget.train
-    card = method_card_for(first.card, stage, first.overrides)
+    card = method_card_for(first.card, stage, first.overrides,
+                           protocol.stage_origin(first.request.budget, "train"))
     finetune = protocol.transfer_mode == "finetune"
     targets: list[list[dict[str, Any]]] = [[] for _ in ctxs]
     walls = [0.0 for _ in ctxs]

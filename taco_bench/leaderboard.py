@@ -56,7 +56,7 @@ def load_results(results_dir: Path) -> dict[str, dict[str, list[dict[str, Any]]]
         if (protocol, method, path.stem) != expected:
             raise ResultError(path, "protocol/method/seed", f"the record says {expected}; "
                               f"it belongs in results/{'/'.join(expected)}.json")
-        found[protocol][method].append(record)
+        found[protocol][record["method"]["name"]].append(record)  # its name, not its folder
     return found
 
 

@@ -24,7 +24,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from taco_bench.metrics import relative_transfer_cost
-from taco_bench.results import RESULT_FILE, read_record
+from taco_bench.results import RESULT_FILE, ResultError, read_record
 from taco_bench.runner.checkpoint import load_checkpoint
 
 FIGSIZE = (12.0, 7.0)
@@ -190,7 +190,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run_dirs", nargs="+", help="run folders (or folders holding them)")
     parser.add_argument("--out", default="plots", help="folder for the PNG files")
     args = parser.parse_args(argv)
-    records = find_records([Path(d) for d in args.run_dirs])
+    try:
+        records = find_records([Path(d) for d in args.run_dirs])
+    except ResultError as err:
+        print(f"error: {err} (not a valid result record: rerun its run, or leave its folder "
+              "out)", file=sys.stderr)
+        return 2
     if not records:
         print(f"no {RESULT_FILE} under {', '.join(args.run_dirs)}", file=sys.stderr)
         return 2

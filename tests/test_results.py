@@ -212,3 +212,15 @@ def test_existing_results_are_not_overwritten_silently(tmp_path, smoke_records, 
     assert "--replace" in capsys.readouterr().err
     assert (results / "mtrl-mt10" / "mtsac" / "seed-0.json").read_text() == before
     assert submit.main([str(runs), "--results", str(results), "--replace"]) == 0
+
+
+def test_the_leaderboard_names_a_plugin_by_its_name_not_its_folder(tmp_path, smoke_records):
+    results = tmp_path / "results"
+    for seed in range(10):
+        record = as_full(smoke_records["mtrl-mt10"], seed, None, 0.5)
+        record["method"] = {**record["method"], "name": "mw_expert:expert"}
+        path = results / "mtrl-mt10" / "mw_expert__expert" / f"seed-{seed}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(record))
+    page = leaderboard.render(results)
+    assert "| mw_expert:expert |" in page and "mw_expert__expert" not in page

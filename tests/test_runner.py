@@ -331,3 +331,36 @@ def test_a_signal_stops_a_run_cleanly_and_it_resumes_to_the_same_numbers(tmp_pat
                                   str(run_dir)], capture_output=True, text=True, timeout=600)
         assert resumed.returncode == 0, resumed.stderr
         assert comparable_metrics(run_dir) == comparable_metrics(ref_dir)
+
+
+def test_a_refused_checkpoint_never_advises_unsafe_loading(tmp_path):
+    path = tmp_path / "evil.pt"
+    save_checkpoint(path, {"payload": PurePosixPath("an arbitrary Python object")})
+    with pytest.raises(CheckpointError) as refused:
+        load_checkpoint(path)
+    message = str(refused.value)
+    assert "refused without running it" in message and "weights_only=False" not in message
+
+
+def test_orphans_of_killed_writes_are_cleaned_at_the_next_start(tmp_path):
+    run_dir, _ = smoke("mtsac", "mtrl", tmp_path, overrides=("total_env_steps=200",))
+    orphan = run_dir / ".checkpoint.pt.abc123.tmp"
+    orphan.write_bytes(b"half a checkpoint")
+    assert evaluate_main(["--resume", str(run_dir)]) == 0
+    assert not orphan.exists()
+
+
+def test_a_disk_that_fills_up_is_one_line_and_loses_nothing(tmp_path):
+    """A real write failure: the file-size limit (RLIMIT_FSIZE) makes the first
+    checkpoint's write fail as a full disk would."""
+    script = ("import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+              "resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000)); "
+              "from taco_bench.evaluate import main; sys.exit(main(sys.argv[1:]))")
+    done = subprocess.run([sys.executable, "-c", script, *BASE[:-2], "--vector-mode", "sync",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 1, done.stderr
+    assert "Traceback" not in done.stderr
+    (line,) = [text for text in done.stderr.splitlines() if text.startswith("error:")]
+    assert "File too large" in line and "checkpoint.pt" in line
+    run_dir = tmp_path / "mtrl-mt10" / "mtsac" / "smoke" / "seed-0"
+    assert not list(run_dir.glob(".*.tmp"))  # the failed write left nothing behind

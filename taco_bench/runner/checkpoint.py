@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -71,5 +72,12 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         raise CheckpointError(f"{path} is truncated or corrupt (checksum mismatch); {hint}")
     try:
         return torch.load(io.BytesIO(payload), weights_only=True, map_location="cpu")
+    except pickle.UnpicklingError as err:
+        # Not torch's advice to load it with weights_only=False: that would run the
+        # code a pickled object brings, and taco-bench never writes one.
+        raise CheckpointError(
+            f"{path} could not be read: it holds a Python object that is not a tensor or "
+            f"plain data ({str(err).splitlines()[-1].strip()}), which taco-bench never "
+            f"writes, and it was refused without running it; {hint}") from None
     except Exception as err:
         raise CheckpointError(f"{path} could not be read ({err}); {hint}") from err

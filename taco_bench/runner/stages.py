@@ -17,6 +17,7 @@ from typing import Any
 import gymnasium as gym
 import torch
 
+from taco_bench.atomic import remove_orphans
 from taco_bench.cards.methods import MethodCard
 from taco_bench.cards.overrides import Overrides
 from taco_bench.cards.protocols import Stage
@@ -117,6 +118,7 @@ def train(jobs: Sequence[StageJob], stage: Stage, env_id: str, tasks: tuple[str,
     with contextlib.ExitStack() as held:
         for job in jobs:  # e.g. two transfer protocols sharing one source run
             held.enter_context(stage_lock(job.stage_dir))
+            remove_orphans(job.stage_dir)  # left by a write that a kill cut short
         reconcile_pending([job.stage_dir for job in jobs])
         resumes = [_resumable(job) for job in jobs]
         if len(jobs) == 1:

@@ -190,6 +190,34 @@ def render(results_dir: Path) -> str:
     return "\n".join(out).rstrip() + "\n"
 
 
+def verify(results_dir: Path, policies: Path) -> int:
+    """Every record in ``results_dir`` against its final policies in ``policies``
+    (``<protocol>/<method>/seed-<n>/final.pt`` or ``<target>.pt``), evaluated again."""
+    from taco_bench.evidence import policy_file_name, reevaluation_problems, stage_curves
+
+    problems, checked = [], 0
+    for protocol, by_method in sorted(load_results(results_dir).items()):
+        card = load_protocol(protocol)
+        for method, records in sorted(by_method.items()):
+            for record in records:
+                folder = policies / protocol / folder_name(method) / f"seed-{record['seed']}"
+                files = {stage: folder / policy_file_name(stage)
+                         for stage in stage_curves(record)}
+                missing = [str(path) for path in files.values() if not path.exists()]
+                if missing:
+                    problems.append(f"{protocol}/{method}/seed-{record['seed']}: no policy "
+                                    f"{', '.join(missing)}")
+                    continue
+                problems += [f"{protocol}/{method}/seed-{record['seed']}: {field}: {reason}"
+                             for field, reason in reevaluation_problems(record, files, card)]
+                checked += 1
+    for line in problems:
+        print(f"  - {line}", file=sys.stderr)
+    print(f"verified {checked} record(s) against their policies in {policies}: "
+          f"{len(problems)} problem(s)", file=sys.stderr if problems else sys.stdout)
+    return 1 if problems else 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m taco_bench.leaderboard",
                                      description=__doc__,
@@ -198,8 +226,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=str(REPO / "leaderboard.md"), help="page to write")
     parser.add_argument("--check", action="store_true",
                         help="do not write: exit 1 if the page differs from what it should be")
+    parser.add_argument("--verify", metavar="POLICIES", default=None,
+                        help="do not write: evaluate every record's final policies from this "
+                        "folder again (submit's --policies) and exit 1 on any difference")
     args = parser.parse_args(argv)
     try:
+        if args.verify is not None:
+            return verify(Path(args.results), Path(args.verify))
         page = render(Path(args.results))
     except ResultError as err:
         print(f"error: {err}", file=sys.stderr)

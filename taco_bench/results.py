@@ -9,6 +9,7 @@ so it holds under ``python -O`` too.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections.abc import Mapping
@@ -19,8 +20,10 @@ from typing import Any
 from taco_bench.atomic import atomic_write_bytes
 from taco_bench.cards.protocols import BUDGETS
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: records carry evidence (hashes of each stage's metrics and policy)
+READABLE_VERSIONS = (1, 2)  # 1 reads on; submit needs 2's evidence
 RESULT_FILE = "result.json"
+STAGE_FILES = {"metrics": "metrics.jsonl", "policy": "policy.pt"}  # what evidence hashes
 
 
 class ResultError(ValueError):
@@ -35,6 +38,23 @@ def folder_name(method: str) -> str:
     """A method's name as a folder name, in run folders and results/ (a plugin's name
     carries a ':')."""
     return method.replace(":", "__")
+
+
+def file_sha256(path: Path) -> str | None:
+    """``sha256:<hex>`` of a file's bytes, or None if it is not there."""
+    try:
+        digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except FileNotFoundError:
+        return None
+    return f"sha256:{digest}"
+
+
+def stage_evidence(folders: Mapping[str, Path]) -> dict[str, dict[str, str | None]]:
+    """For each stage ('final' for MTRL, a target's task for a transfer) and its
+    folder, the hashes of its metrics.jsonl and policy.pt: a record is bound to the
+    files that produced it, and a reviewer can check both."""
+    return {stage: {kind: file_sha256(Path(folder) / name)
+                    for kind, name in STAGE_FILES.items()} for stage, folder in folders.items()}
 
 
 def now_iso() -> str:
@@ -101,9 +121,19 @@ def validate_record(record: Any, source: str = "<record>") -> None:
     if not isinstance(record, Mapping):
         raise ResultError(source, "(top)", "a result record is a JSON object")
     version = _require(record, "schema_version", int, source)
-    if version != SCHEMA_VERSION:
+    if version not in READABLE_VERSIONS:
+        readable = " or ".join(map(str, READABLE_VERSIONS))
         raise ResultError(source, "schema_version", f"this taco-bench reads version "
-                          f"{SCHEMA_VERSION}, got {version}")
+                          f"{readable}, got {version}")
+    if version >= 2:
+        evidence = _require(record, "evidence", dict, source)
+        for stage, files in evidence.items():
+            for kind in STAGE_FILES:
+                digest = _require(files, kind, (str, type(None)), source, f"evidence.{stage}.")
+                if digest is not None and not (digest.startswith("sha256:")
+                                               and len(digest) == 71):
+                    raise ResultError(source, f"evidence.{stage}.{kind}",
+                                      "expected sha256:<64 hex digits> or null")
     kind = _require(record, "kind", str, source)
     if kind not in ("mtrl", "transfer"):
         raise ResultError(source, "kind", f"expected 'mtrl' or 'transfer', got {kind!r}")

@@ -21,9 +21,18 @@ from typing import Any
 
 from taco_bench.atomic import atomic_write_bytes
 from taco_bench.cards.files import UnknownNameError
+from taco_bench.cards.overrides import Overrides, method_card_for
 from taco_bench.cards.protocols import FULL_BUDGET, load_protocol
+from taco_bench.evidence import (
+    folder_problems,
+    policy_file_name,
+    record_problems,
+    reevaluation_problems,
+    stage_curves,
+    stage_folder,
+)
 from taco_bench.methods.registry import get_method
-from taco_bench.results import RESULT_FILE, ResultError, folder_name, read_record
+from taco_bench.results import RESULT_FILE, STAGE_FILES, ResultError, folder_name, read_record
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -43,8 +52,11 @@ def pinned_versions() -> dict[str, str]:
     return pins
 
 
-def check_record(path: Path, record: dict[str, Any], pins: dict[str, str]) -> list[str]:
-    """Problems with one (schema-valid) record, each naming the field and the fix."""
+def check_record(path: Path, record: dict[str, Any], pins: dict[str, str],
+                 verify: bool = False) -> list[str]:
+    """Problems with one (schema-valid) record, each naming the field and the fix: its
+    provenance, the protocol's budget and its own arithmetic, the run folder's files
+    it came from, and (``verify``) its final policies evaluated again."""
     problems = []
 
     def problem(field: str, reason: str) -> None:
@@ -57,16 +69,21 @@ def check_record(path: Path, record: dict[str, Any], pins: dict[str, str]) -> li
         changed = ", ".join(f"{key}={value}" for key, value in record["overrides"].items())
         problem("overridden", f"the run changed card values ({changed or 'by --set'}); rerun "
                 "without --set so that it is comparable")
+    card = None
     try:
         card = load_protocol(record["protocol"]["name"])
         if record["protocol"]["hash"] != card.hash:
             problem("protocol.hash", f"differs from the current {card.name} card "
                     f"({card.hash[:19]}): the card changed since; rerun under the current card")
+            card = None
     except UnknownNameError as err:
         problem("protocol.name", f"{err}")
     try:
         entry = get_method(record["method"]["name"])
         current = entry.card().hash
+        if card is not None:  # the card its full stage runs with (method_overrides applied)
+            current = method_card_for(entry.card(), card.full.train, Overrides(),
+                                      card.stage_origin(FULL_BUDGET, "train")).hash
         if record["method"]["hash"] != current:
             problem("method.hash", f"differs from the installed method's card "
                     f"({current[:19]}): rerun with the current card")
@@ -78,10 +95,20 @@ def check_record(path: Path, record: dict[str, Any], pins: dict[str, str]) -> li
             used = "no recorded version" if ran is None else ran
             problem(f"versions.{package}", f"the run used {used}, the benchmark pins "
                     f"{version}; rerun with {package}=={version}")
+    if card is None or record["budget"] != FULL_BUDGET:
+        return problems  # the checks below compare against the card's full budget
+    found = record_problems(record, card) + folder_problems(record, path.parent)
+    if verify and not found:
+        policies = {stage: stage_folder(path.parent, stage) / STAGE_FILES["policy"]
+                    for stage in stage_curves(record)}
+        found = reevaluation_problems(record, policies, card)
+    for field, reason in found:
+        problem(field, reason)
     return problems
 
 
-def collect(run_dir: Path) -> tuple[dict[tuple[str, str], dict[int, tuple]], list[str]]:
+def collect(run_dir: Path, verify: bool = False
+            ) -> tuple[dict[tuple[str, str], dict[int, tuple]], list[str]]:
     groups: dict[tuple[str, str], dict[int, tuple]] = defaultdict(dict)
     problems: list[str] = []
     paths = sorted(Path(run_dir).rglob(RESULT_FILE))
@@ -95,7 +122,7 @@ def collect(run_dir: Path) -> tuple[dict[tuple[str, str], dict[int, tuple]], lis
         except ResultError as err:
             problems.append(f"{err} (the file is not a valid result record; rerun the run)")
             continue
-        problems += check_record(path, record, pins)
+        problems += check_record(path, record, pins, verify)
         key = (record["protocol"]["name"], record["method"]["name"])
         if record["seed"] in groups[key]:
             problems.append(f"{path}: seed: seed {record['seed']} of {key[1]} on {key[0]} "
@@ -121,8 +148,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results", default=str(REPO / "results"), help="results folder")
     parser.add_argument("--replace", action="store_true",
                         help="replace records already in results/ for the same seeds")
+    parser.add_argument("--verify", action="store_true",
+                        help="also evaluate every final policy again (CPU, the protocol's "
+                        "goals) and refuse a record whose success differs")
+    parser.add_argument("--policies", default=str(REPO / "policies"),
+                        help="where the final policies go (not into git: see SUBMITTING.md)")
     args = parser.parse_args(argv)
-    groups, problems = collect(Path(args.run_dir))
+    groups, problems = collect(Path(args.run_dir), args.verify)
     writes = []
     for (protocol, method), seeds in sorted(groups.items()):
         for seed, (path, record) in sorted(seeds.items()):
@@ -132,17 +164,24 @@ def main(argv: list[str] | None = None) -> int:
             if target.exists() and target.read_text() != text and not args.replace:
                 problems.append(f"{path}: seed: results already hold {target}, with other "
                                 "numbers; pass --replace to supersede it")
-            writes.append((target, text))
+            writes.append((target, text.encode()))
+            policies = Path(args.policies) / protocol / folder_name(method) / f"seed-{seed}"
+            for stage in stage_curves(record):
+                source = stage_folder(path.parent, stage) / STAGE_FILES["policy"]
+                if source.exists():
+                    writes.append((policies / policy_file_name(stage), source.read_bytes()))
     if problems:
         print(f"submission refused; nothing was written ({len(problems)} problem(s)):",
               file=sys.stderr)
         for line in problems:
             print(f"  - {line}", file=sys.stderr)
         return 1
-    for target, text in writes:
-        atomic_write_bytes(target, text.encode())
-    print(f"accepted {len(writes)} record(s) into {args.results}; now run "
-          "`python -m taco_bench.leaderboard` and commit results/ and leaderboard.md")
+    for target, data in writes:
+        atomic_write_bytes(target, data)
+    records = sum(len(seeds) for seeds in groups.values())
+    print(f"accepted {records} record(s) into {args.results}, their final policies into "
+          f"{args.policies}; now run `python -m taco_bench.leaderboard`, commit results/ and "
+          "leaderboard.md, and publish the policies folder (SUBMITTING.md)")
     return 0
 
 

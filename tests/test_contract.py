@@ -271,8 +271,9 @@ def test_a_minimal_method_runs_and_the_suite_touches_exactly_the_contract(minima
                               "transfer", "--compile", *common]) == 0
     touched = minimal_plugin.TOUCHED
     contract = {member.name for member in CONTRACT}
-    # Called for stackable methods only (the minimal one is not): tests/test_stacking.py
-    # runs it through the reference methods.
-    contract -= {"stack"}
+    # stack: for stackable methods only (the minimal one is not; tests/test_stacking.py
+    # runs it through the reference methods); load_policy_state: by submit --verify and
+    # leaderboard --verify only (tests/test_results.py).
+    contract -= {"stack", "load_policy_state"}
     assert touched - contract == set(), "the suite touches members the contract lacks"
     assert contract - touched == set(), "the contract lists members the suite never touches"

@@ -139,42 +139,105 @@ def test_the_committed_leaderboard_is_what_the_results_give():
 
 
 # -- submissions -----------------------------------------------------------------------------
-def full_run_dir(root: Path, smoke_records, seeds=10, method="mtsac") -> Path:
-    for seed in range(seeds):
-        write(root, as_full(smoke_records["mtrl-mt10"], seed, method, 0.5))
-    return root
+# Real full-budget records, made in seconds: a copy of the cards whose mtrl-mt10 full
+# budget is as small as its smoke one and asks for 3 seeds. Submit checks a record
+# against that card as it checks one against the shipped card.
+TINY_FULL = """[full.train]
+total_env_steps = 400
+num_envs = 2
+episode_length = 20
+exploration_env_steps = 80
+eval_interval = 200
+eval_episodes_per_task = 1
+checkpoint_interval = 200
+method_overrides = { batch_size = 40, hidden_sizes = [32, 32], replay_capacity = 2000 }
+"""
 
 
-def test_a_complete_submission_is_accepted(tmp_path, smoke_records):
-    runs = full_run_dir(tmp_path / "runs", smoke_records)
-    results = tmp_path / "results"
-    assert submit.main([str(runs), "--results", str(results)]) == 0
-    written = sorted(p.name for p in (results / "mtrl-mt10" / "mtsac").iterdir())
-    assert written == [f"seed-{i}.json" for i in range(10)]
-    leaderboard.render(results)  # and the leaderboard takes them
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """(cards root, the --out of mtsac's three full-budget seeds on the tiny card)."""
+    from taco_bench.cards.files import cards_root
+    from taco_bench.evaluate import main as evaluate_main
+
+    root = tmp_path_factory.mktemp("tiny-cards")
+    for kind in ("envs", "protocols", "baselines"):
+        shutil.copytree(cards_root() / kind, root / kind)
+    path = root / "protocols" / "mtrl-mt10.toml"
+    text = path.read_text().replace("seeds = 10", "seeds = 3")
+    start, end = text.index("[full.train]"), text.index("[smoke.train]")
+    path.write_text(text[:start] + TINY_FULL + "\n" + text[end:])
+    runs = tmp_path_factory.mktemp("tiny-runs")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("TACO_BENCH_CARDS", str(root))
+        assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "full",
+                              "--seeds", "0-2", "--vector-mode", "sync", "--out",
+                              str(runs)]) == 0
+    return root, runs
 
 
-def test_compiled_and_stacked_records_are_accepted(tmp_path, smoke_records):
+@pytest.fixture
+def tiny_runs(tiny, tmp_path, monkeypatch):
+    """A copy of the tiny runs for a test to forge, with the tiny cards current."""
+    root, runs = tiny
+    monkeypatch.setenv("TACO_BENCH_CARDS", str(root))
+    copy = tmp_path / "runs"
+    shutil.copytree(runs, copy)
+    return copy
+
+
+def seed_dir(runs: Path, seed: int) -> Path:
+    return runs / "mtrl-mt10" / "mtsac" / "full" / f"seed-{seed}"
+
+
+def edit_record(runs: Path, seed: int, edit) -> Path:
+    path = seed_dir(runs, seed) / "result.json"
+    record = json.loads(path.read_text())
+    edit(record)
+    path.write_text(json.dumps(record))
+    return path
+
+
+def submit_to(runs: Path, tmp_path: Path, *extra: str) -> int:
+    return submit.main([str(runs), "--results", str(tmp_path / "results"), "--policies",
+                        str(tmp_path / "policies"), *extra])
+
+
+def test_a_complete_submission_is_accepted_with_its_policies(tiny_runs, tmp_path):
+    assert submit_to(tiny_runs, tmp_path, "--verify") == 0
+    written = sorted(p.name for p in (tmp_path / "results" / "mtrl-mt10" / "mtsac").iterdir())
+    assert written == [f"seed-{i}.json" for i in range(3)]
+    policy = tmp_path / "policies" / "mtrl-mt10" / "mtsac" / "seed-1" / "final.pt"
+    assert policy.read_bytes() == (seed_dir(tiny_runs, 1) / "policy.pt").read_bytes()
+    leaderboard.render(tmp_path / "results")  # and the leaderboard takes them
+    assert leaderboard.main(["--results", str(tmp_path / "results"), "--verify",
+                             str(tmp_path / "policies")]) == 0
+
+
+def test_compiled_and_stacked_records_are_accepted(tiny_runs, tmp_path):
     """--compile and --stack change speed, not numbers: unlike --set, submit takes them."""
-    runs = tmp_path / "runs"
-    for seed in range(10):
-        record = as_full(smoke_records["mtrl-mt10"], seed, "mtsac", 0.5)
-        record["execution"] = {"compile": "reduce-overhead", "stacked": 10}
-        write(runs, record)
-    assert submit.main([str(runs), "--results", str(tmp_path / "results")]) == 0
+    for seed in range(3):
+        edit_record(tiny_runs, seed, lambda r: r.update(
+            execution={"compile": "reduce-overhead", "stacked": 3}))
+    assert submit_to(tiny_runs, tmp_path) == 0
 
 
-def test_one_bad_record_refuses_everything(tmp_path, smoke_records, capsys):
-    runs = full_run_dir(tmp_path / "runs", smoke_records)
-    bad = as_full(smoke_records["mtrl-mt10"], 3, "mtsac", 0.5)
-    bad["protocol"]["hash"] = "sha256:" + "0" * 64
-    path = write(runs, bad)
-    results = tmp_path / "results"
-    assert submit.main([str(runs), "--results", str(results)]) == 1
+def test_one_bad_record_refuses_everything(tiny_runs, tmp_path, capsys):
+    path = edit_record(tiny_runs, 1, lambda r: r["protocol"].update(hash="sha256:" + "0" * 64))
+    assert submit_to(tiny_runs, tmp_path) == 1
     err = capsys.readouterr().err
     assert "nothing was written" in err and str(path) in err
     assert "protocol.hash" in err and "rerun under the current card" in err
-    assert not results.exists()
+    assert not (tmp_path / "results").exists() and not (tmp_path / "policies").exists()
+
+
+def _success_one(record):
+    record["metrics"]["success"] = {task: 1.0 for task in record["metrics"]["success"]}
+    record["metrics"]["mean_success"] = 1.0
+
+
+def _mean_only(record):
+    record["metrics"]["mean_success"] = 0.95
 
 
 @pytest.mark.parametrize(("edit", "expected"), [
@@ -182,36 +245,92 @@ def test_one_bad_record_refuses_everything(tmp_path, smoke_records, capsys):
     (lambda r: r.update(overridden=True, overrides={"num_envs": 1}), "rerun without --set"),
     (lambda r: r["versions"].update(mujoco="3.5.0"), "versions.mujoco: the run used 3.5.0"),
     (lambda r: r["method"].update(hash="sha256:" + "1" * 64), "method.hash"),
+    # the forgeries of issue 15, each alone
+    (_success_one, "metrics.success: differs from the curve's last evaluation"),
+    (_mean_only, "metrics.mean_success: is 0.95, and its per-task numbers give"),
+    (lambda r: r["curve"].pop(), "curve: ends at 200 env steps; this stage ends at 400"),
+    (lambda r: r.update(seed=2, created="copied"), "seed: the record says 2"),
+    (lambda r: r.update(schema_version=1), "evidence: missing"),
 ])
-def test_each_check_names_the_field_and_fix(tmp_path, smoke_records, capsys, edit, expected):
-    runs = full_run_dir(tmp_path / "runs", smoke_records)
-    record = as_full(smoke_records["mtrl-mt10"], 0, "mtsac", 0.5)
-    edit(record)
-    write(runs, record)
-    assert submit.main([str(runs), "--results", str(tmp_path / "results")]) == 1
+def test_each_check_names_the_field_and_fix(tiny_runs, tmp_path, capsys, edit, expected):
+    edit_record(tiny_runs, 0, edit)
+    if "seed: the record says 2" in expected:  # a record copied over another seed's
+        (seed_dir(tiny_runs, 2) / "result.json").unlink()
+    assert submit_to(tiny_runs, tmp_path) == 1
     assert expected in capsys.readouterr().err
+    assert not (tmp_path / "results").exists()
 
 
-def test_too_few_seeds_are_refused(tmp_path, smoke_records, capsys):
-    runs = full_run_dir(tmp_path / "runs", smoke_records, seeds=4)
-    assert submit.main([str(runs), "--results", str(tmp_path / "results")]) == 1
-    err = capsys.readouterr().err
-    assert "4 seed(s)" in err and "--seeds 0-9" in err
-
-
-def test_existing_results_are_not_overwritten_silently(tmp_path, smoke_records, capsys):
-    runs = full_run_dir(tmp_path / "runs", smoke_records)
-    results = tmp_path / "results"
-    assert submit.main([str(runs), "--results", str(results)]) == 0
-    shutil.rmtree(runs)
-    runs = tmp_path / "runs2"
+def test_a_smoke_record_relabelled_full_is_refused(smoke_records, tmp_path, capsys):
+    runs = tmp_path / "runs"
     for seed in range(10):
-        write(runs, as_full(smoke_records["mtrl-mt10"], seed, "mtsac", 0.9))
+        write(runs, as_full(smoke_records["mtrl-mt10"], seed, "random", 1.0))
+    assert submit.main([str(runs), "--results", str(tmp_path / "results")]) == 1
+    assert "stage: is not mtrl-mt10's full stage" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["metrics.jsonl", "policy.pt"])
+def test_a_record_whose_files_were_changed_is_refused(tiny_runs, tmp_path, capsys, name):
+    path = seed_dir(tiny_runs, 0) / name
+    path.write_bytes(path.read_bytes() + b"\n")
+    assert submit_to(tiny_runs, tmp_path) == 1
+    kind = "metrics" if name == "metrics.jsonl" else "policy"
+    assert f"evidence.final.{kind}: {path} is not the file the record was made from" in (
+        capsys.readouterr().err)
+
+
+def test_verify_refuses_a_success_forged_with_every_file_made_to_match(tiny_runs, tmp_path,
+                                                                     capsys):
+    """A forger who edits the record, its metrics.jsonl and the hash in step passes every
+    check of the files; the policy evaluated again does not say what they say."""
+    from taco_bench.results import file_sha256
+
+    run_dir = seed_dir(tiny_runs, 0)
+    lines = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    for line in lines:
+        if line["kind"] == "eval" and line["env_steps"] == 400:
+            line["success"]["reach"] = 1.0
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+
+    def forge(record):
+        record["curve"][-1]["success"]["reach"] = 1.0
+        record["metrics"]["success"]["reach"] = 1.0
+        rates = record["metrics"]["success"].values()
+        record["metrics"]["mean_success"] = sum(rates) / len(rates)
+        record["evidence"]["final"]["metrics"] = file_sha256(run_dir / "metrics.jsonl")
+
+    edit_record(tiny_runs, 0, forge)
+    assert submit_to(tiny_runs, tmp_path) == 0  # consistent with itself and its files...
+    shutil.rmtree(tmp_path / "results")
+    assert submit_to(tiny_runs, tmp_path, "--verify") == 1  # ...but not with its policy
+    assert "the policy re-evaluated gives" in capsys.readouterr().err
+
+
+def test_the_leaderboard_verifies_the_submitted_policies(tiny_runs, tmp_path, capsys):
+    assert submit_to(tiny_runs, tmp_path) == 0
+    swapped = tmp_path / "policies" / "mtrl-mt10" / "mtsac"
+    (swapped / "seed-0" / "final.pt").write_bytes((swapped / "seed-1" / "final.pt").read_bytes())
+    assert leaderboard.main(["--results", str(tmp_path / "results"), "--verify",
+                             str(tmp_path / "policies")]) == 1
+    assert "seed-0: evidence.final.policy" in capsys.readouterr().err
+
+
+def test_too_few_seeds_are_refused(tiny_runs, tmp_path, capsys):
+    shutil.rmtree(seed_dir(tiny_runs, 2))
+    assert submit_to(tiny_runs, tmp_path) == 1
+    err = capsys.readouterr().err
+    assert "2 seed(s)" in err and "--seeds 0-2" in err
+
+
+def test_existing_results_are_not_overwritten_silently(tiny_runs, tmp_path, capsys):
+    results = tmp_path / "results"
+    assert submit_to(tiny_runs, tmp_path) == 0
     before = (results / "mtrl-mt10" / "mtsac" / "seed-0.json").read_text()
-    assert submit.main([str(runs), "--results", str(results)]) == 1
+    edit_record(tiny_runs, 0, lambda r: r.update(created="later"))
+    assert submit_to(tiny_runs, tmp_path) == 1
     assert "--replace" in capsys.readouterr().err
     assert (results / "mtrl-mt10" / "mtsac" / "seed-0.json").read_text() == before
-    assert submit.main([str(runs), "--results", str(results), "--replace"]) == 0
+    assert submit_to(tiny_runs, tmp_path, "--replace") == 0
 
 
 def test_the_leaderboard_names_a_plugin_by_its_name_not_its_folder(tmp_path, smoke_records):
@@ -224,3 +343,32 @@ def test_the_leaderboard_names_a_plugin_by_its_name_not_its_folder(tmp_path, smo
         path.write_text(json.dumps(record))
     page = leaderboard.render(results)
     assert "| mw_expert:expert |" in page and "mw_expert__expert" not in page
+
+
+def _late_n(record):
+    record["targets"][0].update(reached=True, n=200)
+
+
+def _final_success(record):
+    record["targets"][0]["final_success"] = 0.5
+
+
+def _cost(record):
+    record["targets"][0]["transfer_cost"] = 0.1
+
+
+@pytest.mark.parametrize(("edit", "field"), [
+    (_late_n, "targets[0].n"), (_final_success, "targets[0].final_success"),
+    (_cost, "targets[0].transfer_cost"),
+    (lambda r: r["targets"].pop(), "targets"),
+])
+def test_a_transfer_records_arithmetic_is_recomputed(smoke_records, edit, field):
+    """The transfer branch of the checks, on a real (smoke) transfer record held
+    against its own budget: as made it passes; each edit is named."""
+    from taco_bench.evidence import record_problems
+
+    card = load_protocol("transfer-3to1")
+    record = copy.deepcopy(smoke_records["transfer-3to1"])
+    assert record_problems(record, card, "smoke") == []
+    edit(record)
+    assert field in [found for found, _ in record_problems(record, card, "smoke")]

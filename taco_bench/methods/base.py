@@ -155,6 +155,16 @@ class Method(abc.ABC):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`state_dict` returned (tensors arrive on the CPU)."""
 
+    def policy_state(self) -> dict[str, Any]:
+        """What acting needs and nothing more (tensors and plain Python): the final
+        policy a result record's evidence holds the hash of, and a reviewer
+        re-evaluates. The default is the whole state_dict."""
+        return self.state_dict()
+
+    def load_policy_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`policy_state` returned, into a freshly built agent."""
+        self.load_state_dict(state)
+
     # -- optional hooks: the defaults are what "no hook" means ---------------------------
     def explore(self, obs: np.ndarray, task_ids: np.ndarray) -> np.ndarray | None:
         """The exploration stage's actions, or None for uniform random ones."""
@@ -244,6 +254,12 @@ CONTRACT: tuple[Member, ...] = (
     Member("state_dict", "method", True, "() -> dict",
            "at every checkpoint and every new best evaluation (best.pt)"),
     Member("load_state_dict", "method", True, "(state) -> None", "on --resume"),
+    Member("policy_state", "method", False, "() -> dict",
+           "when a stage ends: its final policy (policy.pt), which the record's evidence "
+           "hashes; default: state_dict()"),
+    Member("load_policy_state", "method", False, "(state) -> None",
+           "submit --verify and leaderboard --verify: the final policy re-evaluated; "
+           "default: load_state_dict"),
     Member("explore", "method", False, "(obs, task_ids) -> actions or None",
            "every vector step of the exploration stage"),
     Member("end_exploration", "method", False, "() -> None",

@@ -231,6 +231,14 @@ class PaCo(SACAgent):
                      explore_w=None if self.explore_w is None else self.explore_w.cpu())
         return state
 
+    def policy_state(self) -> dict[str, Any]:
+        return {**super().policy_state(), "w": self.w.detach().cpu()}
+
+    def load_policy_state(self, state: dict[str, Any]) -> None:
+        super().load_policy_state(state)
+        with torch.no_grad():
+            self.w.copy_(state["w"])
+
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state["fixed_phi"] != self.fixed_phi:
             raise ValueError("checkpoint and agent disagree on fixed-phi")

@@ -313,6 +313,13 @@ class SACAgent(Method):
             "updates": self.updates,
         }
 
+    def policy_state(self) -> dict[str, Any]:
+        """The actor: all a deterministic evaluation runs (PaCo adds its W)."""
+        return {"actor": self.actor.state_dict()}
+
+    def load_policy_state(self, state: dict[str, Any]) -> None:
+        self.actor.load_state_dict(state["actor"])
+
     def load_state_dict(self, state: dict[str, Any]) -> None:
         for name, module in self.modules().items():
             module.load_state_dict(state["modules"][name])

@@ -26,9 +26,17 @@ from taco_bench.cards.overrides import (
 from taco_bench.cards.schema import to_plain
 from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
 from taco_bench.envs.registration import task_set_id
+from taco_bench.evidence import stage_curves, stage_folder
 from taco_bench.methods.registry import get_method
 from taco_bench.provenance import device_description, git_state, package_versions
-from taco_bench.results import RESULT_FILE, SCHEMA_VERSION, now_iso, summary_lines, write_record
+from taco_bench.results import (
+    RESULT_FILE,
+    SCHEMA_VERSION,
+    now_iso,
+    stage_evidence,
+    summary_lines,
+    write_record,
+)
 from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.checks import check_requests
 from taco_bench.runner.request import (
@@ -74,7 +82,8 @@ def _run_mtrl(ctxs: Sequence[Context]) -> list[dict[str, Any]]:
         outcomes = train(jobs, stage, env_id, task_set.tasks, env_kwargs, "mtrl")
         runs = [(outcome.evals, outcome.wall_time) for outcome in outcomes]
     else:
-        runs = [(evaluate_only(ctx, agent, stage, env_id, task_set.tasks, env_kwargs), 0.0)
+        runs = [(evaluate_only(ctx, agent, stage, env_id, task_set.tasks, env_kwargs, card,
+                               "mtrl", ctx.run_dir), 0.0)
                 for ctx, agent in zip(ctxs, agents)]
     bodies = []
     for curve, wall in runs:
@@ -217,6 +226,8 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
             record = {
                 **{k: ctx.common[k] for k in (*_COMMON_FIELDS, "task_descriptions",
                                               "execution")},
+                "evidence": stage_evidence({stage: stage_folder(ctx.run_dir, stage)
+                                            for stage in stage_curves(body)}),
                 "method": {"name": ctx.request.method.name, "hash": body.pop("method_hash"),
                            "distribution": ctx.request.method.distribution,
                            "card": body.pop("method_card")},

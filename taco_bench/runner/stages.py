@@ -25,12 +25,21 @@ from taco_bench.cards.schema import content_hash, to_plain
 from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import make_vector_env
 from taco_bench.methods.base import Method
-from taco_bench.runner.evaluation import evaluate, evaluation_goals
+from taco_bench.runner.checkpoint import save_checkpoint
+from taco_bench.runner.evaluation import EvalResult, evaluate, evaluation_goals
+from taco_bench.runner.metrics_log import MetricsLog
 from taco_bench.runner.policy import agent_policy
 from taco_bench.runner.request import RunDirError, RunRequest
 from taco_bench.runner.seeding import derive_seeds
 from taco_bench.runner.stacked import StackedStages, reconcile_pending
-from taco_bench.runner.train import CHECKPOINT, METRICS, StageOutcome, StageRun, train_stage
+from taco_bench.runner.train import (
+    CHECKPOINT,
+    METRICS,
+    POLICY,
+    StageOutcome,
+    StageRun,
+    train_stage,
+)
 
 
 @dataclass
@@ -171,20 +180,43 @@ def stage_lock(stage_dir: Path):
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def evaluate_only(ctx: Context, agent: Method, stage: Stage, env_id: str,
-                  tasks: tuple[str, ...], env_kwargs: dict) -> list[dict[str, Any]]:
-    """Methods that do not learn are scored once; their curve is flat by definition."""
-    seeds = derive_seeds(ctx.request.seed, stage.num_envs)
-    envs = make_vector_env(env_id, stage.num_envs, mode=ctx.request.vector_mode,
+def evaluate_agent(agent: Method, stage: Stage, env_id: str, tasks: tuple[str, ...],
+                   env_kwargs: dict, seed: int, vector_mode: str, device) -> EvalResult:
+    """One evaluation of ``agent`` as a stage of run seed ``seed`` makes it: the same
+    envs, goals and waves, deterministic actions (what --verify repeats)."""
+    seeds = derive_seeds(seed, stage.num_envs)
+    envs = make_vector_env(env_id, stage.num_envs, mode=vector_mode,
                            episode_length=stage.episode_length, goal_seed=seeds.goal_seed,
                            autoreset=gym.vector.AutoresetMode.DISABLED, **env_kwargs)
     try:
         goals = evaluation_goals(len(tasks), stage.eval_episodes_per_task, seeds.eval_goals)
-        result = evaluate(agent_policy(agent, ctx.device, deterministic=True), envs, tasks,
-                          goals)
+        return evaluate(agent_policy(agent, device, deterministic=True), envs, tasks, goals)
     finally:
         envs.close()
-    return [{"env_steps": 0, "success": result.per_task(), "mean_success": result.mean_success}]
+
+
+def evaluate_only(ctx: Context, agent: Method, stage: Stage, env_id: str,
+                  tasks: tuple[str, ...], env_kwargs: dict, card: MethodCard, role: str,
+                  stage_dir: Path) -> list[dict[str, Any]]:
+    """Methods that do not learn are scored once; their curve is flat by definition. The
+    stage folder gets what a trained stage's has for the evidence: metrics.jsonl (its
+    header and the one evaluation) and policy.pt."""
+    policy = agent.policy_state()  # before the evaluation: what it evaluates with
+    result = evaluate_agent(agent, stage, env_id, tasks, env_kwargs, ctx.request.seed,
+                            ctx.request.vector_mode, ctx.device)
+    point = {"env_steps": 0, "updates": 0, "success": result.per_task(),
+             "mean_success": result.mean_success,
+             "returns": dict(zip(result.tasks, result.returns.mean(axis=1).tolist()))}
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    log = MetricsLog(stage_dir / METRICS)
+    try:
+        log.truncate(0)  # evaluated afresh each time the run is asked for
+        log.write("header", **ctx.header(stage, card, env_id, env_kwargs, role))
+        log.write("eval", wall_time=0.0, **point)
+    finally:
+        log.close()
+    save_checkpoint(stage_dir / POLICY, {"policy": policy, "eval": point})
+    return [point]
 
 
 def index_kwargs(tasks: tuple[str, ...], indices: list[int], num_tasks: int) -> dict:

@@ -50,6 +50,7 @@ LOG_EVERY_ENV_STEPS = 15_000  # a "train" metrics line at most this often
 CHECKPOINT = "checkpoint.pt"
 BEST = "best.pt"
 METRICS = "metrics.jsonl"
+POLICY = "policy.pt"  # the final policy alone (Method.policy_state), the record's evidence
 
 
 @dataclass
@@ -91,6 +92,12 @@ class StageOutcome:
     env_steps: int
     updates: int
     wall_time: float
+
+
+def save_policy(stage_dir: Path, agent: Method, final_eval: dict[str, Any]) -> None:
+    """The stage's final policy, with the evaluation it made (policy.pt: small, so that
+    it can travel with a submission and be re-evaluated)."""
+    save_checkpoint(stage_dir / POLICY, {"policy": agent.policy_state(), "eval": final_eval})
 
 
 def checkpoint_due(env_steps: int, boundary: int, interval: int) -> bool:
@@ -389,9 +396,10 @@ class StageLoop:
                 self.save()
 
     def finish(self) -> None:
-        """The stage's last train line and its final checkpoint."""
+        """The stage's last train line, its final checkpoint and its final policy."""
         if not self.window.is_empty():
             self.log_train(self.vstep * self.num_envs)
+        save_policy(self.run.run_dir, self.agent, self.evals[-1])
         self.save(finished=True)
         self.finished = True
 

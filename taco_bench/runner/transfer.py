@@ -70,7 +70,8 @@ def run_transfer(ctxs: Sequence[Context], sources: Sequence[Mapping[str, SourceP
                 reached = [outcome.reached_at for outcome in outcomes]
                 walls = [wall + outcome.wall_time for wall, outcome in zip(walls, outcomes)]
             else:
-                curves = [evaluate_only(ctx, agent, stage, env_id, (task,), env_kwargs)
+                curves = [evaluate_only(ctx, agent, stage, env_id, (task,), env_kwargs, card,
+                                        "target", ctx.run_dir / task)
                           for ctx, agent in zip(ctxs, agents)]
                 reached = [0 if curve[-1]["mean_success"] >= protocol.success_threshold
                            else None for curve in curves]

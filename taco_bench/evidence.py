@@ -1,0 +1,272 @@
+"""What makes a result record believable: it agrees with its protocol, with itself, with
+the files that produced it, and with its policy re-evaluated.
+
+Three levels, each a list of problems ``(field, reason)`` (empty: none):
+
+* :func:`record_problems`: the record against its protocol card's full budget and
+  against itself (the curve ends at the budget, the stage is the protocol's, every
+  aggregate is recomputed from the per-task numbers, n from the curve, the costs
+  from n);
+* :func:`folder_problems`: the record against its run folder (the sha256 of each
+  stage's metrics.jsonl and policy.pt, and the eval lines give the record's curve);
+* :func:`reevaluation_problems`: each stage's final policy, loaded from its file and
+  evaluated again on the protocol's evaluation goals, must give the record's final
+  success. On the CPU evaluation is deterministic, so this is exact for runs made on
+  the CPU; a run made on a GPU may differ by an episode where float arithmetic tips a
+  success, and the message says so.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard, Stage
+from taco_bench.cards.schema import to_plain
+from taco_bench.cards.tasksets import load_task_set
+from taco_bench.metrics import seed_transfer_costs, steps_to_threshold
+from taco_bench.results import STAGE_FILES, file_sha256
+
+Problem = tuple[str, str]
+TOLERANCE = 1e-9  # aggregates are means of a few numbers: recomputed, they agree to this
+
+
+MTRL_STAGE = "final"  # an MTRL run's one stage, in evidence and in a policies folder
+
+
+def stage_curves(record: Mapping[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """Each stage's curve, by its name: 'final' (MTRL) or a transfer target's task."""
+    if record["kind"] == "mtrl":
+        return {MTRL_STAGE: record["curve"]}
+    return {target["task"]: target["curve"] for target in record["targets"]}
+
+
+def stage_folder(run_dir: Path, stage: str) -> Path:
+    """Where a stage's files are: the run folder itself (MTRL), or its target's folder."""
+    return Path(run_dir) if stage == MTRL_STAGE else Path(run_dir) / stage
+
+
+def policy_file_name(stage: str) -> str:
+    """A stage's policy in a submission's policies folder: final.pt (MTRL), <task>.pt."""
+    return f"{stage}.pt"
+
+
+def _whole_episodes(success: Mapping[str, float], episodes: int, field: str
+                    ) -> list[Problem]:
+    return [(f"{field}.{task}", f"{rate} is not a whole number of its {episodes} "
+             "evaluation episodes") for task, rate in success.items()
+            if abs(rate * episodes - round(rate * episodes)) > 1e-6]
+
+
+def _learns(record: Mapping[str, Any]) -> bool:
+    """Whether the record's method trains (one that does not is evaluated once, at 0)."""
+    from taco_bench.cards.files import UnknownNameError
+    from taco_bench.methods.registry import get_method
+
+    try:
+        return get_method(record["method"]["name"]).load().learns
+    except UnknownNameError:
+        return True  # not installed: submit reports that on its own
+
+
+def _schedule(curve: list[dict[str, Any]], stage: Stage, field: str, end: int,
+              learns: bool = True) -> list[Problem]:
+    steps = [point["env_steps"] for point in curve]
+    if not learns:
+        return [] if steps == [0] else [(field, "a method that does not learn is evaluated "
+                                         "once, at 0 env steps")]
+    problems = []
+    if steps[-1] != end:
+        problems.append((field, f"ends at {steps[-1]} env steps; this stage ends at {end}"))
+    off = [s for s in steps if s % stage.eval_interval and s != end]
+    if off:
+        problems.append((field, f"evaluates at {off[0]} env steps, off the protocol's "
+                         f"schedule (every {stage.eval_interval})"))
+    return problems
+
+
+def record_problems(record: Mapping[str, Any], protocol: ProtocolCard,
+                    budget: str = FULL_BUDGET) -> list[Problem]:
+    """The record against its protocol's ``budget`` (a submission's: full), and against
+    itself."""
+    full = protocol.budget(budget)
+    problems: list[Problem] = []
+    if record["stage"] != to_plain(full.train):
+        problems.append(("stage", f"is not {protocol.name}'s {budget} stage (a smoke, an "
+                         "older or an overridden budget)"))
+        return problems  # everything below rests on the stage
+    episodes = full.train.eval_episodes_per_task
+    learns = _learns(record)
+    if record["kind"] == "mtrl":
+        curve, metrics = record["curve"], record["metrics"]
+        problems += _schedule(curve, full.train, "curve", full.train.total_env_steps, learns)
+        tasks = set(load_task_set(protocol.task_set).tasks)
+        if set(metrics["success"]) != tasks:
+            problems.append(("metrics.success", f"names other tasks than {protocol.task_set}'s"))
+        if metrics["success"] != curve[-1]["success"]:
+            problems.append(("metrics.success", "differs from the curve's last evaluation"))
+        rates = list(metrics["success"].values())
+        mean = sum(rates) / len(rates) if rates else float("nan")
+        if not abs(mean - metrics["mean_success"]) <= TOLERANCE:
+            problems.append(("metrics.mean_success", f"is {metrics['mean_success']}, and its "
+                             f"per-task numbers give {mean}"))
+        for i, point in enumerate(curve):
+            problems += _whole_episodes(point["success"], episodes, f"curve[{i}].success")
+        return problems
+    if record.get("source_stage") != (None if full.source is None else to_plain(full.source)):
+        problems.append(("source_stage", f"is not {protocol.name}'s full source stage"))
+    expected = {(pair.source, task) for pair in protocol.transfers
+                for task in load_task_set(pair.targets).tasks[: full.max_targets]}
+    found = {(target["source"], target["task"]) for target in record["targets"]}
+    if found != expected:
+        problems.append(("targets", f"are not {protocol.name}'s {len(expected)} "
+                         "(source, target) pairs"))
+    finetune = record["transfer_mode"] == "finetune"
+    threshold = record["success_threshold"]
+    if threshold != protocol.success_threshold or record["transfer_mode"] != protocol.transfer_mode:
+        problems.append(("success_threshold", "or transfer_mode is not the protocol's"))
+    for i, target in enumerate(record["targets"]):
+        field, curve = f"targets[{i}]", target["curve"]
+        cap = full.train.total_env_steps
+        if target["step_cap"] != cap:
+            problems.append((f"{field}.step_cap", f"is {target['step_cap']}, the cap is {cap}"))
+        means = [sum(p["success"].values()) / len(p["success"]) for p in curve]
+        n = steps_to_threshold([p["env_steps"] for p in curve], means, threshold, cap)
+        n = None if math.isnan(n) else int(n)
+        if target["n"] != n or target["reached"] != (n is not None):
+            problems.append((f"{field}.n", f"is {target['n']}, and its curve gives "
+                             f"{'not reached' if n is None else n}"))
+        end = n if (finetune and n is not None) else cap  # a finetune stops at the threshold
+        problems += _schedule(curve, full.train, f"{field}.curve", end, learns)
+        if not abs(means[-1] - target["final_success"]) <= TOLERANCE:
+            problems.append((f"{field}.final_success", f"is {target['final_success']}, and "
+                             f"its curve's last evaluation gives {means[-1]}"))
+        for j, point in enumerate(curve):
+            problems += _whole_episodes(point["success"], episodes, f"{field}.curve[{j}]")
+        if "scratch" in target:
+            cost, relative = seed_transfer_costs(target["n"], target["scratch"]["n"])
+            for key, value in (("transfer_cost", cost), ("relative_transfer_cost", relative)):
+                if target.get(key) != value:
+                    problems.append((f"{field}.{key}", f"is {target.get(key)}, and n and "
+                                     f"SAC-scratch's n give {value}"))
+    return problems
+
+
+def folder_problems(record: Mapping[str, Any], run_dir: Path) -> list[Problem]:
+    """The record against the run folder it was read from: its evidence hashes, and the
+    eval lines of each stage's metrics.jsonl against its curve."""
+    from taco_bench.runner.metrics_log import read_metrics
+
+    evidence = record.get("evidence")
+    if record["schema_version"] < 2 or evidence is None:
+        return [("evidence", f"missing: a record of schema {record['schema_version']} holds "
+                 "no hashes of its files; rerun with this taco-bench")]
+    problems: list[Problem] = []
+    curves = stage_curves(record)
+    problems += _header_problems(record, run_dir, curves)
+    if set(evidence) != set(curves):
+        problems.append(("evidence", "does not name the record's stages"))
+    for stage, curve in curves.items():
+        hashes = evidence.get(stage, {})
+        for kind, name in STAGE_FILES.items():
+            path = stage_folder(run_dir, stage) / name
+            found = file_sha256(path)
+            if found is None:
+                problems.append((f"evidence.{stage}.{kind}", f"{path} is missing"))
+            elif hashes.get(kind) != found:
+                problems.append((f"evidence.{stage}.{kind}", f"{path} is not the file the "
+                                 "record was made from (its sha256 differs)"))
+        metrics = stage_folder(run_dir, stage) / STAGE_FILES["metrics"]
+        if not metrics.exists():
+            continue
+        lines = read_metrics(metrics, "eval")
+        logged = [{"env_steps": line["env_steps"], "success": line["success"]} for line in lines]
+        if logged != curve:
+            problems.append((f"curve ({stage})", "differs from the eval lines of its "
+                             "metrics.jsonl"))
+    return problems
+
+
+def _rates(success: Mapping[str, float]) -> str:
+    return ", ".join(f"{task} {rate:.2f}" for task, rate in success.items())
+
+
+def _header_problems(record: Mapping[str, Any], run_dir: Path, curves: Mapping[str, Any]
+                     ) -> list[Problem]:
+    """Each stage's metrics header says it ran this protocol card, budget, seed and
+    method card: a record copied into another seed's name does not pass."""
+    from taco_bench.runner.metrics_log import read_metrics
+
+    problems: list[Problem] = []
+    for stage in curves:
+        path = stage_folder(run_dir, stage) / STAGE_FILES["metrics"]
+        if not path.exists():
+            continue
+        headers = read_metrics(path, "header")
+        if not headers:
+            problems.append((f"metrics ({stage})", f"{path} has no header line"))
+            continue
+        header = headers[0]
+        for key, said in (("seed", record["seed"]), ("budget", record["budget"]),
+                          ("protocol", record["protocol"]["hash"]),
+                          ("method", record["method"]["hash"])):
+            ran = header.get(key)
+            ran = ran.get("hash") if isinstance(ran, dict) else ran
+            if ran != said:
+                problems.append((key, f"the record says {said}, its run ({path}) was "
+                                 f"{ran}"))
+    return problems
+
+
+def final_success(record: Mapping[str, Any]) -> dict[str, dict[str, float]]:
+    """Each stage's final per-task success, as the record states it."""
+    return {stage: curve[-1]["success"] for stage, curve in stage_curves(record).items()}
+
+
+def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path],
+                          protocol: ProtocolCard) -> list[Problem]:
+    """Each stage's policy file (hash checked against the evidence), evaluated again on
+    the CPU as the run evaluated it; its per-task success must be the record's."""
+    import torch
+
+    from taco_bench.cards.overrides import Overrides, method_card_for
+    from taco_bench.methods.registry import get_method
+    from taco_bench.runner.agents import build_agent, task_spec
+    from taco_bench.runner.checkpoint import load_checkpoint
+    from taco_bench.runner.stages import evaluate_agent
+
+    stage = protocol.full.train
+    card = method_card_for(get_method(record["method"]["name"]).card(), stage, Overrides(),
+                           protocol.stage_origin("full", "train"))
+    problems: list[Problem] = []
+    stated = final_success(record)
+    targets = {t["task"]: t for t in record.get("targets", [])}
+    for name, path in policies.items():
+        digest = record["evidence"][name]["policy"]
+        if file_sha256(path) != digest:
+            problems.append((f"evidence.{name}.policy", f"{path} is not the policy the record "
+                             "was made with (its sha256 differs)"))
+            continue
+        if record["kind"] == "mtrl":
+            tasks, env = tuple(record["env"]["tasks"]), record["env"]
+            spec, kwargs = task_spec(tasks), {}
+        else:
+            target = targets[name]
+            env, kwargs, tasks = target["env"], target["env"]["kwargs"], (name,)
+            source = target.get("source_run")
+            spec = (task_spec((name,)) if source is None
+                    else task_spec((*source["tasks"], name)))
+        agent = build_agent(card, spec, torch.device("cpu"), record["seed"])
+        agent.load_policy_state(load_checkpoint(path)["policy"])
+        result = evaluate_agent(agent, stage, env["id"], tasks, kwargs, record["seed"], "sync",
+                                torch.device("cpu"))
+        if result.per_task() != stated[name]:
+            where = "" if record["device"].startswith("cpu") else (
+                f" (the run was on {record['device']}: float arithmetic there may tip an "
+                "episode; rerun on the CPU to compare exactly)")
+            problems.append((f"success ({name})", f"the policy re-evaluated gives "
+                             f"{_rates(result.per_task())}; the record says "
+                             f"{_rates(stated[name])}{where}"))
+    return problems

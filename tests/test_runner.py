@@ -364,3 +364,15 @@ def test_a_disk_that_fills_up_is_one_line_and_loses_nothing(tmp_path):
     assert "File too large" in line and "checkpoint.pt" in line
     run_dir = tmp_path / "mtrl-mt10" / "mtsac" / "smoke" / "seed-0"
     assert not list(run_dir.glob(".*.tmp"))  # the failed write left nothing behind
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write anywhere")
+def test_an_out_that_is_not_writable_is_a_clear_error(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        assert evaluate_main([*BASE, "--out", str(locked / "runs")]) == 3
+        assert "is not writable" in capsys.readouterr().err
+    finally:
+        locked.chmod(0o700)

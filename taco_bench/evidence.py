@@ -27,30 +27,15 @@ from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard, Stage
 from taco_bench.cards.schema import to_plain
 from taco_bench.cards.tasksets import load_task_set
 from taco_bench.metrics import seed_transfer_costs, steps_to_threshold
-from taco_bench.results import STAGE_FILES, file_sha256
+from taco_bench.results import (
+    STAGE_FILES,
+    file_sha256,
+    stage_curves,
+    stage_folder,
+)
 
 Problem = tuple[str, str]
 TOLERANCE = 1e-9  # aggregates are means of a few numbers: recomputed, they agree to this
-
-
-MTRL_STAGE = "final"  # an MTRL run's one stage, in evidence and in a policies folder
-
-
-def stage_curves(record: Mapping[str, Any]) -> dict[str, list[dict[str, Any]]]:
-    """Each stage's curve, by its name: 'final' (MTRL) or a transfer target's task."""
-    if record["kind"] == "mtrl":
-        return {MTRL_STAGE: record["curve"]}
-    return {target["task"]: target["curve"] for target in record["targets"]}
-
-
-def stage_folder(run_dir: Path, stage: str) -> Path:
-    """Where a stage's files are: the run folder itself (MTRL), or its target's folder."""
-    return Path(run_dir) if stage == MTRL_STAGE else Path(run_dir) / stage
-
-
-def policy_file_name(stage: str) -> str:
-    """A stage's policy in a submission's policies folder: final.pt (MTRL), <task>.pt."""
-    return f"{stage}.pt"
 
 
 def _whole_episodes(success: Mapping[str, float], episodes: int, field: str

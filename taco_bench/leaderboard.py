@@ -33,7 +33,13 @@ from taco_bench.metrics import (
     success_normalized_steps,
     transfer_cost,
 )
-from taco_bench.results import ResultError, folder_name, read_record
+from taco_bench.results import (
+    ResultError,
+    folder_name,
+    policy_file_name,
+    read_record,
+    stage_curves,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 REPORTED = Path(__file__).resolve().parent / "data" / "reported.toml"
@@ -193,7 +199,7 @@ def render(results_dir: Path) -> str:
 def verify(results_dir: Path, policies: Path) -> int:
     """Every record in ``results_dir`` against its final policies in ``policies``
     (``<protocol>/<method>/seed-<n>/final.pt`` or ``<target>.pt``), evaluated again."""
-    from taco_bench.evidence import policy_file_name, reevaluation_problems, stage_curves
+    from taco_bench.evidence import reevaluation_problems
 
     problems, checked = [], 0
     for protocol, by_method in sorted(load_results(results_dir).items()):

@@ -40,6 +40,26 @@ def folder_name(method: str) -> str:
     return method.replace(":", "__")
 
 
+MTRL_STAGE = "final"  # an MTRL run's one stage, in evidence and in a policies folder
+
+
+def stage_curves(record: Mapping[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """Each stage's curve, by its name: 'final' (MTRL) or a transfer target's task."""
+    if record["kind"] == "mtrl":
+        return {MTRL_STAGE: record["curve"]}
+    return {target["task"]: target["curve"] for target in record["targets"]}
+
+
+def stage_folder(run_dir: Path, stage: str) -> Path:
+    """Where a stage's files are: the run folder itself (MTRL), or its target's folder."""
+    return Path(run_dir) if stage == MTRL_STAGE else Path(run_dir) / stage
+
+
+def policy_file_name(stage: str) -> str:
+    """A stage's policy in a submission's policies folder: final.pt (MTRL), <task>.pt."""
+    return f"{stage}.pt"
+
+
 def file_sha256(path: Path) -> str | None:
     """``sha256:<hex>`` of a file's bytes, or None if it is not there."""
     try:

@@ -23,16 +23,18 @@ from taco_bench.atomic import atomic_write_bytes
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.overrides import Overrides, method_card_for
 from taco_bench.cards.protocols import FULL_BUDGET, load_protocol
-from taco_bench.evidence import (
-    folder_problems,
+from taco_bench.evidence import folder_problems, record_problems, reevaluation_problems
+from taco_bench.methods.registry import get_method
+from taco_bench.results import (
+    RESULT_FILE,
+    STAGE_FILES,
+    ResultError,
+    folder_name,
     policy_file_name,
-    record_problems,
-    reevaluation_problems,
+    read_record,
     stage_curves,
     stage_folder,
 )
-from taco_bench.methods.registry import get_method
-from taco_bench.results import RESULT_FILE, STAGE_FILES, ResultError, folder_name, read_record
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -26,14 +26,15 @@ from taco_bench.cards.overrides import (
 from taco_bench.cards.schema import to_plain
 from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
 from taco_bench.envs.registration import task_set_id
-from taco_bench.evidence import stage_curves, stage_folder
 from taco_bench.methods.registry import get_method
 from taco_bench.provenance import device_description, git_state, package_versions
 from taco_bench.results import (
     RESULT_FILE,
     SCHEMA_VERSION,
     now_iso,
+    stage_curves,
     stage_evidence,
+    stage_folder,
     summary_lines,
     write_record,
 )

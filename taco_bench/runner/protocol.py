@@ -1,4 +1,7 @@
-"""Running one seed of a method through a protocol: the run folder, its stages, its record.
+"""Running seeds of a method through a protocol: run folders, their stages, their records.
+
+One seed is a lone run; several seeds of one command with ``--stack`` run as one
+stack, stage by stage, each seed with the folder, files and record of a lone run.
 
 An MTRL protocol is one stage. A transfer protocol needs two things before its
 target stages can run, and this layer makes sure both exist first: each source
@@ -61,7 +64,7 @@ __all__ = ["RunRequest", "request_from_run_dir", "run_dir_for", "run_protocol", 
 
 # The fields every record shares with its stages' headers, in the record's order.
 _COMMON_FIELDS = ("schema_version", "protocol", "budget", "seed", "overrides", "overridden",
-                  "versions", "git", "device")
+                  "versions", "git", "device", "task_descriptions", "execution")
 
 
 def _run_mtrl(ctxs: Sequence[Context]) -> list[dict[str, Any]]:
@@ -225,8 +228,7 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
             bodies = run_transfer(group, sources, _scratch_targets(group))
         for (i, ctx), body in zip(ctxs, bodies):
             record = {
-                **{k: ctx.common[k] for k in (*_COMMON_FIELDS, "task_descriptions",
-                                              "execution")},
+                **{k: ctx.common[k] for k in _COMMON_FIELDS},
                 "evidence": stage_evidence({stage: stage_folder(ctx.run_dir, stage)
                                             for stage in stage_curves(body)}),
                 "method": {"name": ctx.request.method.name, "hash": body.pop("method_hash"),

@@ -48,7 +48,7 @@ class Complete(Method):
         return {}
 
     def load_state_dict(self, state):
-        pass
+        """Nothing to restore: the method keeps no state."""
 
 
 def test_a_method_that_meets_the_contract_has_no_problems():
@@ -57,7 +57,7 @@ def test_a_method_that_meets_the_contract_has_no_problems():
 
 def test_the_registry_names_each_missing_or_wrong_member():
     class NotAMethod:
-        pass
+        """A class with none of the contract."""
 
     assert "does not subclass taco_bench.methods.base.Method" in contract_problems(
         NotAMethod)[0]

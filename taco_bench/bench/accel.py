@@ -18,6 +18,23 @@ from typing import Any
 import numpy as np
 
 MODES = {"eager": None, "compiled": "default", "graph": "reduce-overhead"}
+SPEED_FILE = "speed.json"  # in taco-bench's cache: the last real run's env steps/s
+
+
+def _speed_path():
+    from taco_bench.envs.goals import cache_dir
+
+    return cache_dir().parent / SPEED_FILE
+
+
+def last_speed() -> float | None:
+    """The env steps/s the last ``bench accel`` real run measured here, or None."""
+    import json
+
+    try:
+        return float(json.loads(_speed_path().read_text())["env_steps_per_s"])
+    except (OSError, ValueError, KeyError):
+        return None
 
 
 def _sync(device) -> None:
@@ -260,6 +277,11 @@ def bench_accel(device_name: str, methods: list[str], stacks: list[int], modes: 
             row[f"{mode}_ms"], steps[real_stack], parts["act_ms"], parts["store_ms"],
             real_stack, real_steps)["env_steps_per_s"]
         figures["real_run"] = real
+        from taco_bench.atomic import atomic_write_text
+
+        atomic_write_text(_speed_path(), json.dumps({
+            "env_steps_per_s": real["steady_env_steps_per_s"], "device": device_name,
+            "stack": real_stack, "method": "mtsac"}) + "\n")
     save()
     print(table(figures, modes), flush=True)
     return figures

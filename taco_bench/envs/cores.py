@@ -23,11 +23,24 @@ def default_workers(num_envs: int) -> int:
     return max(1, min(num_envs, cores))
 
 
-def stack_cores(stack_size: int, index: int) -> list[int] | None:
+CPUS_GRANTED = "TACO_BENCH_CPUS"  # set by a sweep engine: the CPUs its scheduler gave a run
+
+
+def stack_cores(stack_size: int, index: int) -> list[int | None] | None:
     """The cores (one per worker) of seed ``index`` in a stack of ``stack_size`` (1: a
     lone run): all usable cores but the first, split into contiguous shares, one or
     more per seed (seeds share cores when there are fewer cores than seeds). None
-    where the platform has no affinity control."""
+    where the platform has no affinity control.
+
+    Under a sweep engine (``TACO_BENCH_CPUS``), runs share a node without knowing
+    which cores are whose: the run's granted CPUs but one make its workers, unpinned
+    (None), and the scheduler places them.
+    """
+    granted = os.environ.get(CPUS_GRANTED)
+    if granted:
+        workers = max(1, int(float(granted)) - 1)
+        base, extra = divmod(workers, stack_size)
+        return [None] * max(1, base + (1 if index < extra else 0))
     cores = _usable_cores()
     if not cores:
         return None

@@ -178,6 +178,47 @@ def _claim_run_dir(request: RunRequest, resume: bool) -> dict[str, Any] | None:
     return None
 
 
+def _checked(requests: Sequence[RunRequest]):
+    """(method card, overrides, device) of a group of requests, after every check that
+    must pass before anything is written."""
+    first = requests[0]
+    overrides = parse_overrides(first.overrides, method_fields(first.method.load()))
+    card = first.method.card()
+    device = resolve_device(first.device)
+    check_requests(requests, card, overrides)
+    return card, overrides, device
+
+
+def _context(request: RunRequest, card, overrides, device, resuming: bool, restart: bool,
+             stacked: int) -> Context:
+    ctx = Context(request, card, overrides, device, run_dir_for(request),
+                  compile=compile_mode(request, device), resuming=resuming, restart=restart)
+    ctx.common = {
+        "schema_version": SCHEMA_VERSION,
+        "protocol": {"name": request.protocol.name, "version": request.protocol.version,
+                     "hash": request.protocol.hash},
+        "budget": request.budget, "seed": request.seed, "overrides": overrides.as_dict(),
+        "overridden": bool(overrides), "versions": package_versions(), "git": git_state(),
+        "device": device_description(device),
+        "task_descriptions": {"card": task_descriptions_card().name,
+                              "hash": task_descriptions_card().hash},
+        # How the run was executed: speed only, never its numbers (submit accepts it).
+        "execution": {"compile": ctx.compile, "stacked": stacked if stacked > 1 else None},
+    }
+    return ctx
+
+
+def train_sources(requests: Sequence[RunRequest], restart: bool = False) -> list[str]:
+    """Train (or finish) the source runs that transfer ``requests`` (a group of seeds)
+    start from, without the transfer itself: what a sweep runs first, once, for every
+    protocol that shares them. Returns the source folders."""
+    card, overrides, device = _checked(requests)
+    ctxs = [_context(request, card, overrides, device, True, restart, len(requests))
+            for request in requests]
+    sources = _source_policies(ctxs)
+    return [policy.info["dir"] for mine in sources for policy in mine.values()]
+
+
 def run_protocol(request: RunRequest, resume: bool = False) -> dict[str, Any]:
     """Run (or, with ``resume``, continue) one seed; returns the result record."""
     return run_protocols([request], [resume])[0]
@@ -190,11 +231,7 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
     folder, files and record are those of a lone run of it, plus ``execution.stacked``."""
     resumes = [resume] * len(requests) if isinstance(resume, bool) else list(resume)
     first = requests[0]
-    cls = first.method.load()
-    overrides = parse_overrides(first.overrides, method_fields(cls))
-    card = first.method.card()
-    device = resolve_device(first.device)
-    check_requests(requests, card, overrides)  # before anything is written
+    card, overrides, device = _checked(requests)
     records: list[dict[str, Any] | None] = [None] * len(requests)
     ctxs = []
     for i, (request, again) in enumerate(zip(requests, resumes)):
@@ -203,22 +240,8 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
             _report(finished)
             records[i] = finished
             continue
-        ctx = Context(request, card, overrides, device, run_dir_for(request),
-                      compile=compile_mode(request, device), resuming=again, restart=restart)
-        ctx.common = {
-            "schema_version": SCHEMA_VERSION,
-            "protocol": {"name": request.protocol.name, "version": request.protocol.version,
-                         "hash": request.protocol.hash},
-            "budget": request.budget, "seed": request.seed, "overrides": overrides.as_dict(),
-            "overridden": bool(overrides), "versions": package_versions(), "git": git_state(),
-            "device": device_description(device),
-            "task_descriptions": {"card": task_descriptions_card().name,
-                                  "hash": task_descriptions_card().hash},
-            # How the run was executed: speed only, never its numbers (submit accepts it).
-            "execution": {"compile": ctx.compile,
-                          "stacked": len(requests) if len(requests) > 1 else None},
-        }
-        ctxs.append((i, ctx))
+        ctxs.append((i, _context(request, card, overrides, device, again, restart,
+                                 len(requests))))
     if ctxs:
         group = [ctx for _, ctx in ctxs]
         if first.protocol.kind == "mtrl":

@@ -39,9 +39,14 @@ class SourcePolicy:
     info: dict[str, Any]  # dir, task set, tasks, best evaluation: the record's source_run
 
 
+def source_key(card: MethodCard, source_set: TaskSetCard, stage: Stage) -> str:
+    """What tells source runs apart: the method card, the task set, the stage."""
+    return content_hash({"method": card.hash, "tasks": source_set.hash,
+                         "stage": to_plain(stage)}).split(":")[1][:12]
+
+
 def source_dir(ctx: Context, source_set: TaskSetCard, stage: Stage, card: MethodCard) -> Path:
-    key = content_hash({"method": card.hash, "tasks": source_set.hash,
-                        "stage": to_plain(stage)}).split(":")[1][:12]
+    key = source_key(card, source_set, stage)
     return (Path(ctx.request.out) / "sources" / folder_name(ctx.request.method.name)
             / source_set.name / ctx.request.budget / f"seed-{ctx.request.seed}-{key}")
 

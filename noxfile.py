@@ -40,8 +40,12 @@ def tests(session: nox.Session) -> None:
 def smoke(session: nox.Session) -> None:
     """Every method through every protocol that fits it, at the smoke budget."""
     install_project(session)
-    session.run("python", "-m", "taco_bench.smoke", "--out", str(session.create_tmp()),
-                *session.posargs)
+    tmp = session.create_tmp()
+    session.run("python", "-m", "taco_bench.smoke", "--out", tmp, *session.posargs)
+    # the sweep's planning and execution, on every change (the engine in-process)
+    session.run("python", "-m", "taco_bench.sweep", "--methods", "paco,random", "--protocols",
+                "transfer-mt10", "--seeds", "0", "--budget", "smoke", "--engine", "local",
+                "--out", f"{tmp}/sweep")
 
 
 @nox.session

@@ -25,7 +25,7 @@ from taco_bench.cards.protocols import BUDGETS, FULL_BUDGET, load_protocol
 from taco_bench.cards.schema import CardError
 from taco_bench.evaluate import parse_seeds
 from taco_bench.runner.request import COMPILE_MODES
-from taco_bench.sweep.engines import run_local, run_ray, run_slurm
+from taco_bench.sweep.engines import EngineMissing, run_local, run_ray, run_slurm
 from taco_bench.sweep.execute import node_state
 from taco_bench.sweep.plan import SweepSpec, build_plan, describe, misfits
 
@@ -129,13 +129,17 @@ def main(argv: list[str] | None = None) -> int:
             "states": {n["name"]: outcomes.get(n["name"], {}).get("state", "waiting")
                        for n in plan}, "outcomes": list(outcomes.values())}, indent=2) + "\n")
 
-    if args.engine == "local":
-        results = run_local(plan, spec_dict, on_outcome)
-    elif args.engine == "ray":
-        results = run_ray(plan, spec_dict, on_outcome, args.address)
-    else:
-        results = run_slurm(plan, spec_dict, on_outcome, args.slurm_cluster,
-                            args.slurm_partition, args.slurm_time_min)
+    try:
+        if args.engine == "local":
+            results = run_local(plan, spec_dict, on_outcome)
+        elif args.engine == "ray":
+            results = run_ray(plan, spec_dict, on_outcome, args.address)
+        else:
+            results = run_slurm(plan, spec_dict, on_outcome, args.slurm_cluster,
+                                args.slurm_partition, args.slurm_time_min)
+    except EngineMissing as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     print(summary(results))
     return 0 if all(o["state"] in ("ran", "resumed", "finished") for o in results) else 1
 

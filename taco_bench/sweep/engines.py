@@ -22,6 +22,20 @@ Outcome = dict[str, Any]
 RAY_RETRIES = 3  # a lost node or a killed worker, not an error of the run's own
 
 
+class EngineMissing(RuntimeError):
+    """The package an engine runs on is not installed."""
+
+
+def _engine_module(name: str):
+    import importlib
+
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        raise EngineMissing(f"the {name} engine needs the '{name}' package: pip install "
+                            "'taco-bench[sweep]'") from None
+
+
 def run_local(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
               on_outcome: Callable[[Outcome], None]) -> list[Outcome]:
     """Every node in this process, in the plan's order (needs come first)."""
@@ -36,8 +50,7 @@ def run_ray(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
             on_outcome: Callable[[Outcome], None], address: str | None = None
             ) -> list[Outcome]:
     """Every node as a Ray task on the cluster at ``address`` (None: a local one)."""
-    import ray
-
+    ray = _engine_module("ray")
     started_here = not ray.is_initialized()
     if started_here:
         ray.init(address=address, log_to_driver=False,
@@ -76,8 +89,7 @@ def run_slurm(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
               poll_s: float = 5.0) -> list[Outcome]:
     """Every node as a job of submitit's executor (``cluster``: None picks Slurm when it is
     there; 'local' runs the jobs as processes here, as the tests do)."""
-    import submitit
-
+    submitit = _engine_module("submitit")
     folder = Path(spec["out"]) / "sweep-logs" / "submitit"
     done: dict[str, Outcome] = {}
     running: dict[str, Any] = {}

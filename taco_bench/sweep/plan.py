@@ -142,8 +142,10 @@ def build_plan(spec: SweepSpec) -> list[Node]:
                                 seeds=seeds, cpus=cpus, gpus=gpus, source_set=source_set,
                                 source_key=key)))
                     scratch = protocol.scratch_method
-                    if entry.name != scratch:
-                        needs.append(add(_run_node(spec, scratch, protocol, seeds)))
+                    if entry.name != scratch:  # the baseline's own stacks that hold my seeds
+                        needs += [add(_run_node(spec, scratch, protocol, group))
+                                  for group in _groups(spec, scratch)
+                                  if set(group) & set(seeds)]
                 add(_run_node(spec, entry.name, protocol, seeds, tuple(needs)))
     return _ordered(list(nodes.values()))
 

@@ -4,8 +4,10 @@ Stacked and lone seeds compute the same sums in other orders: a stacked update r
 the seeds' matmuls as one batched matmul (torch.func.vmap), and a batched GEMM does
 not add its products in the order that one GEMM per seed does. So they agree to
 float32 rounding, not bit for bit: after 5 updates, losses and parameters within
-1e-5 relative (measured: at most 3e-6 over whole smoke runs). Multi-head SAC, whose
-layers are batched matmuls either way, comes out bit-identical.
+1e-5 relative (measured: at most 3e-6 over whole smoke runs). That holds for multi-head
+SAC too, whose layers are batched matmuls either way: a batched matmul of S x T
+matrices and one of T need not round alike (they do with MKL on Intel's AVX-512, they
+do not with its AVX2 kernels on AMD Zen 2), so no test here asks for bit-identity.
 """
 
 from __future__ import annotations
@@ -74,8 +76,6 @@ def test_a_stacked_update_gives_each_seed_its_lone_update(method, transfer):
             for key, value in b["modules"][name].items():
                 torch.testing.assert_close(a["modules"][name][key], value, rtol=RTOL,
                                            atol=1e-6)
-                if method == "mhsac":
-                    assert torch.equal(a["modules"][name][key], value)  # bmm either way
         for part, state in b["optimizers"].items():
             assert a["optimizers"][part]["param_groups"] == state["param_groups"]
             for index, entry in state["state"].items():

@@ -247,7 +247,10 @@ def test_care_tasks_with_the_same_metadata_get_the_same_encoding(seed):
     net = care_net(torch.stack([rows[0], rows[1], rows[0]]), seed)  # tasks 0 and 2 alike
     x = torch.randn(1, 4, 8, generator=g).expand(3, 4, 8)
     out = net(x, TaskContext(chunk_task=torch.arange(3)))
-    assert torch.equal(out[0], out[2])
+    # Equal inputs in two rows of one batched matmul: a BLAS kernel may round rows in
+    # different tile positions apart (seen with MKL's AVX2 kernels on AMD Zen 2), so
+    # "the same encoding" is float32 rounding, far below the gap between tasks 0 and 1.
+    torch.testing.assert_close(out[0], out[2], rtol=1e-6, atol=1e-6)
     assert not torch.allclose(out[0], out[1])
 
 

@@ -9,6 +9,15 @@ import nox
 nox.needs_version = ">=2025.2.9"
 nox.options.sessions = ["lint", "tests", "smoke", "leaderboard"]
 nox.options.error_on_missing_interpreters = True
+# uv builds each session's venv from its cache in seconds, where pip unpacks torch and
+# the rest anew for each of the four sessions; without uv (install nox[uv] to have it)
+# nox falls back to virtualenv and pip, same packages, slower.
+nox.options.default_venv_backend = "uv|virtualenv"
+
+# uv does not read pip's configuration. A machine that keeps wheels in pip's find-links
+# (a CPU build of torch, say; see .ci/run) has them found by uv too.
+if os.environ.get("PIP_FIND_LINKS") and "UV_FIND_LINKS" not in os.environ:
+    os.environ["UV_FIND_LINKS"] = ",".join(os.environ["PIP_FIND_LINKS"].split())
 
 PYPROJECT = nox.project.load_toml("pyproject.toml")
 # Which torch the session venvs get. A plain "torch" may resolve to a CUDA build of
@@ -42,10 +51,8 @@ def smoke(session: nox.Session) -> None:
     install_project(session)
     tmp = session.create_tmp()
     session.run("python", "-m", "taco_bench.smoke", "--out", tmp, *session.posargs)
-    # the sweep's planning and execution, on every change (the engine in-process)
-    session.run("python", "-m", "taco_bench.sweep", "--methods", "paco,random", "--protocols",
-                "transfer-mt10", "--seeds", "0", "--budget", "smoke", "--engine", "local",
-                "--out", f"{tmp}/sweep")
+    # The sweep's planning and execution run in the tests (tests/test_sweep.py: the local
+    # engine on this very grid and seeds 0-1, Ray, submitit), not here a second time.
 
 
 @nox.session

@@ -5,15 +5,23 @@ protocol (exploration, updates, evaluation, checkpoints, each transfer stage) at
 protocol's ``smoke`` budget. Failures are collected, printed and make the exit
 status 1; nothing is skipped silently.
 
-Two kinds of pair run only for the representative methods (``REPRESENTATIVES``), so
-that CI's smoke stays under ten minutes on two cores; ``--all`` runs every pair, and
-what was left out is printed with the reason:
+Some pairs run only for a few methods, so that CI's smoke stays under ten minutes on
+two cores; ``--all`` runs every pair, and what was left out is printed with the reason:
 
 * a protocol whose smoke run is another's (same kind, task sets, transfer settings
   and smoke budget; only their full budgets or headline statistic differ): every
-  method already ran that very smoke stage under the first of them;
+  method already ran that very smoke stage under the first of them, so only
+  ``DUPLICATE_RUNNER`` runs it again, to show that the card itself loads and runs;
 * a task set of more than ``LARGE_TASK_SET`` tasks (MT50): one smoke pair builds a
-  MuJoCo model for each of its tasks in every env, several seconds each pair.
+  MuJoCo model for each of its tasks in every env, several seconds each pair, so only
+  ``REPRESENTATIVES`` run it.
+
+The first pair of each kind of protocol (MTRL, transfer) steps its envs in worker
+processes (``--vector-mode async``, what a user's run does); the others step them in
+this process (``sync``), which gives the same numbers (tests/test_runner.py checks
+that) in a fraction of the time at this size: worker processes start, and build every
+task's MuJoCo model, for each stage, where this process builds them once for all its
+pairs (envs/pool.py). A pair took 2-5 s in process, 8-33 s with workers (measured).
 """
 
 from __future__ import annotations
@@ -31,6 +39,7 @@ from taco_bench.evaluate import main as evaluate_main
 from taco_bench.methods.registry import available_methods
 
 REPRESENTATIVES = ("mtsac", "mhsac", "taco")  # the baselines and the paper's method
+DUPLICATE_RUNNER = "taco"
 LARGE_TASK_SET = 20
 
 
@@ -41,35 +50,50 @@ def smoke_run_key(protocol: ProtocolCard) -> str:
                  to_plain(protocol.smoke)))
 
 
-def representatives_only(protocols: list[ProtocolCard]) -> dict[str, str]:
-    """protocol name -> why only ``REPRESENTATIVES`` smoke it (absent: every method)."""
-    why, first_of = {}, {}
+def limited_protocols(protocols: list[ProtocolCard]) -> dict[str, tuple[str, tuple[str, ...]]]:
+    """protocol name -> (why, the methods that smoke it); absent: every method."""
+    limited, first_of = {}, {}
     for protocol in protocols:
         key = smoke_run_key(protocol)
         largest = max(len(card.tasks) for card in protocol.task_sets())
-        if largest > LARGE_TASK_SET:
-            why[protocol.name] = f"{largest} tasks"
-        elif key in first_of:
-            why[protocol.name] = f"the same smoke run as {first_of[key]}"
+        if key in first_of:
+            limited[protocol.name] = (f"the same smoke run as {first_of[key]}",
+                                      (DUPLICATE_RUNNER,))
+        elif largest > LARGE_TASK_SET:
+            limited[protocol.name] = (f"{largest} tasks", REPRESENTATIVES)
         first_of.setdefault(key, protocol.name)
-    return why
+    return limited
 
 
 def smoke_pairs(every_pair: bool = False) -> tuple[list[tuple[str, str]], dict[str, list[str]]]:
     """The (method, protocol) pairs to run, and the methods left out per protocol."""
     protocols = [load_protocol(name) for name in protocol_names()]
-    limited = {} if every_pair else representatives_only(protocols)
+    limited = {} if every_pair else limited_protocols(protocols)
     pairs, left_out = [], {}
     for method_name, entry in sorted(available_methods().items()):
         cls = entry.load()
         for protocol in protocols:
             if check_fit(cls, protocol) is not None:
                 continue
-            if protocol.name in limited and method_name not in REPRESENTATIVES:
+            if protocol.name in limited and method_name not in limited[protocol.name][1]:
                 left_out.setdefault(protocol.name, []).append(method_name)
             else:
                 pairs.append((method_name, protocol.name))
     return pairs, {name: left_out[name] for name in sorted(left_out)}
+
+
+def vector_modes(pairs: list[tuple[str, str]], choice: str) -> list[str]:
+    """The --vector-mode of each pair: with ``first-async``, async for the first pair
+    of each kind of protocol and sync for the rest."""
+    if choice != "first-async":
+        return [choice] * len(pairs)
+    seen: set[str] = set()
+    modes = []
+    for _, protocol in pairs:
+        kind = load_protocol(protocol).kind
+        modes.append("sync" if kind in seen else "async")
+        seen.add(kind)
+    return modes
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -80,6 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--all", action="store_true",
                         help="every pair, also those CI leaves to the representative methods")
     parser.add_argument("--list", action="store_true", help="print the pairs and stop")
+    parser.add_argument("--vector-mode", choices=["first-async", "async", "sync"],
+                        default="first-async",
+                        help="how the pairs step their envs: the first pair of each kind of "
+                             "protocol in worker processes and the rest in this one (default), "
+                             "or all alike")
     args = parser.parse_args(argv)
     # methods named on the command line run wherever they fit: the user asked for them
     pairs, left_out = smoke_pairs(every_pair=args.all or args.methods is not None)
@@ -87,9 +116,10 @@ def main(argv: list[str] | None = None) -> int:
         left_out = {k: v for k, v in left_out.items() if k in args.protocols.split(",")}
     if left_out:
         # the reasons come from every card: "the same smoke run as" names another one
-        why = representatives_only([load_protocol(name) for name in protocol_names()])
+        limited = limited_protocols([load_protocol(name) for name in protocol_names()])
         for name, methods in left_out.items():
-            print(f"smoke: {name} ({why[name]}) runs {', '.join(REPRESENTATIVES)} only; "
+            why, runners = limited[name]
+            print(f"smoke: {name} ({why}) runs {', '.join(runners)} only; "
                   f"not run: {', '.join(methods)} (--all runs them)")
     if args.methods:
         pairs = [p for p in pairs if p[0] in args.methods.split(",")]
@@ -98,17 +128,19 @@ def main(argv: list[str] | None = None) -> int:
     if not pairs:
         print("no (method, protocol) pair selected", file=sys.stderr)
         return 2
+    modes = vector_modes(pairs, args.vector_mode)
     if args.list:
-        for method, protocol in pairs:
-            print(f"{method} x {protocol}")
+        for (method, protocol), mode in zip(pairs, modes):
+            print(f"{method} x {protocol} ({mode})")
         return 0
     failures, started = [], time.perf_counter()
-    for method, protocol in pairs:
+    for (method, protocol), mode in zip(pairs, modes):
         tick = time.perf_counter()
-        print(f"== smoke: {method} x {protocol}", flush=True)
+        print(f"== smoke: {method} x {protocol} ({mode} envs)", flush=True)
         try:
             status = evaluate_main(["--method", method, "--protocol", protocol,
-                                    "--budget", SMOKE_BUDGET, "--out", str(Path(args.out))])
+                                    "--budget", SMOKE_BUDGET, "--out", str(Path(args.out)),
+                                    "--vector-mode", mode])
         except Exception:
             traceback.print_exc()
             status = 1

@@ -58,3 +58,37 @@ def tiny_cards(tmp_path_factory) -> Path:
     start, end = text.index("[full.train]"), text.index("[smoke.train]")
     path.write_text(text[:start] + TINY_FULL + "\n" + text[end:])
     return root
+
+
+class SmokeRuns:
+    """Smoke pipelines trained once a session, in one ``--out``, for the tests that only
+    read what a pipeline leaves (records, checkpoints, curves, what it printed).
+
+    ``get(method, protocol)`` runs the pair on first request (in this process, envs in
+    process, as ``nox -s smoke`` runs most pairs) and returns what it printed; later
+    requests return that. A test that changes files copies them first."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self._printed: dict[tuple[str, str], str] = {}
+
+    def get(self, method: str, protocol: str) -> str:
+        import contextlib
+        import io
+
+        from taco_bench.evaluate import main as evaluate_main
+
+        if (method, protocol) not in self._printed:
+            printed = io.StringIO()
+            with contextlib.redirect_stdout(printed):
+                status = evaluate_main(["--method", method, "--protocol", protocol,
+                                        "--budget", "smoke", "--vector-mode", "sync",
+                                        "--out", str(self.out)])
+            assert status == 0, printed.getvalue()
+            self._printed[(method, protocol)] = printed.getvalue()
+        return self._printed[(method, protocol)]
+
+
+@pytest.fixture(scope="session")
+def smoke_runs(tmp_path_factory) -> SmokeRuns:
+    return SmokeRuns(tmp_path_factory.mktemp("smoke-runs"))

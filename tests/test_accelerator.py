@@ -96,10 +96,15 @@ def eager_and_compiled(card, spec, source=None):
     return pair
 
 
+# One compiled network per family, each in its smallest setting: the MLP (mtsac), the
+# multi-head network through a transfer (anil: the graph recompiled when exploration
+# ends) and the compositional one through a transfer (paco fixed-phi: w learns through
+# composed layers while Phi stays frozen). Every compile costs seconds on two cores;
+# multi-head SAC, PaCo's full update and TaCo-online are compiled on the GPU
+# (tests/test_cuda.py, scripts/device_check.sh).
 @pytest.mark.slow
-@pytest.mark.parametrize(("method", "transfer"), [("mtsac", None), ("mhsac", None),
-                                                  ("paco", None), ("taco-online", None),
-                                                  ("paco", "fixed-phi"), ("anil", "finetune")])
+@pytest.mark.parametrize(("method", "transfer"), [("mtsac", None), ("paco", "fixed-phi"),
+                                                  ("anil", "finetune")])
 def test_the_compiled_update_gives_the_eager_losses_and_parameters(method, transfer):
     card = small_card(method)
     spec, source = task_spec(MT3), None

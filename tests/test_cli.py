@@ -60,19 +60,28 @@ def test_an_absent_cuda_device_is_a_clear_error(capsys, tmp_path, monkeypatch):
 
 
 def test_smoke_runs_every_protocol_and_says_what_it_leaves_out():
-    from taco_bench.cards.protocols import protocol_names
-    from taco_bench.smoke import REPRESENTATIVES, smoke_pairs
+    from taco_bench.cards.protocols import load_protocol, protocol_names
+    from taco_bench.smoke import DUPLICATE_RUNNER, REPRESENTATIVES, smoke_pairs, vector_modes
 
     pairs, left_out = smoke_pairs()
     assert {protocol for _, protocol in pairs} == set(protocol_names())
-    # MT50 (50 tasks) and the MT10 cards whose smoke run is mtrl-mt10's: the three only
-    for protocol in ("mtrl-mt50", "mtrl-mt50-mwplus", "mtrl-mt10-30m", "mtrl-mt10-mwplus"):
+    # MT50 (50 tasks): the three only; the MT10 cards whose smoke run is mtrl-mt10's
+    # repeat that very run, so one method shows that the card runs
+    for protocol in ("mtrl-mt50",):
         assert sorted(m for m, p in pairs if p == protocol) == sorted(REPRESENTATIVES)
         assert "film" in left_out[protocol]
+    for protocol in ("mtrl-mt10-30m", "mtrl-mt10-mwplus"):
+        assert [m for m, p in pairs if p == protocol] == [DUPLICATE_RUNNER]
+        assert "film" in left_out[protocol] and "mtsac" in left_out[protocol]
     assert "mtrl-mt10" not in left_out and ("film", "mtrl-mt10") in pairs
     every, none_left = smoke_pairs(every_pair=True)
     assert not none_left and set(pairs) < set(every)
     assert {(m, p) for p, methods in left_out.items() for m in methods} == set(every) - set(pairs)
+    # each kind of protocol runs once through worker processes, the rest in-process
+    modes = vector_modes(pairs, "first-async")
+    asynchronous = [p for (_, p), mode in zip(pairs, modes) if mode == "async"]
+    assert sorted(load_protocol(p).kind for p in asynchronous) == ["mtrl", "transfer"]
+    assert vector_modes(pairs, "sync") == ["sync"] * len(pairs)
 
 
 def test_smoke_says_why_it_leaves_methods_out(capsys):
@@ -80,6 +89,7 @@ def test_smoke_says_why_it_leaves_methods_out(capsys):
 
     assert smoke_main(["--protocols", "mtrl-mt10-30m,mtrl-mt50", "--list"]) == 0
     out = capsys.readouterr().out
-    assert "mtrl-mt10-30m (the same smoke run as mtrl-mt10) runs mtsac, mhsac, taco only" in out
+    assert "mtrl-mt10-30m (the same smoke run as mtrl-mt10) runs taco only" in out
     assert "mtrl-mt50 (50 tasks) runs mtsac, mhsac, taco only; not run: care," in out
-    assert "taco x mtrl-mt50\n" in out and "film x mtrl-mt50" not in out
+    assert "taco x mtrl-mt50 (sync)\n" in out and "film x mtrl-mt50" not in out
+    assert "mhsac x mtrl-mt50 (async)\n" in out  # the first MTRL pair of the selection

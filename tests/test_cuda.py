@@ -47,7 +47,7 @@ def agents_and_replays(method: str, seeds, device):
     return card, agents, replays, make_layout(np.ones(10), card.config.batch_size)
 
 
-@pytest.mark.parametrize("method", ["mtsac", "paco"])
+@pytest.mark.parametrize("method", ["mtsac", "mhsac", "paco", "taco-online"])
 @pytest.mark.parametrize("mode", ["default", "reduce-overhead"])
 def test_compiled_and_graph_updates_give_the_eager_losses_on_the_gpu(method, mode):
     device = torch.device("cuda")

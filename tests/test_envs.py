@@ -346,7 +346,7 @@ def test_the_pool_lends_what_was_given_back_and_the_last_user_closes_it():
         def close(self):
             Env.closed += 1
 
-    pool = TaskEnvPool()
+    pool = TaskEnvPool(keep_idle=0)
     pool.join()
     pool.join()
     first = pool.borrow("reach", Env)
@@ -361,3 +361,30 @@ def test_the_pool_lends_what_was_given_back_and_the_last_user_closes_it():
     assert Env.closed == 0  # one user left
     pool.leave()
     assert Env.closed == 3 and pool.built() == {}
+
+
+def test_the_last_user_out_keeps_the_most_recent_envs_for_the_next_one():
+    from taco_bench.envs.pool import TaskEnvPool
+
+    class Env:
+        closed: list = []
+
+        def __init__(self, name):
+            self.name = name
+
+        def close(self):
+            Env.closed.append(self.name)
+
+    pool = TaskEnvPool(keep_idle=2)
+    pool.join()
+    envs = {name: pool.borrow(name, lambda n=name: Env(n)) for name in ("a", "b", "c")}
+    for name in ("b", "a", "c"):
+        pool.give_back(name, envs[name])
+    pool.leave()
+    assert Env.closed == ["b"] and pool.built() == {"a": 1, "c": 1}  # the two latest kept
+    pool.join()  # the next user of the process borrows them, building nothing
+    assert pool.borrow("a", lambda: Env("new")) is envs["a"]
+    assert pool.borrow("b", lambda: Env("new")).name == "new"
+    assert pool.built() == {"a": 1, "b": 1, "c": 1}
+    pool.leave()  # lent and never given back: forgotten, not closed twice
+    assert Env.closed == ["b"] and pool.built() == {"c": 1}

@@ -3,7 +3,8 @@ policy alike under the ``mtrl-mt10-mwplus`` card (issue 18).
 
 The comparison itself lives in ``scripts/crosscheck_metaworld_eval.py`` (it prints the
 full MT10 x 50 goals x 500 steps table of docs/EVIDENCE.md); here it runs on all ten
-tasks but the first 3 of each task's 50 card goals, to stay within CI's time.
+tasks but the first 2 of each task's 50 card goals (two, so that the walk over
+distinct goals shows), to stay within CI's time.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import pytest
 from taco_bench.envs.goals import task_goals
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "crosscheck_metaworld_eval.py"
-GOALS_PER_TASK = 3
+GOALS_PER_TASK = 2
 # These tasks' rewards are np.float32 at some steps, and from the first such step
 # gymnasium's episode statistics sum in float32 (NumPy 2 promotion) while ours sum
 # Python floats: their returns agree to float32 rounding, not bit for bit.

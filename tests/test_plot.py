@@ -6,21 +6,16 @@ import matplotlib.image as mpimg
 import pytest
 
 from taco_bench import plot
-from taco_bench.cards.protocols import load_protocol
-from taco_bench.methods.registry import get_method
-from taco_bench.runner.protocol import RunRequest, run_protocol
 
 pytestmark = pytest.mark.slow
 
 
-def test_every_figure_renders_from_smoke_runs(tmp_path):
-    runs = tmp_path / "runs"
-    for method, protocol in (("paco", "transfer-3to1"), ("mtsac", "mtrl")):
-        run_protocol(RunRequest(method=get_method(method), protocol=load_protocol(protocol),
-                                budget="smoke", seed=0, out=runs, device="cpu",
-                                vector_mode="sync"))
+def test_every_figure_renders_from_smoke_runs(smoke_runs, tmp_path):
+    for method, protocol in (("paco", "transfer-3to1"), ("mtsac", "mtrl-mt10")):
+        smoke_runs.get(method, protocol)
     out = tmp_path / "plots"
-    assert plot.main([str(runs), "--out", str(out)]) == 0
+    runs = [str(smoke_runs.out / protocol) for protocol in ("transfer-3to1", "mtrl-mt10")]
+    assert plot.main([*runs, "--out", str(out)]) == 0
     width, height = int(plot.FIGSIZE[0] * plot.DPI), int(plot.FIGSIZE[1] * plot.DPI)
     for name in ("success_curves.png", "transfer_cost.png", "w_pca.png"):
         image = mpimg.imread(out / name)

@@ -64,6 +64,8 @@ def test_same_seed_same_numbers(method, protocol, compile, tmp_path):
     assert comparable_metrics(first) == comparable_metrics(second)
     a, b = agent_tensors(first), agent_tensors(second)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    if compile is not None:
+        return  # that another seed differs is seeding's, shown by the eager cases
     other, _ = smoke(method, protocol, tmp_path / "c", seed=1, compile=compile)
     if protocol == "transfer-mt10":
         other = other / target
@@ -76,8 +78,10 @@ def test_async_and_sync_envs_give_the_same_numbers(tmp_path):
     assert comparable_metrics(sync_dir) == comparable_metrics(async_dir)
 
 
-LONGER = ["--set", "total_env_steps=1200", "--set", "checkpoint_interval=80",
-          "--set", "eval_interval=400"]
+# Long enough to be stopped between its second checkpoint and its end (300 vector
+# steps, checkpoints every 40), with an evaluation before and after the stop.
+LONGER = ["--set", "total_env_steps=600", "--set", "checkpoint_interval=80",
+          "--set", "eval_interval=200"]
 
 
 def cli(out, *extra):
@@ -85,11 +89,28 @@ def cli(out, *extra):
             "mtrl", "--budget", "smoke", "--out", str(out), *LONGER, *extra]
 
 
-@pytest.mark.parametrize("extra", [[], ["--compile"]], ids=["eager", "compiled"])
-def test_a_killed_run_resumes_to_the_same_metrics(tmp_path, extra):
-    reference = subprocess.run(cli(tmp_path / "ref", *extra), capture_output=True, text=True,
-                               timeout=600)
-    assert reference.returncode == 0, reference.stderr
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """extra flags -> the run folder of the LONGER run, uninterrupted (made once)."""
+    made: dict[tuple[str, ...], Path] = {}
+
+    def run(*extra: str) -> Path:
+        if extra not in made:
+            out = tmp_path_factory.mktemp("uninterrupted")
+            done = subprocess.run(cli(out, *extra), capture_output=True, text=True,
+                                  timeout=600)
+            assert done.returncode == 0, done.stderr
+            made[extra] = out / "mtrl-mt10" / "mtsac" / "smoke" / "seed-0"
+        return made[extra]
+    return run
+
+
+# eager: env workers killed with the run (its process group); compiled: the compiled
+# update resumed from a checkpoint, envs in process (the workers are the eager case's)
+@pytest.mark.parametrize("extra", [[], ["--compile", "--vector-mode", "sync"]],
+                         ids=["eager", "compiled"])
+def test_a_killed_run_resumes_to_the_same_metrics(tmp_path, extra, uninterrupted):
+    ref_dir = uninterrupted(*extra)
     victim = subprocess.Popen(cli(tmp_path / "killed", *extra), stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)
     run_dir = tmp_path / "killed" / "mtrl-mt10" / "mtsac" / "smoke" / "seed-0"
@@ -102,11 +123,10 @@ def test_a_killed_run_resumes_to_the_same_metrics(tmp_path, extra):
     os.killpg(victim.pid, signal.SIGKILL)
     victim.wait()
     state = load_checkpoint(run_dir / "checkpoint.pt")
-    assert not state["finished"] and 0 < state["vstep"] < 600
+    assert not state["finished"] and 0 < state["vstep"] < 300
     resumed = subprocess.run([sys.executable, "-m", "taco_bench.evaluate", "--resume",
                               str(run_dir)], capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr
-    ref_dir = tmp_path / "ref" / "mtrl-mt10" / "mtsac" / "smoke" / "seed-0"
     assert comparable_metrics(run_dir) == comparable_metrics(ref_dir)
     ref_result = json.loads((ref_dir / "result.json").read_text())
     new_result = json.loads((run_dir / "result.json").read_text())
@@ -307,11 +327,9 @@ def test_a_source_of_another_method_is_refused_before_the_transfer_starts(tmp_pa
     assert not out.exists()
 
 
-def test_a_signal_stops_a_run_cleanly_and_it_resumes_to_the_same_numbers(tmp_path):
-    reference = subprocess.run(cli(tmp_path / "ref"), capture_output=True, text=True,
-                               timeout=600)
-    assert reference.returncode == 0, reference.stderr
-    ref_dir = tmp_path / "ref" / "mtrl-mt10" / "mtsac" / "smoke" / "seed-0"
+def test_a_signal_stops_a_run_cleanly_and_it_resumes_to_the_same_numbers(tmp_path,
+                                                                          uninterrupted):
+    ref_dir = uninterrupted()
     for signum, status in ((signal.SIGINT, 130), (signal.SIGTERM, 143)):
         out = tmp_path / signal.Signals(signum).name
         victim = subprocess.Popen(cli(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE,

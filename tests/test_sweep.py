@@ -62,13 +62,15 @@ GRID = ["--methods", "paco,random", "--protocols", "transfer-mt10", "--seeds", "
 
 
 def evaluate_one_by_one(out: Path) -> None:
+    """What a user gets from ``evaluate``, one run at a time (in this process: the
+    numbers are a process's own either way, tests/test_runner.py)."""
+    from taco_bench.evaluate import main as evaluate_main
+
     for method in ("paco", "random"):
         for seed in ("0", "1"):
-            done = subprocess.run([sys.executable, "-m", "taco_bench.evaluate", "--method",
-                                   method, "--protocol", "transfer-mt10", "--budget", "smoke",
-                                   "--seeds", seed, "--out", str(out)],
-                                  capture_output=True, text=True, timeout=600)
-            assert done.returncode == 0, done.stderr
+            assert evaluate_main(["--method", method, "--protocol", "transfer-mt10",
+                                  "--budget", "smoke", "--seeds", seed, "--out",
+                                  str(out)]) == 0
 
 
 @pytest.fixture(scope="module")

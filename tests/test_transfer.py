@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import pytest
 import torch
 
@@ -48,32 +45,20 @@ def test_anil_freezes_the_trunk_and_learns_a_new_head():
     assert torch.equal(head.weight[:3], source_head.weight)  # other heads get no data
 
 
-def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "taco_bench.evaluate", *args],
-                          capture_output=True, text=True, timeout=900, cwd=cwd)
+@pytest.mark.slow
+def test_taco_transfer_end_to_end_and_the_source_is_shared(smoke_runs):
+    first = smoke_runs.get("taco", "transfer-mt10")
+    assert "training it first" in first
+    assert "transfer cost" in first and "relative transfer cost" in first
+    assert "mt10 -> sweep" in first
+    second = smoke_runs.get("taco", "transfer-12")
+    assert "training it first" not in second and "source policy:" in second
 
 
 @pytest.mark.slow
-def test_taco_transfer_end_to_end_and_the_source_is_shared(tmp_path):
-    out = str(tmp_path / "runs")
-    first = run_cli("--method", "taco", "--protocol", "transfer", "--budget", "smoke",
-                    "--out", out)
-    assert first.returncode == 0, first.stderr
-    assert "training it first" in first.stdout
-    assert "transfer cost" in first.stdout and "relative transfer cost" in first.stdout
-    assert "mt10 -> sweep" in first.stdout
-    second = run_cli("--method", "taco", "--protocol", "transfer-12", "--budget", "smoke",
-                     "--out", out)
-    assert second.returncode == 0, second.stderr
-    assert "training it first" not in second.stdout and "source policy:" in second.stdout
-
-
-@pytest.mark.slow
-def test_fixed_phi_keeps_the_source_phi_through_a_run(tmp_path):
-    out = tmp_path / "runs"
-    done = run_cli("--method", "paco", "--protocol", "fixed-phi", "--budget", "smoke",
-                   "--out", str(out))
-    assert done.returncode == 0, done.stderr
+def test_fixed_phi_keeps_the_source_phi_through_a_run(smoke_runs):
+    smoke_runs.get("paco", "fixed-phi")
+    out = smoke_runs.out
     run_dir = out / "fixed-phi" / "paco" / "smoke" / "seed-0"
     for source_set, task in (("reach-door-drawer", "drawer-close"),
                              ("window-door", "door-close")):

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from taco_bench.bench.sizes import FULL, BenchSize
+
 MODES = {"eager": None, "compiled": "default", "graph": "reduce-overhead"}
 SPEED_FILE = "speed.json"  # in taco-bench's cache: the last real run's env steps/s
 
@@ -54,12 +56,12 @@ def _timed(fn: Callable[[], Any], device, n: int) -> float:
     return (time.perf_counter() - start) / n
 
 
-def _learners(method: str, stack: int, device):
+def _learners(method: str, stack: int, device, size: BenchSize = FULL):
     """``stack`` agents of ``method`` at the MT10 shapes (one: a lone agent), a batch for
     each, and the update to time: the lone update, or the stacked one."""
     from taco_bench.bench.update import _agent_and_batch
 
-    pairs = [_agent_and_batch(method, 1280, 400, 10, device, seed=seed)
+    pairs = [_agent_and_batch(method, size.batch_size, size.width, 10, device, seed=seed)
              for seed in range(stack)]
     agents, batches = [a for a, _ in pairs], [b for _, b in pairs]
     if stack == 1:
@@ -69,8 +71,8 @@ def _learners(method: str, stack: int, device):
     return agents, learner, lambda: learner.update(batches, active)
 
 
-def bench_updates(method: str, stack: int, modes: list[str], device, rounds: int = 5,
-                  updates: int = 10) -> dict[str, Any]:
+def bench_updates(method: str, stack: int, modes: list[str], device,
+                  size: BenchSize = FULL) -> dict[str, Any]:
     """Update ms of ``stack`` seeds of ``method`` in each mode, and the eager update's
     share of torch's matmul rate at the same shapes."""
     import torch
@@ -78,12 +80,13 @@ def bench_updates(method: str, stack: int, modes: list[str], device, rounds: int
 
     from taco_bench.bench.update import WARMUP_UPDATES, capture_matmuls, replay_matmuls
 
+    rounds, updates = size.rounds, size.update_calls
     out: dict[str, Any] = {"method": method, "stack": stack}
     for mode in modes:
         if mode == "graph" and device.type != "cuda":
             out[f"{mode}_ms"] = None  # CUDA graphs need CUDA
             continue
-        _, learner, update = _learners(method, stack, device)
+        _, learner, update = _learners(method, stack, device, size)
         if MODES[mode] is not None:
             learner.compile_update(MODES[mode])
         start = time.perf_counter()
@@ -147,7 +150,7 @@ def bench_vector_step(stack: int, steps: int = 300) -> dict[str, Any]:
             "workers": sum(len(stack_cores(stack, s) or [0]) for s in range(stack))}
 
 
-def bench_act_and_store(method: str, device, calls: int = 200) -> dict[str, float]:
+def bench_act_and_store(method: str, device, size: BenchSize = FULL) -> dict[str, float]:
     """ms of one act (10 observations, the runner's policy) and one replay store of 10
     transitions, on ``device``."""
     import torch
@@ -157,13 +160,14 @@ def bench_act_and_store(method: str, device, calls: int = 200) -> dict[str, floa
     from taco_bench.runner.policy import agent_policy
     from taco_bench.runner.replay import ReplayBuffer
 
-    agent, _ = _agent_and_batch(method, 1280, 400, 10, device)
+    agent, _ = _agent_and_batch(method, size.batch_size, size.width, 10, device)
     policy = agent_policy(agent, device, deterministic=False)
     rng = np.random.default_rng(0)
     obs, tasks = rng.normal(size=(10, OBS_DIM)), np.arange(10)
     replay = ReplayBuffer(100_000, OBS_DIM, ACTION_DIM, 10, device, 0)
     step = (obs, rng.uniform(-1, 1, (10, ACTION_DIM)), rng.normal(size=10), obs,
             np.zeros(10), tasks)
+    calls = size.act_calls
     _timed(lambda: policy(obs, tasks), device, 20)
     act = _timed(lambda: policy(obs, tasks), device, calls)
     store = _timed(lambda: replay.add(*step), device, calls)
@@ -202,7 +206,7 @@ def project_mtrl(update_ms: float, vector_step_ms: float, act_ms: float, store_m
 
 
 def real_run(method: str, stack: int, env_steps: int, device_name: str, out: str,
-             compile_mode: str | None) -> dict[str, Any]:
+             compile_mode: str | None, settings: tuple[str, ...] = ()) -> dict[str, Any]:
     """``mtrl-mt10``'s full stage cut to ``env_steps`` a seed (its exploration, batch and
     evaluation kept), ``stack`` seeds stacked, through the real runner; the steady env
     steps/s from its last train lines (past exploration) and its wall time."""
@@ -218,7 +222,7 @@ def real_run(method: str, stack: int, env_steps: int, device_name: str, out: str
                            budget="full", seed=seed, out=Path(out), device=device_name,
                            overrides=(f"total_env_steps={env_steps}",
                                       f"eval_interval={interval}",
-                                      f"checkpoint_interval={interval}"),
+                                      f"checkpoint_interval={interval}", *settings),
                            compile=compile_mode, stack=tuple(range(stack)) if stack > 1 else ())
                 for seed in range(stack)]
     start = time.perf_counter()
@@ -233,10 +237,11 @@ def real_run(method: str, stack: int, env_steps: int, device_name: str, out: str
 
 def bench_accel(device_name: str, methods: list[str], stacks: list[int], modes: list[str],
                 real_steps: int, real_stack: int, out: str,
-                json_path: str | None = None) -> dict[str, Any]:
+                json_path: str | None = None, size: BenchSize = FULL) -> dict[str, Any]:
     """Everything above, in one run, with the projections; prints one table. With
     ``json_path``, the figures so far are written there after every part (a run cut
-    short by a time limit keeps what it measured)."""
+    short by a time limit keeps what it measured). Only a ``FULL`` run's real speed is
+    kept for the sweep's estimates."""
     import json
 
     import torch
@@ -251,15 +256,15 @@ def bench_accel(device_name: str, methods: list[str], stacks: list[int], modes: 
                                "gpu": torch.cuda.get_device_name() if device.type == "cuda"
                                else None, "updates": [], "vector_steps": [], "projections": []}
     # the cheap parts first: a run cut short by its time limit still projects its rows
-    figures["act_and_store"] = bench_act_and_store("mtsac", device)
+    figures["act_and_store"] = bench_act_and_store("mtsac", device, size)
     parts = figures["act_and_store"]
     for stack in stacks:
-        figures["vector_steps"].append(bench_vector_step(stack))
+        figures["vector_steps"].append(bench_vector_step(stack, size.vector_steps))
         save()
     steps = {step["stack"]: step["vector_step_ms"] for step in figures["vector_steps"]}
     for method in methods:
         for stack in stacks:
-            row = bench_updates(method, stack, modes, device)
+            row = bench_updates(method, stack, modes, device, size)
             mode = fastest(row, modes)
             figures["updates"].append(row)
             figures["projections"].append({
@@ -272,16 +277,18 @@ def bench_accel(device_name: str, methods: list[str], stacks: list[int], modes: 
         row = next(r for r in figures["updates"] if r["method"] == "mtsac"
                    and r["stack"] == real_stack)
         mode = fastest(row, modes)
-        real = real_run("mtsac", real_stack, real_steps, device_name, out, MODES[mode])
+        real = real_run("mtsac", real_stack, real_steps, device_name, out, MODES[mode],
+                        size.settings)
         real["projected_env_steps_per_s"] = project_mtrl(
             row[f"{mode}_ms"], steps[real_stack], parts["act_ms"], parts["store_ms"],
             real_stack, real_steps)["env_steps_per_s"]
         figures["real_run"] = real
-        from taco_bench.atomic import atomic_write_text
+        if size == FULL:
+            from taco_bench.atomic import atomic_write_text
 
-        atomic_write_text(_speed_path(), json.dumps({
-            "env_steps_per_s": real["steady_env_steps_per_s"], "device": device_name,
-            "stack": real_stack, "method": "mtsac"}) + "\n")
+            atomic_write_text(_speed_path(), json.dumps({
+                "env_steps_per_s": real["steady_env_steps_per_s"], "device": device_name,
+                "stack": real_stack, "method": "mtsac"}) + "\n")
     save()
     print(table(figures, modes), flush=True)
     return figures
@@ -330,7 +337,8 @@ def table(figures: dict[str, Any], modes: list[str]) -> str:
     return "\n".join(lines)
 
 
-def bench_ratios(methods: list[str], device_name: str, rounds: int = 8) -> dict[str, Any]:
+def bench_ratios(methods: list[str], device_name: str, rounds: int = 8,
+                 size: BenchSize = FULL) -> dict[str, Any]:
     """Per method, interleaved round by round on one device (a shared machine's speed
     drifts; medians of per-round ratios do not): the compiled update's time over the
     eager one's, and the throughput of 2 stacked seeds over two lone updates."""
@@ -339,10 +347,10 @@ def bench_ratios(methods: list[str], device_name: str, rounds: int = 8) -> dict[
     device = torch.device(device_name)
     figures: dict[str, Any] = {}
     for method in methods:
-        _, _, eager = _learners(method, 1, device)
-        _, compiled_agent, compiled = _learners(method, 1, device)
+        _, _, eager = _learners(method, 1, device, size)
+        _, compiled_agent, compiled = _learners(method, 1, device, size)
         compiled_agent.compile_update("reduce-overhead" if device.type == "cuda" else "default")
-        _, _, stacked = _learners(method, 2, device)
+        _, _, stacked = _learners(method, 2, device, size)
         start = time.perf_counter()
         compiled()
         first = time.perf_counter() - start

@@ -7,7 +7,8 @@ from taco_bench.bench.envs import EPISODE
 
 def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size: int = 256,
                       eval_interval: int = 2500, vector_mode: str = "async",
-                      compile_mode: str | None = None) -> dict:
+                      compile_mode: str | None = None, exploration_env_steps: int = 1500,
+                      eval_episodes: int = 10) -> dict:
     """SAC-core check: ``sac`` on one task, 1 env, one update per env step.
 
     Independent of any protocol's scale: if SAC itself is right, reach is solved
@@ -26,8 +27,8 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
 
     card = get_method("sac").card().with_config({"batch_size": batch_size}, "bench")
     stage = Stage(total_env_steps=env_steps, num_envs=1, episode_length=EPISODE,
-                  exploration_env_steps=1500, eval_interval=eval_interval,
-                  eval_episodes_per_task=10, checkpoint_interval=10 * EPISODE)
+                  exploration_env_steps=exploration_env_steps, eval_interval=eval_interval,
+                  eval_episodes_per_task=eval_episodes, checkpoint_interval=10 * EPISODE)
     seeds = derive_seeds(seed, 1)
     device = torch.device("cpu")
     agent = build_agent(card, task_spec((task,)), device, seeds.method)

@@ -7,6 +7,7 @@ import time
 import numpy as np
 
 from taco_bench.bench.envs import EPISODE
+from taco_bench.bench.sizes import FULL, BenchSize
 from taco_bench.bench.update import bench_update
 
 
@@ -22,7 +23,8 @@ def _mt10_agent(method: str, card, seed: int):
     return build_agent(card, task_spec(load_task_set("mt10").tasks), torch.device("cpu"), seed)
 
 
-def _loop_run(method: str, vector_steps: int, updates: bool, out: str) -> dict:
+def _loop_run(method: str, vector_steps: int, updates: bool, out: str,
+              size: BenchSize = FULL) -> dict:
     """Run the real training loop on MT10 (10 envs) and return its timers."""
     import tempfile
     from pathlib import Path
@@ -38,7 +40,11 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str) -> dict:
 
     task_set = load_task_set("mt10")
     tasks = task_set.tasks
-    card = get_method(method).card().with_config({"replay_capacity": 200_000}, "bench")
+    card = get_method(method).card()
+    shapes = {} if size == FULL else {"batch_size": size.batch_size,
+                                      "hidden_sizes": (size.width,) * len(
+                                          card.config.hidden_sizes)}
+    card = card.with_config({"replay_capacity": 200_000, **shapes}, "bench")
     total = vector_steps * 10
     stage = Stage(total_env_steps=total, num_envs=10, episode_length=EPISODE,
                   exploration_env_steps=0, eval_interval=total, eval_episodes_per_task=1,
@@ -115,7 +121,7 @@ def act_call_ms(method: str, calls: int = 300) -> dict:
 
 
 def bench_collection(method: str, collect_steps: int, loop_steps: int, out: str,
-                     rounds: int = 3) -> dict:
+                     rounds: int = 3, size: BenchSize = FULL) -> dict:
     """The runner's collection (act + env + replay, no updates) against the raw vector
     env over ``collect_steps`` vector steps, interleaved for ``rounds`` rounds (a shared
     machine's speed drifts; the median of paired ratios does not), and a whole loop
@@ -125,13 +131,13 @@ def bench_collection(method: str, collect_steps: int, loop_steps: int, out: str,
     raw_rates, collect_rates, collects = [], [], []
     for _ in range(rounds):
         raw_rates.append(_raw_rate(collect_steps))
-        collect = _loop_run(method, collect_steps, updates=False, out=out)
+        collect = _loop_run(method, collect_steps, updates=False, out=out, size=size)
         collects.append(collect)
         collect_rates.append(collect["env_steps"] / collect["loop"])
     ratios = [c / r for c, r in zip(collect_rates, raw_rates)]
     collect = collects[int(np.argsort(ratios)[len(ratios) // 2])]
-    whole = _loop_run(method, loop_steps, updates=True, out=out)
-    update = bench_update(method, 1280, 400, 10, rounds=3)
+    whole = _loop_run(method, loop_steps, updates=True, out=out, size=size)
+    update = bench_update(method, size.batch_size, size.width, 10, rounds=rounds)
     parts = collect["loop"] / collect["env_steps"] * whole["env_steps"] + (
         whole["updates"] * update["update_ms"] / 1e3)
     return {
@@ -147,5 +153,5 @@ def bench_collection(method: str, collect_steps: int, loop_steps: int, out: str,
         "end_to_end_seconds": {k: v for k, v in whole.items() if k != "env_steps"},
         "sum_of_parts_seconds": parts,
         "end_to_end_over_sum_of_parts": whole["loop"] / parts,
-        "act_call_ms": act_call_ms(method),
+        "act_call_ms": act_call_ms(method, calls=size.act_calls),
     }

@@ -9,7 +9,16 @@ episode (``set_task`` then ``reset``) does not depend on what it ran before (the
 placement of episodes on workers, envs/placement.py, rests on the same fact). So each
 TaskSetEnv borrows the env of its task at every reset and hands it back at the next:
 a worker holds, per task, as many envs as it has ever run episodes of that task at
-once (one, mostly). The envs are closed when the last TaskSetEnv of the process is.
+once (one, mostly).
+
+When the last TaskSetEnv of the process closes, the pool closes its envs but for the
+``keep_idle`` it was handed most recently, which the next TaskSetEnv of the process
+borrows instead of building them again: building a Meta-World env compiles its MuJoCo
+model from XML, 0.13 s a task (measured on MT10), which was 45% of a smoke run that
+followed another in one process (a test session, the smoke, a local sweep). A kept
+env is what a borrowed one always is, an env whose next episode starts with
+``set_task`` then ``reset``. Worker processes end with their vector env, so what they
+keep goes with them.
 
 Worker processes are single-threaded, and so is a sync vector env: the pool takes no
 lock.
@@ -20,11 +29,15 @@ from __future__ import annotations
 from collections.abc import Callable, Hashable
 from typing import Any
 
+KEEP_IDLE = 20  # envs kept past the last user: MT10 twice over, about 470 MiB
+
 
 class TaskEnvPool:
-    def __init__(self) -> None:
+    def __init__(self, keep_idle: int = KEEP_IDLE) -> None:
+        self.keep_idle = keep_idle
         self._free: dict[Hashable, list[Any]] = {}
         self._built: dict[Hashable, int] = {}
+        self._returned: list[tuple[Hashable, Any]] = []  # free envs, least recent first
         self._users = 0
 
     def join(self) -> None:
@@ -32,24 +45,33 @@ class TaskEnvPool:
         self._users += 1
 
     def leave(self) -> None:
-        """A TaskSetEnv closed; the last one out closes every env."""
+        """A TaskSetEnv closed; the last one out closes every env but the ``keep_idle``
+        handed back most recently."""
         self._users = max(0, self._users - 1)
-        if self._users == 0:
-            for envs in self._free.values():
-                for env in envs:
-                    env.close()
-            self._free.clear()
-            self._built.clear()
+        if self._users > 0:
+            return
+        cut = max(0, len(self._returned) - self.keep_idle)
+        for key, env in self._returned[:cut]:
+            self._free[key].remove(env)
+            self._built[key] -= 1
+            env.close()
+        self._returned = self._returned[cut:]
+        # what is neither free nor kept was lent and never given back: forget it
+        self._built = {key: len(envs) for key, envs in self._free.items() if envs}
+        self._free = {key: envs for key, envs in self._free.items() if envs}
 
     def borrow(self, key: Hashable, build: Callable[[], Any]) -> Any:
         free = self._free.get(key)
         if free:
-            return free.pop()
+            env = free.pop()
+            self._returned = [(k, e) for k, e in self._returned if e is not env]
+            return env
         self._built[key] = self._built.get(key, 0) + 1
         return build()
 
     def give_back(self, key: Hashable, env: Any) -> None:
         self._free.setdefault(key, []).append(env)
+        self._returned.append((key, env))
 
     def stock(self, key: Hashable, build: Callable[[], Any]) -> None:
         """At least one env of ``key`` built (free or lent): the prebuild of a stage."""

@@ -1,0 +1,63 @@
+"""Every ``python -m taco_bench.bench`` subcommand runs its real code path at ``--quick``
+size (seconds each), so that a bench that breaks fails CI. The figures are not
+checked against anything (benchmarks are numbers for notes, not pass/fail); what is
+checked is that each measured what it names."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from taco_bench.bench.__main__ import main as bench_main
+from taco_bench.bench.accel import _speed_path
+
+pytestmark = pytest.mark.slow
+
+
+def quick(tmp_path, *what: str, extra: tuple[str, ...] = ()) -> dict:
+    figures = tmp_path / "figures.json"
+    assert bench_main([*what, "--quick", "--out", str(tmp_path / "runs"), "--json",
+                       str(figures), *extra]) == 0
+    return json.loads(figures.read_text())
+
+
+def positive(value) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+
+
+@pytest.mark.parametrize(("what", "key", "field"), [
+    ("env", "single_env", "ours_over_raw"),
+    ("update", "update_mtsac", "update_ms"),
+    ("paco-cost", "paco_over_mhsac", "ratio"),
+    ("cost", "cost_mtsac", "over_mhsac"),
+    ("collect", "collect", "end_to_end_steps_per_s"),
+    ("learn", "learn_reach_seed0", "wall_time_s"),
+])
+def test_each_bench_runs_at_quick_size(tmp_path, what, key, field):
+    assert positive(quick(tmp_path, what)[key][field])
+
+
+def test_learn_mtrl_and_its_evaluation_run_at_quick_size(tmp_path):
+    figures = quick(tmp_path, "learn-mtrl", "eval-learned", extra=("--task-set",
+                                                                     "reach-door-drawer"))
+    run = figures["learn_mtrl_mtsac_reach-door-drawer_seed0"]
+    assert run["curve"][-1][0] == 400  # env steps of the quick run, evaluated at its end
+    evaluation = figures["eval_learned_mtsac_reach-door-drawer_seed0"]
+    assert evaluation["env_steps"] == 400 and evaluation["goals_per_task"] == 1
+    assert set(evaluation["success"]) == {"reach", "door-open", "drawer-open"}
+
+
+def test_accel_runs_at_quick_size_and_keeps_no_speed(tmp_path):
+    speed = _speed_path()
+    kept = speed.read_bytes() if speed.exists() else None
+    figures = quick(tmp_path, "accel", "accel-ratios", extra=("--device", "cpu"))
+    accel = figures["accel"]
+    assert {(row["stack"], positive(row["eager_ms"]), positive(row["compiled_ms"]))
+            for row in accel["updates"]} == {(1, True, True), (2, True, True)}
+    assert all(positive(p["hours"]) for p in accel["projections"])
+    assert positive(accel["real_run"]["steady_env_steps_per_s"])
+    # a quick figure never feeds the sweep's estimates
+    assert (speed.read_bytes() if speed.exists() else None) == kept
+    assert positive(figures["accel_ratios"]["mtsac"]["compiled_over_eager"])

@@ -52,12 +52,16 @@ def test_learn_mtrl_and_its_evaluation_run_at_quick_size(tmp_path):
 def test_accel_runs_at_quick_size_and_keeps_no_speed(tmp_path):
     speed = _speed_path()
     kept = speed.read_bytes() if speed.exists() else None
-    figures = quick(tmp_path, "accel", "accel-ratios", extra=("--device", "cpu"))
-    accel = figures["accel"]
+    accel = quick(tmp_path, "accel", extra=("--device", "cpu"))["accel"]
     assert {(row["stack"], positive(row["eager_ms"]), positive(row["compiled_ms"]))
             for row in accel["updates"]} == {(1, True, True), (2, True, True)}
     assert all(positive(p["hours"]) for p in accel["projections"])
     assert positive(accel["real_run"]["steady_env_steps_per_s"])
     # a quick figure never feeds the sweep's estimates
     assert (speed.read_bytes() if speed.exists() else None) == kept
-    assert positive(figures["accel_ratios"]["mtsac"]["compiled_over_eager"])
+
+
+def test_accel_ratios_run_at_quick_size(tmp_path):
+    ratios = quick(tmp_path, "accel-ratios", extra=("--device", "cpu"))["accel_ratios"]
+    assert positive(ratios["mtsac"]["compiled_over_eager"])
+    assert positive(ratios["mtsac"]["stacked2_over_two_lone_throughput"])

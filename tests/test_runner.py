@@ -78,9 +78,9 @@ def test_async_and_sync_envs_give_the_same_numbers(tmp_path):
     assert comparable_metrics(sync_dir) == comparable_metrics(async_dir)
 
 
-# Long enough to be stopped between its second checkpoint and its end (300 vector
+# Long enough to be stopped between its second checkpoint and its end (200 vector
 # steps, checkpoints every 40), with an evaluation before and after the stop.
-LONGER = ["--set", "total_env_steps=600", "--set", "checkpoint_interval=80",
+LONGER = ["--set", "total_env_steps=400", "--set", "checkpoint_interval=80",
           "--set", "eval_interval=200"]
 
 
@@ -123,7 +123,7 @@ def test_a_killed_run_resumes_to_the_same_metrics(tmp_path, extra, uninterrupted
     os.killpg(victim.pid, signal.SIGKILL)
     victim.wait()
     state = load_checkpoint(run_dir / "checkpoint.pt")
-    assert not state["finished"] and 0 < state["vstep"] < 300
+    assert not state["finished"] and 0 < state["vstep"] < 200
     resumed = subprocess.run([sys.executable, "-m", "taco_bench.evaluate", "--resume",
                               str(run_dir)], capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr

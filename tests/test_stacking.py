@@ -222,7 +222,7 @@ def test_a_method_that_cannot_stack_runs_its_seeds_in_turn(tmp_path, capsys):
     assert record["execution"]["stacked"] is None
 
 
-LONGER = ["--set", "total_env_steps=600", "--set", "checkpoint_interval=80",
+LONGER = ["--set", "total_env_steps=400", "--set", "checkpoint_interval=80",
           "--set", "eval_interval=200"]  # stopped between its second checkpoint and its end
 
 

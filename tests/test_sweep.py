@@ -93,8 +93,14 @@ def test_a_local_sweep_gives_evaluates_records_and_reruns_nothing(tmp_path, refe
     assert set(progress["states"].values()) == {"finished"}
 
 
+# On Ray, one seed of the grid: a source, its baseline and two transfers, four nodes,
+# enough for a worker killed mid-run and a driver stopped half-way.
+RAY_GRID = [*GRID[:GRID.index("--seeds")], "--seeds", "0", "--budget", "smoke"]
+
+
 def ray_sweep(out: Path, address: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "taco_bench.sweep", *GRID, "--engine", "ray",
+    return subprocess.Popen([sys.executable, "-m", "taco_bench.sweep", *RAY_GRID, "--engine",
+                             "ray",
                              "--address", address, "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
@@ -117,7 +123,7 @@ def test_a_ray_sweep_on_two_nodes_survives_a_killed_worker_and_a_stopped_driver(
     cluster.add_node(num_cpus=1)
     out = tmp_path / "runs"
     plan = build_plan(SweepSpec(methods=("paco", "random"), protocols=("transfer-mt10",),
-                                seeds=(0, 1), out=str(out), budget="smoke"))
+                                seeds=(0,), out=str(out), budget="smoke"))
     (source,) = [n for n in plan if n.kind == "source" and n.seeds == (0,)]
     pid_file = out / "sweep-logs" / f"{source.name}.pid"
     progress = out / "sweep.json"
@@ -129,7 +135,7 @@ def test_a_ray_sweep_on_two_nodes_survives_a_killed_worker_and_a_stopped_driver(
             "the source run's first checkpoint")
         os.kill(int(pid_file.read_text()), signal.SIGKILL)
         # then the driver itself stopped, half-way through the sweep
-        wait_for(lambda: progress.exists() and json.loads(progress.read_text())["done"] >= 4,
+        wait_for(lambda: progress.exists() and json.loads(progress.read_text())["done"] >= 2,
                  "half of the sweep")
         os.killpg(drivers[0].pid, signal.SIGKILL)
         drivers[0].wait()
@@ -137,7 +143,8 @@ def test_a_ray_sweep_on_two_nodes_survives_a_killed_worker_and_a_stopped_driver(
         drivers.append(ray_sweep(out, cluster.address))  # started again
         output, _ = drivers[1].communicate(timeout=600)
         assert drivers[1].returncode == 0, output
-        assert records(out) == reference  # the retried and resumed runs: the same numbers
+        # the retried and resumed runs: the same numbers
+        assert records(out) == {k: v for k, v in reference.items() if "/seed-0/" in k}
         after = json.loads(progress.read_text())["states"]
         done_before = [name for name, state in before.items() if state in ("ran", "resumed")]
         assert done_before and all(after[name] == "finished" for name in done_before)

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="update modes for 'accel' (graph: CUDA only)")
     parser.add_argument("--real-steps", type=int, default=size.real_steps,
                         help="'accel': env steps a seed of the short real run (0: none)")
-    parser.add_argument("--real-stack", type=int, default=int(size.stacks.split(",")[-1]),
+    parser.add_argument("--real-stack", type=int, default=size.real_stack,
                         help="'accel': seeds stacked in the short real run")
     parser.add_argument("--json", default=None, help="also write the figures to this file")
     parser.add_argument("--quick", action="store_true",

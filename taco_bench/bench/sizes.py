@@ -26,6 +26,7 @@ class BenchSize:
     loop_steps: int
     stacks: str  # 'accel': stack sizes
     real_steps: int  # 'accel': env steps a seed of its short real run
+    real_stack: int  # 'accel': seeds stacked in it
     learn_steps: int  # 'learn', 'learn-mtrl': env steps a run
     goals: int  # 'eval-learned': goals per task
     # 'learn-mtrl', 'eval-learned', 'accel''s real run: --set items for the run
@@ -39,11 +40,13 @@ class BenchSize:
 
 FULL = BenchSize(name="full", batch_size=1280, width=400, rounds=5, env_steps=1500,
                  update_calls=10, vector_steps=300, act_calls=200, collect_steps=800,
-                 loop_steps=300, stacks="1,10", real_steps=60_000, learn_steps=50_000,
+                 loop_steps=300, stacks="1,10", real_steps=60_000, real_stack=10,
+                 learn_steps=50_000,
                  goals=50)
 QUICK = BenchSize(name="quick", batch_size=40, width=32, rounds=1, env_steps=150,
                   update_calls=2, vector_steps=10, act_calls=10, collect_steps=20,
-                  loop_steps=20, stacks="1,2", real_steps=200, learn_steps=400, goals=1,
+                  loop_steps=20, stacks="1,2", real_steps=200, real_stack=1, learn_steps=400,
+                  goals=1,
                   settings=("num_envs=2", "batch_size=40", "hidden_sizes=[32, 32]",
                             "exploration_env_steps=40", "episode_length=20",
                             "checkpoint_interval=200", "eval_episodes_per_task=1",

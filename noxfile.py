@@ -18,6 +18,11 @@ nox.options.default_venv_backend = "uv|virtualenv"
 # (a CPU build of torch, say; see .ci/run) has them found by uv too.
 if os.environ.get("PIP_FIND_LINKS") and "UV_FIND_LINKS" not in os.environ:
     os.environ["UV_FIND_LINKS"] = ",".join(os.environ["PIP_FIND_LINKS"].split())
+# pip compiles a package's bytecode as it installs it, uv only when asked: without it
+# the first import of torch, ray or wandb in a session compiles them on the spot, in
+# every process that gets there first (measured: the first subprocess-heavy tests of a
+# fresh venv ran 1.5-2x slower).
+os.environ.setdefault("UV_COMPILE_BYTECODE", "1")
 
 PYPROJECT = nox.project.load_toml("pyproject.toml")
 # Which torch the session venvs get. A plain "torch" may resolve to a CUDA build of

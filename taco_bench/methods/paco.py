@@ -6,11 +6,27 @@ the official PaCo code, one W is shared by actor, critics and target critics
 (``share_w``; the paper leaves it open), all K copies of a layer start identical
 and w ~ N(0, 1).
 
-Loss maskout (Algorithm 1): a task whose total loss (actor + critic + temperature,
+Loss maskout (Algorithm 1): a task whose total loss (critic + actor + temperature,
 mean over its samples) exceeds ``loss_threshold`` has all its losses zeroed for the
 step, and afterwards its w is replaced by a random convex combination of the w of
 the tasks that did not explode. Only w is reset: not Phi, not Adam's state, not the
 temperature. The decision and the reset are tensor operations: no host sync.
+
+"Total loss" is the PaCo code's (``paco_mtsac.py``, ``_convert_loss_into_task_loss``,
+on ALF's losses), per sample, which is not the sum of the losses we train on:
+
+* critic: ALF's TD loss, the squared errors of both critics summed (no 0.5), counted
+  at the first of ALF's two mini-batch time steps only (its second is zero-padded),
+  so at half weight in the time mean: 0.5 (delta_1^2 + delta_2^2), half ours;
+* actor: ALF's surrogate, whose value is 0.5 ||dQ_min/da||^2 at the policy's sampled
+  action (its gradient is -Q's), plus alpha log pi. Ours is alpha log pi - Q, where -Q
+  is hundreds on Meta-World and would move the threshold: the gradient we train on
+  stays -Q's, and only the thresholded value takes the code's surrogate;
+* temperature: log alpha (-log pi - H), as ours.
+
+ALF averages over a window of 2 consecutive steps (``mini_batch_length=2``) where our
+batch holds single transitions; the actor and temperature terms at the window's two
+states are then one state's in expectation, so we evaluate them once.
 
 Transfer (Algorithm 2, ``from_source``): the new agent keeps only the source
 policy's Phi (the critics start afresh), the new task's w starts as a random convex
@@ -113,10 +129,32 @@ class PaCo(SACAgent):
         return TaskContext(chunk_task=chunk_task, w=w[chunk_task])
 
     # -- loss maskout and w-reset ---------------------------------------------------------
+    def action_terms(self, batch: Batch, action: torch.Tensor, critic_ctx: TaskContext
+                     ) -> dict[str, torch.Tensor]:
+        """``dqda``: 0.5 ||dQ_min/da||^2 per chunk, the value of ALF's actor surrogate.
+        torch.func.grad, not autograd.grad, so that it runs under the stacked update's
+        vmap; under no_grad, since only its value is used."""
+
+        def q_min(a: torch.Tensor) -> torch.Tensor:
+            return torch.min(*self.q_values(self.critics, batch.obs, a, critic_ctx,
+                                            detach=True)).sum()
+
+        with torch.no_grad():
+            dqda = torch.func.grad(q_min)(action)
+        return {"dqda": 0.5 * dqda.pow(2).sum(-1).mean(1)}
+
+    def maskout_losses(self, batch: Batch, losses: dict[str, torch.Tensor]) -> torch.Tensor:
+        """[C] each chunk's total loss as the PaCo code thresholds it (module docstring):
+        0.5 critic + 0.5 ||dQ/da||^2 + alpha log pi + the temperature loss."""
+        alpha = self.bounded_log_alpha().exp()[batch.chunk_task]
+        alpha_log_pi = -alpha * losses["entropy"]
+        return (0.5 * losses["critic"] + losses["dqda"] + alpha_log_pi + losses["alpha"]
+                ).detach()
+
     def task_losses(self, batch: Batch, losses: dict[str, torch.Tensor]
                     ) -> tuple[torch.Tensor, torch.Tensor]:
         """([T] mean total loss per task over its valid chunks, [T] task present)."""
-        total = (losses["critic"] + losses["actor"] + losses["alpha"]).detach()
+        total = self.maskout_losses(batch, losses)
         tasks = self.spec.num_tasks
         # Out of place (index_add, not index_add_): the stacked update runs this under
         # torch.func.vmap, which cannot write batched values into an unbatched zeros.

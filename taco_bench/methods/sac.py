@@ -1,9 +1,12 @@
 """The SAC core every reference method shares.
 
 Twin Q with Polyak-averaged target critics, a tanh-squashed Gaussian policy with
-bounded log-std, a learned temperature per task (target entropy -|A|), Adam,
-discount 0.99. Truncations are bootstrapped through: only ``terminated`` cuts the
-target, and Meta-World never terminates.
+bounded log-std (tanh-rescaled into its bounds, as mtrl does, or clamped to them, as
+the PaCo, Soft-Module and MOORE codes do: ``log_std_transform``), a learned
+temperature per task (target entropy -|A|; its log optionally bounded, as the PaCo
+code bounds it), Adam, discount 0.99, optionally each network's gradient clipped by
+its global norm (Soft-Module's code). Truncations are bootstrapped through: only
+``terminated`` cuts the target, and Meta-World never terminates.
 
 The three losses are computed in one pass over a task-grouped batch, per chunk,
 then weighted per chunk (``chunk_weights``: filler chunks and PaCo's loss maskout
@@ -30,12 +33,15 @@ from torch import nn
 
 from taco_bench.cards.schema import CardError, param
 from taco_bench.methods.base import Batch, Method, TaskSpec
+from taco_bench.methods.clipping import clip_grad_norms
 from taco_bench.methods.compiled import compile_step
 from taco_bench.methods.stacking import StackedSAC
 from taco_bench.nn.layers import TaskContext
 from taco_bench.nn.mlp import PLAIN, Family, TaskMLP
 
 LOG_2 = math.log(2.0)
+LOG_STD_TRANSFORMS = ("tanh", "clamp")
+TEMPERATURE_LOSSES = ("log_alpha", "alpha")
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -53,6 +59,23 @@ class SACConfig:
     init_temperature: float = param(1.0, help="initial temperature alpha of every task")
     log_std_min: float = param(-5.0, help="lower bound of the policy's log-std")
     log_std_max: float = param(2.0, help="upper bound of the policy's log-std")
+    log_std_transform: str = param(
+        "tanh", help="how the actor's raw log-std meets its bounds: 'tanh' rescales it into "
+        "them (mtrl, pytorch_sac; a zero output sits mid-way), 'clamp' clips it (the PaCo, "
+        "Soft-Module and MOORE codes; a zero output is std 1)")
+    log_alpha_min: float | None = param(
+        None, help="floor of log alpha where it is read (the PaCo code's min_log_alpha); "
+        "none: unbounded")
+    temperature_loss: str = param(
+        "log_alpha", help="what the temperature loss differentiates: 'log_alpha', -log alpha "
+        "(log pi + H) (SAC's paper, PaCo, Soft-Module, MOORE), or 'alpha', alpha (-log pi - H) "
+        "with alpha = exp(log alpha) (mtrl): the same sign, a gradient alpha times larger")
+    log_alpha_max: float | None = param(
+        None, help="ceiling of log alpha, the parameter clamped to it after every step (the "
+        "PaCo code's max_log_alpha); none: unbounded")
+    max_grad_norm: float | None = param(
+        None, help="each network's gradient (the actor's, each critic's) scaled to at most "
+        "this global L2 norm before the step (Soft-Module's code: 1.0); none: unclipped")
     replay_capacity: int = param(1_000_000, help="replay buffer size, all tasks together")
     updates_per_vector_step: int = param(1, help="gradient steps per step of the vector env")
 
@@ -68,8 +91,35 @@ class SACConfig:
             raise CardError(source, "tau", "must be in (0, 1]")
         if self.log_std_min >= self.log_std_max:
             raise CardError(source, "log_std_min", "must be below log_std_max")
+        if self.max_grad_norm is not None and not self.max_grad_norm > 0:
+            raise CardError(source, "max_grad_norm", "must be positive (or left out)")
+        if self.temperature_loss not in TEMPERATURE_LOSSES:
+            raise CardError(source, "temperature_loss",
+                            f"must be one of {', '.join(TEMPERATURE_LOSSES)}")
+        if self.log_std_transform not in LOG_STD_TRANSFORMS:
+            raise CardError(source, "log_std_transform",
+                            f"must be one of {', '.join(LOG_STD_TRANSFORMS)}")
+        bounds = (self.log_alpha_min, self.log_alpha_max)
+        if None not in bounds and bounds[0] >= bounds[1]:
+            raise CardError(source, "log_alpha_min", "must be below log_alpha_max")
+        start = math.log(self.init_temperature)
+        if (bounds[0] is not None and start < bounds[0]) or (
+                bounds[1] is not None and start > bounds[1]):
+            raise CardError(source, "init_temperature",
+                            "its log must lie within log_alpha_min and log_alpha_max")
         if any(width <= 0 for width in self.hidden_sizes):
             raise CardError(source, "hidden_sizes", "widths must be positive")
+
+
+def bounded_log_std(raw: torch.Tensor, config: SACConfig) -> torch.Tensor:
+    """The actor's raw log-std output within [log_std_min, log_std_max], by the card's
+    ``log_std_transform``: a tanh rescaling (smooth; a zero output is the middle of the
+    range, std exp(-9) ~ 1e-4 for mtrl's [-20, 2]) or a clamp (a zero output is std 1;
+    no gradient beyond the bounds)."""
+    lo, hi = config.log_std_min, config.log_std_max
+    if config.log_std_transform == "clamp":
+        return raw.clamp(lo, hi)
+    return lo + 0.5 * (hi - lo) * (torch.tanh(raw) + 1.0)
 
 
 def network(name: str) -> property:
@@ -163,8 +213,19 @@ class SACAgent(Method):
     # -- policy -----------------------------------------------------------------------
     def policy(self, obs: torch.Tensor, ctx: TaskContext) -> tuple[torch.Tensor, torch.Tensor]:
         mean, raw_log_std = self.actor(obs, ctx).chunk(2, dim=-1)
-        lo, hi = self.config.log_std_min, self.config.log_std_max
-        return mean, lo + 0.5 * (hi - lo) * (torch.tanh(raw_log_std) + 1.0)
+        return mean, bounded_log_std(raw_log_std, self.config)
+
+    def bounded_log_alpha(self) -> torch.Tensor:
+        """[T] log alpha as the losses read it: floored at ``log_alpha_min`` if set (the
+        PaCo code floors where it reads, and clamps the parameter only from above)."""
+        floor = self.config.log_alpha_min
+        return self.log_alpha if floor is None else self.log_alpha.clamp_min(floor)
+
+    def bound_temperature(self, log_alpha: torch.Tensor) -> None:
+        """After the optimiser step: the parameter clamped to ``log_alpha_max`` if set."""
+        if self.config.log_alpha_max is not None:
+            with torch.no_grad():
+                log_alpha.clamp_(max=self.config.log_alpha_max)
 
     def noise(self, shape: torch.Size) -> torch.Tensor:
         return torch.randn(shape, generator=self.generator, device=self.device)
@@ -205,7 +266,7 @@ class SACAgent(Method):
         target_ctx = self.context(batch.chunk_task, "target")
         for ctx in (actor_ctx, critic_ctx, target_ctx):
             ctx.cache = {}  # each network's task weights are formed once in this update
-        alpha = self.log_alpha.exp()[batch.chunk_task].unsqueeze(1)  # [C, 1]
+        alpha = self.bounded_log_alpha().exp()[batch.chunk_task].unsqueeze(1)  # [C, 1]
         with torch.no_grad():
             next_mean, next_log_std = self.policy(batch.next_obs, actor_ctx)
             next_action, next_logp = self.squashed_sample(next_mean, next_log_std, noise[0])
@@ -221,12 +282,22 @@ class SACAgent(Method):
         q_pi = torch.min(*self.q_values(self.critics, batch.obs, action, critic_ctx,
                                         detach=True))
         actor = (alpha.detach() * logp - q_pi).mean(1)
-        log_alpha = self.log_alpha[batch.chunk_task]
-        temperature = -(log_alpha * (logp.detach().mean(1) + self.target_entropy))
+        log_alpha = self.bounded_log_alpha()[batch.chunk_task]
+        if cfg.temperature_loss == "alpha":
+            temperature = -(log_alpha.exp() * (logp.detach().mean(1) + self.target_entropy))
+        else:
+            temperature = -(log_alpha * (logp.detach().mean(1) + self.target_entropy))
         return {
             "critic": critic, "actor": actor, "alpha": temperature,
             "q": q1.detach().mean(1), "entropy": -logp.detach().mean(1),
+            **self.action_terms(batch, action.detach(), critic_ctx),
         }
+
+    def action_terms(self, batch: Batch, action: torch.Tensor, critic_ctx: TaskContext
+                     ) -> dict[str, torch.Tensor]:
+        """Per-chunk ``[C]`` diagnostics of the policy's sampled (detached) actions that a
+        method reads (hook: PaCo's maskout reads ||dQ/da||); none by default."""
+        return {}
 
     def chunk_weights(self, batch: Batch, losses: dict[str, torch.Tensor]) -> torch.Tensor:
         """[C] weight of each chunk's losses (hook: PaCo masks exploding tasks)."""
@@ -285,8 +356,13 @@ class SACAgent(Method):
         for optimizer in self.optimizers.values():
             optimizer.zero_grad(set_to_none=True)
         losses, weights = self.loss_and_backward(batch, noise)
+        if self.config.max_grad_norm is not None:
+            clip_grad_norms([list(self.actor.parameters()), *(
+                list(critic.parameters()) for critic in self.critics)],
+                self.config.max_grad_norm)
         for optimizer in self.stepped_optimizers():
             optimizer.step()
+        self.bound_temperature(self.log_alpha)
         self.soft_update_targets()
         self.after_update(batch, losses, weights)
         norm = weights.sum().clamp_min(1.0)
@@ -302,7 +378,7 @@ class SACAgent(Method):
 
     # -- diagnostics and checkpoints ------------------------------------------------------
     def temperatures(self) -> list[float]:
-        return self.log_alpha.detach().exp().cpu().tolist()
+        return self.bounded_log_alpha().detach().exp().cpu().tolist()
 
     def modules(self) -> dict[str, nn.Module]:
         return {"actor": self.actor, "critics": self.critics, "targets": self.targets}

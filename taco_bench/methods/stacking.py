@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from taco_bench.methods.base import Batch
+from taco_bench.methods.clipping import clip_grad_norms
 from taco_bench.methods.compiled import compile_step
 
 BATCH_FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "chunk_task",
@@ -177,8 +178,14 @@ class StackedSAC:
 
         loss, losses, weights = torch.func.vmap(seed_objective)(params, fields, noise)
         (loss * mask).sum().backward()
+        max_norm = self.agents[live].config.max_grad_norm
+        if max_norm is not None:  # each seed's actor and critics, as a lone seed's
+            groups = [[t for n, t in self.stacked.items() if n.startswith(prefix)]
+                      for prefix in ("nets.actor.", "nets.critics.0.", "nets.critics.1.")]
+            clip_grad_norms(groups, max_norm, per_seed=True)
         for optimizer in self.agents[live].stepped_optimizers():
             optimizer.stacked.step()
+        self.agents[live].bound_temperature(self.stacked["nets.log_alpha"])  # every seed's
         with torch.no_grad():
             torch._foreach_lerp_(self.targets, self.online, self.agents[live].config.tau)
         return losses, weights

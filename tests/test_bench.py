@@ -53,8 +53,8 @@ def test_accel_runs_at_quick_size_and_keeps_no_speed(tmp_path):
     speed = _speed_path()
     kept = speed.read_bytes() if speed.exists() else None
     accel = quick(tmp_path, "accel", extra=("--device", "cpu"))["accel"]
-    assert {(row["stack"], positive(row["eager_ms"]), positive(row["compiled_ms"]))
-            for row in accel["updates"]} == {(1, True, True), (2, True, True)}
+    assert {(row["stack"], positive(row["eager_ms"])) for row in accel["updates"]} == {
+        (1, True), (2, True)}
     assert all(positive(p["hours"]) for p in accel["projections"])
     assert positive(accel["real_run"]["steady_env_steps_per_s"])
     # a quick figure never feeds the sweep's estimates

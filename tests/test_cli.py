@@ -93,3 +93,16 @@ def test_smoke_says_why_it_leaves_methods_out(capsys):
     assert "mtrl-mt50 (50 tasks) runs mtsac, mhsac, taco only; not run: care," in out
     assert "taco x mtrl-mt50 (sync)\n" in out and "film x mtrl-mt50" not in out
     assert "mhsac x mtrl-mt50 (async)\n" in out  # the first MTRL pair of the selection
+
+
+def test_ci_runs_the_test_command_the_readme_gives():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    readme, ci = (root / "README.md").read_text(), (root / ".ci" / "run").read_text()
+    (command,) = [line for line in readme.splitlines()
+                  if line.startswith("python3 -m pip install") and "nox -s" in line]
+    install, run = command.split(" && ")
+    requirement = install.split()[-1]  # the nox requirement, quoted as in the README
+    assert f"python3 -m pip install --quiet {requirement}" in ci
+    assert run in ci.splitlines()

@@ -52,9 +52,11 @@ def smoke(method, protocol, out, seed=0, mode="sync", overrides=(), compile=None
     return run_dir_for(request), record
 
 
+# A compiled run's same numbers twice: test_a_killed_run_resumes_to_the_same_metrics
+# [compiled] (an uninterrupted compiled run against a killed and resumed one, bit for bit).
 @pytest.mark.parametrize(("method", "protocol", "compile"), [
     ("mtsac", "mtrl", None), ("mhsac", "mtrl", None), ("sac", "transfer-mt10", None),
-    ("paco", "mtrl", "default")])
+    ("paco", "mtrl", None)])
 def test_same_seed_same_numbers(method, protocol, compile, tmp_path):
     first, record_a = smoke(method, protocol, tmp_path / "a", compile=compile)
     second, _ = smoke(method, protocol, tmp_path / "b", compile=compile)
@@ -64,8 +66,6 @@ def test_same_seed_same_numbers(method, protocol, compile, tmp_path):
     assert comparable_metrics(first) == comparable_metrics(second)
     a, b = agent_tensors(first), agent_tensors(second)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    if compile is not None:
-        return  # that another seed differs is seeding's, shown by the eager cases
     other, _ = smoke(method, protocol, tmp_path / "c", seed=1, compile=compile)
     if protocol == "transfer-mt10":
         other = other / target

@@ -49,8 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--compile", default=None, metavar="MODE",
                         help="'learn': compile the update (torch.compile's mode, e.g. default)")
     parser.add_argument("--stacks", default=size.stacks, help="stack sizes for 'accel'")
-    parser.add_argument("--modes", default="eager,compiled,graph",
-                        help="update modes for 'accel' (graph: CUDA only)")
+    parser.add_argument("--modes", default="eager,compiled,graph" if size == FULL else "eager",
+                        help="update modes for 'accel' (graph: CUDA only; --quick: eager, "
+                             "as compiling costs tens of seconds a graph on a CPU and "
+                             "'accel-ratios' compiles one)")
     parser.add_argument("--real-steps", type=int, default=size.real_steps,
                         help="'accel': env steps a seed of the short real run (0: none)")
     parser.add_argument("--real-stack", type=int, default=size.real_stack,

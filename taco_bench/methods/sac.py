@@ -66,13 +66,13 @@ class SACConfig:
     log_alpha_min: float | None = param(
         None, help="floor of log alpha where it is read (the PaCo code's min_log_alpha); "
         "none: unbounded")
+    log_alpha_max: float | None = param(
+        None, help="ceiling of log alpha, the parameter clamped to it after every step (the "
+        "PaCo code's max_log_alpha); none: unbounded")
     temperature_loss: str = param(
         "log_alpha", help="what the temperature loss differentiates: 'log_alpha', -log alpha "
         "(log pi + H) (SAC's paper, PaCo, Soft-Module, MOORE), or 'alpha', alpha (-log pi - H) "
         "with alpha = exp(log alpha) (mtrl): the same sign, a gradient alpha times larger")
-    log_alpha_max: float | None = param(
-        None, help="ceiling of log alpha, the parameter clamped to it after every step (the "
-        "PaCo code's max_log_alpha); none: unbounded")
     max_grad_norm: float | None = param(
         None, help="each network's gradient (the actor's, each critic's) scaled to at most "
         "this global L2 norm before the step (Soft-Module's code: 1.0); none: unclipped")

@@ -185,6 +185,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                         Path(args.resume))
         if args.method is None or args.protocol is None:
             parser.error("--method and --protocol are required (or --resume RUN_DIR, or --list)")
+        if args.compile is not None:
+            from taco_bench.methods.compiled import compile_unavailable
+
+            unavailable = compile_unavailable(args.device)
+            if unavailable:
+                print(f"error: --compile: {unavailable}", file=sys.stderr)
+                return EXIT_USAGE
         entry = get_method(args.method)
         protocol = load_protocol(args.protocol)
         reason = check_fit(entry.load(), protocol)

@@ -10,6 +10,12 @@ import pytest
 
 import taco_bench  # noqa: F401  (registers the TaCoBench namespace)
 from taco_bench.cards.files import cards_root
+from taco_bench.methods.compiled import compile_unavailable
+
+# Tests that torch.compile an update on the CPU: they cannot run where torch's CPU
+# compiler cannot build (see compile_unavailable), which evaluate --compile then says.
+compiles_on_cpu = pytest.mark.skipif(compile_unavailable("cpu") is not None,
+                                     reason=str(compile_unavailable("cpu")))
 
 
 @pytest.fixture

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from conftest import compiles_on_cpu
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from taco_bench.methods.base import TransferSource
@@ -102,6 +103,7 @@ def eager_and_compiled(card, spec, source=None):
 # composed layers while Phi stays frozen). Every compile costs seconds on two cores;
 # multi-head SAC, PaCo's full update and TaCo-online are compiled on the GPU
 # (tests/test_cuda.py, scripts/device_check.sh).
+@compiles_on_cpu
 @pytest.mark.slow
 @pytest.mark.parametrize(("method", "transfer"), [("mtsac", None), ("paco", "fixed-phi"),
                                                   ("anil", "finetune")])

@@ -9,6 +9,7 @@ import json
 import math
 
 import pytest
+from conftest import compiles_on_cpu
 
 from taco_bench.bench.__main__ import main as bench_main
 from taco_bench.bench.accel import _speed_path
@@ -61,6 +62,7 @@ def test_accel_runs_at_quick_size_and_keeps_no_speed(tmp_path):
     assert (speed.read_bytes() if speed.exists() else None) == kept
 
 
+@compiles_on_cpu
 def test_accel_ratios_run_at_quick_size(tmp_path):
     ratios = quick(tmp_path, "accel-ratios", extra=("--device", "cpu"))["accel_ratios"]
     assert positive(ratios["mtsac"]["compiled_over_eager"])

@@ -106,3 +106,18 @@ def test_ci_runs_the_test_command_the_readme_gives():
     requirement = install.split()[-1]  # the nox requirement, quoted as in the README
     assert f"python3 -m pip install --quiet {requirement}" in ci
     assert run in ci.splitlines()
+
+
+def test_compile_is_refused_in_one_line_where_torch_cannot_compile_for_the_cpu(
+        capsys, tmp_path, monkeypatch):
+    import torch
+
+    from taco_bench.evaluate import main
+
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "DEFAULT")
+    assert main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "smoke", "--compile",
+                 "--out", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "ATEN_CPU_CAPABILITY=default" in err
+    assert not (tmp_path / "runs").exists()  # refused before anything is written
+

@@ -16,6 +16,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from conftest import compiles_on_cpu
 
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.methods.base import CONTRACT, Method, TaskSpec, contract_problems
@@ -255,6 +256,7 @@ def minimal_plugin(tmp_path, monkeypatch):
     monkeypatch.delitem(__import__("sys").modules, "minimal_plugin")
 
 
+@compiles_on_cpu  # it asks for --compile, refused where torch cannot compile for the CPU
 @pytest.mark.slow
 def test_a_minimal_method_runs_and_the_suite_touches_exactly_the_contract(minimal_plugin,
                                                                             tmp_path):

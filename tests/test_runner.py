@@ -12,6 +12,7 @@ from pathlib import Path, PurePosixPath
 
 import pytest
 import torch
+from conftest import compiles_on_cpu
 
 from taco_bench.cards.overrides import parse_overrides
 from taco_bench.cards.protocols import load_protocol
@@ -107,8 +108,9 @@ def uninterrupted(tmp_path_factory):
 
 # eager: env workers killed with the run (its process group); compiled: the compiled
 # update resumed from a checkpoint, envs in process (the workers are the eager case's)
-@pytest.mark.parametrize("extra", [[], ["--compile", "--vector-mode", "sync"]],
-                         ids=["eager", "compiled"])
+@pytest.mark.parametrize("extra", [
+    pytest.param([], id="eager"),
+    pytest.param(["--compile", "--vector-mode", "sync"], id="compiled", marks=compiles_on_cpu)])
 def test_a_killed_run_resumes_to_the_same_metrics(tmp_path, extra, uninterrupted):
     ref_dir = uninterrupted(*extra)
     victim = subprocess.Popen(cli(tmp_path / "killed", *extra), stdout=subprocess.DEVNULL,

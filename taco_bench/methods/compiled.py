@@ -20,3 +20,20 @@ def compile_step(step: Callable[..., Any], mode: str) -> Callable[..., Any]:
     name = "recompile_limit" if hasattr(config, "recompile_limit") else "cache_size_limit"
     setattr(config, name, max(getattr(config, name), RECOMPILE_LIMIT))
     return torch.compile(step, mode=None if mode == "default" else mode)
+
+
+def compile_unavailable(device: str) -> str | None:
+    """Why ``--compile`` cannot run on ``device`` here, or None. torch's CPU backend
+    (inductor, torch 2.13) writes kernels against ATen's vector types, which a process
+    whose ATen kernels are pinned to no vector instruction set
+    (ATEN_CPU_CAPABILITY=default) does not declare: every compile fails in g++ with
+    "'at::vec' has not been declared" (seen here)."""
+    kind = device.split(":")[0]
+    if kind == "auto":  # evaluate's default: CUDA where there is one
+        kind = "cuda" if torch.cuda.is_available() else "cpu"
+    if kind == "cpu" and torch.backends.cpu.get_cpu_capability() == "DEFAULT":
+        return ("torch.compile cannot build CPU kernels while ATen's are pinned to no vector "
+                "instruction set (ATEN_CPU_CAPABILITY=default): unset it, or leave out "
+                "--compile (the same numbers, eager)")
+    return None
+

@@ -35,6 +35,11 @@ from taco_bench.runner.stacked import PENDING, reconcile_pending
 
 MT3 = ("reach", "push", "door-open")
 RTOL = 1e-5
+# Parameters after a few Adam steps: Adam divides each gradient by its own running
+# size, so where a gradient is near zero a rounding-sized difference moves that step
+# by a visible part of the learning rate (3e-4). Measured: at most 3.8e-6 (MOORE, with
+# ATen's kernels pinned to no vector instruction set), 1e-5 is a thirtieth of a step.
+PARAM_ATOL = 1e-5
 
 
 def lone_and_stacked(method, spec, source=None, seeds=(0, 1)):
@@ -75,7 +80,7 @@ def test_a_stacked_update_gives_each_seed_its_lone_update(method, transfer):
         for name in b["modules"]:
             for key, value in b["modules"][name].items():
                 torch.testing.assert_close(a["modules"][name][key], value, rtol=RTOL,
-                                           atol=1e-6)
+                                           atol=PARAM_ATOL)
         for part, state in b["optimizers"].items():
             assert a["optimizers"][part]["param_groups"] == state["param_groups"]
             for index, entry in state["state"].items():

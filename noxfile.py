@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 
 import nox
 
@@ -14,14 +16,26 @@ nox.options.error_on_missing_interpreters = True
 # nox falls back to virtualenv and pip, same packages, slower.
 nox.options.default_venv_backend = "uv|virtualenv"
 
+
+def pip_find_links() -> list[str]:
+    """The folders pip is told to find wheels in (its environment, else its config)."""
+    if os.environ.get("PIP_FIND_LINKS"):
+        return os.environ["PIP_FIND_LINKS"].split()
+    try:
+        done = subprocess.run([sys.executable, "-m", "pip", "config", "get",
+                               "global.find-links"], capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return []
+    return done.stdout.split() if done.returncode == 0 else []
+
+
 # uv does not read pip's configuration. A machine that keeps wheels in pip's find-links
 # (a CPU build of torch, say; see .ci/run) has them found by uv too.
-if os.environ.get("PIP_FIND_LINKS") and "UV_FIND_LINKS" not in os.environ:
-    os.environ["UV_FIND_LINKS"] = ",".join(os.environ["PIP_FIND_LINKS"].split())
-# pip compiles a package's bytecode as it installs it, uv only when asked: without it
-# the first import of torch, ray or wandb in a session compiles them on the spot, in
-# every process that gets there first (measured: the first subprocess-heavy tests of a
-# fresh venv ran 1.5-2x slower).
+if "UV_FIND_LINKS" not in os.environ and (links := pip_find_links()):
+    os.environ["UV_FIND_LINKS"] = ",".join(links)
+# pip compiles a package's bytecode as it installs it, uv only when asked, and a uv venv
+# without it compiled torch anew at every import (measured: `import torch, metaworld`
+# 3.7 s each time against 1.7 s), in every process the tests start.
 os.environ.setdefault("UV_COMPILE_BYTECODE", "1")
 
 PYPROJECT = nox.project.load_toml("pyproject.toml")

@@ -26,6 +26,7 @@ lock.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Hashable
 from typing import Any
 
@@ -37,7 +38,8 @@ class TaskEnvPool:
         self.keep_idle = keep_idle
         self._free: dict[Hashable, list[Any]] = {}
         self._built: dict[Hashable, int] = {}
-        self._returned: list[tuple[Hashable, Any]] = []  # free envs, least recent first
+        self._given_back: dict[int, int] = {}  # id(free env) -> when it was given back
+        self._clock = itertools.count()
         self._users = 0
 
     def join(self) -> None:
@@ -50,12 +52,12 @@ class TaskEnvPool:
         self._users = max(0, self._users - 1)
         if self._users > 0:
             return
-        cut = max(0, len(self._returned) - self.keep_idle)
-        for key, env in self._returned[:cut]:
+        free = sorted(((key, env) for key, envs in self._free.items() for env in envs),
+                      key=lambda item: self._given_back[id(item[1])])
+        for key, env in free[:max(0, len(free) - self.keep_idle)]:  # the least recent
             self._free[key].remove(env)
-            self._built[key] -= 1
+            del self._given_back[id(env)]
             env.close()
-        self._returned = self._returned[cut:]
         # what is neither free nor kept was lent and never given back: forget it
         self._built = {key: len(envs) for key, envs in self._free.items() if envs}
         self._free = {key: envs for key, envs in self._free.items() if envs}
@@ -64,14 +66,14 @@ class TaskEnvPool:
         free = self._free.get(key)
         if free:
             env = free.pop()
-            self._returned = [(k, e) for k, e in self._returned if e is not env]
+            del self._given_back[id(env)]
             return env
         self._built[key] = self._built.get(key, 0) + 1
         return build()
 
     def give_back(self, key: Hashable, env: Any) -> None:
         self._free.setdefault(key, []).append(env)
-        self._returned.append((key, env))
+        self._given_back[id(env)] = next(self._clock)
 
     def stock(self, key: Hashable, build: Callable[[], Any]) -> None:
         """At least one env of ``key`` built (free or lent): the prebuild of a stage."""

@@ -62,15 +62,16 @@ GRID = ["--methods", "paco,random", "--protocols", "transfer-mt10", "--seeds", "
 
 
 def evaluate_one_by_one(out: Path) -> None:
-    """What a user gets from ``evaluate``, one run at a time (in this process: the
-    numbers are a process's own either way, tests/test_runner.py)."""
+    """What a user gets from ``evaluate``, one run at a time (in this process, its envs
+    stepped in it too: the numbers are a process's own either way and the same in sync
+    and async envs, tests/test_runner.py; the local sweep below steps them async)."""
     from taco_bench.evaluate import main as evaluate_main
 
     for method in ("paco", "random"):
         for seed in ("0", "1"):
             assert evaluate_main(["--method", method, "--protocol", "transfer-mt10",
-                                  "--budget", "smoke", "--seeds", seed, "--out",
-                                  str(out)]) == 0
+                                  "--budget", "smoke", "--seeds", seed, "--vector-mode",
+                                  "sync", "--out", str(out)]) == 0
 
 
 @pytest.fixture(scope="module")
@@ -94,8 +95,11 @@ def test_a_local_sweep_gives_evaluates_records_and_reruns_nothing(tmp_path, refe
 
 
 # On Ray, one seed of the grid: a source, its baseline and two transfers, four nodes,
-# enough for a worker killed mid-run and a driver stopped half-way.
-RAY_GRID = [*GRID[:GRID.index("--seeds")], "--seeds", "0", "--budget", "smoke"]
+# enough for a worker killed mid-run and a driver stopped half-way. Each node steps its
+# envs in its own process (sync): env worker processes for every node would cost the
+# test a third of its time and prove nothing the local sweep does not.
+RAY_GRID = [*GRID[:GRID.index("--seeds")], "--seeds", "0", "--budget", "smoke",
+            "--vector-mode", "sync"]
 
 
 def ray_sweep(out: Path, address: str) -> subprocess.Popen:

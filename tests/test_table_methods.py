@@ -29,7 +29,7 @@ from taco_bench.methods.metadata import (
     read_embeddings,
 )
 from taco_bench.methods.pcgrad import project_conflicts
-from taco_bench.nn.care import CAREEncoder
+from taco_bench.nn.care import CAREActor, CAREHead, EncodedContext, Experts, Mixture, TaskEncoder
 from taco_bench.nn.film import FiLMMLP
 from taco_bench.nn.layers import TaskContext
 from taco_bench.nn.mlp import PLAIN, TaskMLP
@@ -223,18 +223,24 @@ def test_soft_module_under_one_hot_routing_is_the_chain_of_chosen_modules(seed, 
 
 
 # -- CARE -------------------------------------------------------------------------------------
-def care_net(metadata: torch.Tensor, seed: int = 0) -> CAREEncoder:
+def care_actor(metadata: torch.Tensor, seed: int = 0) -> tuple[TaskEncoder, CAREActor]:
+    """A small task encoder and actor as CARE builds them (obs 6, action 2)."""
     torch.manual_seed(seed)
-    return CAREEncoder(6, 2, 3, metadata, (8,), num_experts=3, encoder_dim=5,
-                       context_sizes=(7, 5), attention_sizes=(4,))
+    task_encoder = TaskEncoder(metadata, (7, 5))
+    mixture = Mixture(5, (4,), Experts(3, 6, 5))
+    return task_encoder, CAREActor(mixture, CAREHead(5 + 5, (8,), 4))
+
+
+def encoded(task_encoder: TaskEncoder, chunk_task: torch.Tensor) -> EncodedContext:
+    return EncodedContext(chunk_task=chunk_task, encoding=task_encoder(chunk_task))
 
 
 @FAST
 @given(seed=st.integers(0, 2**16), tasks=st.integers(1, 5))
 def test_care_attention_weights_sum_to_one_per_task(seed, tasks):
     g = torch.Generator().manual_seed(seed)
-    net = care_net(torch.randn(tasks, 10, generator=g) * 5, seed)
-    _, attention = net.task_context(torch.arange(tasks))
+    task_encoder, actor = care_actor(torch.randn(tasks, 10, generator=g) * 5, seed)
+    attention = actor.mixture.attention_weights(task_encoder(torch.arange(tasks)))
     assert attention.shape == (tasks, 3) and bool((attention >= 0).all())
     torch.testing.assert_close(attention.sum(-1), torch.ones(tasks))
 
@@ -244,14 +250,78 @@ def test_care_attention_weights_sum_to_one_per_task(seed, tasks):
 def test_care_tasks_with_the_same_metadata_get_the_same_encoding(seed):
     g = torch.Generator().manual_seed(seed)
     rows = torch.randn(2, 10, generator=g)
-    net = care_net(torch.stack([rows[0], rows[1], rows[0]]), seed)  # tasks 0 and 2 alike
-    x = torch.randn(1, 4, 8, generator=g).expand(3, 4, 8)
-    out = net(x, TaskContext(chunk_task=torch.arange(3)))
+    task_encoder, actor = care_actor(torch.stack([rows[0], rows[1], rows[0]]), seed)
+    x = torch.randn(1, 4, 6, generator=g).expand(3, 4, 6)  # tasks 0 and 2 alike
+    out = actor(x, encoded(task_encoder, torch.arange(3)))
     # Equal inputs in two rows of one batched matmul: a BLAS kernel may round rows in
     # different tile positions apart (seen with MKL's AVX2 kernels on AMD Zen 2), so
     # "the same encoding" is float32 rounding, far below the gap between tasks 0 and 1.
     torch.testing.assert_close(out[0], out[2], rtol=1e-6, atol=1e-6)
     assert not torch.allclose(out[0], out[1])
+
+
+def care_agent():
+    spec = task_spec(MT3)
+    return build_agent(small_card("care"), spec, torch.device("cpu"), 0), filled_replay(3, "host")
+
+
+def test_care_is_wired_as_mtrl_one_mixture_under_both_critics_its_experts_the_actors():
+    agent, _ = care_agent()
+    def same(a, b) -> bool:  # the very same Parameters, not equal copies
+        return all(x is y for x, y in zip(a.parameters(), b.parameters(), strict=True))
+
+    critic0, critic1 = agent.critics
+    assert same(critic0.encoder, critic1.encoder)  # one mixture, two Q heads
+    assert same(agent.actor.mixture.experts, critic0.encoder.experts)  # tied
+    assert not same(agent.actor.mixture.attention, critic0.encoder.attention)  # its own
+    assert same(agent.targets[0].encoder, agent.targets[1].encoder)
+    assert not same(agent.targets[0].encoder.experts, critic0.encoder.experts)
+    # each trained tensor in exactly one optimiser, the actor's holding its trunk alone
+    stepped = [id(p) for opt in agent.optimizers.values() for group in opt.param_groups
+               for p in group["params"]]
+    assert len(stepped) == len(set(stepped))
+    assert {id(p) for p in agent.optimizers["actor"].param_groups[0]["params"]} == {
+        id(p) for p in agent.actor.head.parameters()}
+    assert not any(p.requires_grad for p in agent.actor.mixture.attention.parameters())
+
+
+def test_care_trains_its_task_encoder_and_experts_by_the_critic_loss_alone():
+    agent, replay = care_agent()
+    batch = replay.sample(make_layout(np.ones(3), 24))
+    losses = agent.losses(batch, agent.noise((2, *batch.action.shape)))
+    shared = {"task encoder": list(agent.task_encoder.parameters()),
+              "experts": list(agent.critics[0].encoder.experts.parameters()),
+              "critics' attention": list(agent.critics[0].encoder.attention.parameters())}
+    for part, params in shared.items():
+        by_actor = torch.autograd.grad(losses["actor"].sum(), params, retain_graph=True,
+                                       allow_unused=True)
+        assert all(g is None or not g.any() for g in by_actor), part
+        by_critic = torch.autograd.grad(losses["critic"].sum(), params, retain_graph=True,
+                                        allow_unused=True)
+        assert any(g is not None and g.abs().sum() > 0 for g in by_critic), part
+    by_actor = torch.autograd.grad(losses["actor"].sum(), list(agent.actor.head.parameters()),
+                                   retain_graph=True)
+    assert all(g.abs().sum() > 0 for g in by_actor[::2])  # every weight of the trunk
+
+
+def test_care_target_mixture_follows_at_encoder_tau_and_its_q_heads_at_tau():
+    agent, replay = care_agent()
+    cfg = agent.config
+    with torch.no_grad():
+        for p in agent.targets.parameters():
+            p.zero_()
+        for p in agent.critics.parameters():
+            p.fill_(1.0)
+    agent.soft_update_targets()
+    for name, p in agent.targets.named_parameters():
+        expected = cfg.encoder_tau if ".encoder." in f".{name}" else cfg.tau
+        assert torch.allclose(p, torch.full_like(p, expected)), name
+    assert cfg.encoder_tau == 0.05 and cfg.tau == 0.005
+    before = {n: p.detach().clone() for n, p in agent.actor.mixture.attention.named_parameters()}
+    for _ in range(2):
+        agent.update(replay.sample(make_layout(np.ones(3), 24)))
+    for n, p in agent.actor.mixture.attention.named_parameters():
+        assert torch.equal(p, before[n]), n  # never stepped, as in mtrl
 
 
 def test_the_stored_embeddings_cover_every_task_as_its_card_describes_it():

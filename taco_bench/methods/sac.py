@@ -209,14 +209,18 @@ class SACAgent(Method):
     targets = network("targets")
     log_alpha = network("log_alpha")  # [T] the log temperature of each task
 
+    def optimizer_parts(self) -> tuple[tuple[str, Any, float], ...]:
+        """(name, parameters, learning rate) of each optimiser (hook: CARE steps its
+        actor's trunk alone and its task encoder on its own)."""
+        cfg = self.config
+        return (("actor", self.actor.parameters(), cfg.actor_lr),
+                ("critic", self.critics.parameters(), cfg.critic_lr),
+                ("alpha", [self.log_alpha], cfg.alpha_lr))
+
     def make_optimizers(self) -> dict[str, torch.optim.Optimizer]:
         """One Adam per part, over its trainable parameters (frozen ones get none)."""
-        cfg = self.config
-        parts = (("actor", self.actor.parameters(), cfg.actor_lr),
-                 ("critic", self.critics.parameters(), cfg.critic_lr),
-                 ("alpha", [self.log_alpha], cfg.alpha_lr))
         optimizers = {}
-        for name, params, lr in parts:
+        for name, params, lr in self.optimizer_parts():
             trainable = [p for p in params if p.requires_grad]
             if trainable:
                 optimizers[name] = make_adam(trainable, lr, self.device)
@@ -323,10 +327,20 @@ class SACAgent(Method):
                      weights: torch.Tensor) -> None:
         """Hook run after the optimiser step (PaCo resets the w of masked tasks)."""
 
+    def target_tau(self, name: str) -> float:
+        """The Polyak rate of the target tensor ``name`` (as named in ``targets``; hook:
+        CARE's target mixture follows faster than its Q heads)."""
+        return self.config.tau
+
     def soft_update_targets(self) -> None:
-        online = [p.data for p in self.critics.parameters()]
-        target = [p.data for p in self.targets.parameters()]
-        torch._foreach_lerp_(target, online, self.config.tau)
+        by_tau: dict[float, tuple[list, list]] = {}
+        for (name, target), online in zip(self.targets.named_parameters(),
+                                          self.critics.parameters()):
+            targets, onlines = by_tau.setdefault(self.target_tau(name), ([], []))
+            targets.append(target.data)
+            onlines.append(online.data)
+        for tau, (targets, onlines) in by_tau.items():
+            torch._foreach_lerp_(targets, onlines, tau)
 
     def trained_losses(self) -> tuple[str, ...]:
         """Which losses train this step (hook: a transfer's exploration stage trains

@@ -120,10 +120,13 @@ class StackedSAC:
         for seed, agent in enumerate(self.agents):
             agent.optimizers = {part: OptimizerSlice(opt, seed)
                                 for part, opt in self.optimizers.items()}
-        targets = [n for n in self.names if n.startswith("nets.targets.")]
-        self.targets = [self.stacked[n] for n in targets]
-        self.online = [self.stacked[n.replace("nets.targets.", "nets.critics.", 1)]
-                       for n in targets]
+        # each target tensor with its critic's, grouped by their Polyak rate
+        self.polyak: dict[float, tuple[list[torch.Tensor], list[torch.Tensor]]] = {}
+        for name in (n for n in self.names if n.startswith("nets.targets.")):
+            tail = name.removeprefix("nets.targets.")
+            targets, online = self.polyak.setdefault(template.target_tau(tail), ([], []))
+            targets.append(self.stacked[name])
+            online.append(self.stacked["nets.critics." + tail])
         self._compiled: Any = None
         self._compile_mode = ""
 
@@ -187,7 +190,8 @@ class StackedSAC:
             optimizer.stacked.step()
         self.agents[live].bound_temperature(self.stacked["nets.log_alpha"])  # every seed's
         with torch.no_grad():
-            torch._foreach_lerp_(self.targets, self.online, self.agents[live].config.tau)
+            for tau, (targets, online) in self.polyak.items():
+                torch._foreach_lerp_(targets, online, tau)
         return losses, weights
 
     def compile_update(self, mode: str) -> bool:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from taco_bench.cards.files import card_dir, card_names, read_toml
+from taco_bench.cards.files import card_dir, read_toml
 from taco_bench.cards.schema import CardError, build, content_hash, param, replace, to_plain
 
 # Where a value comes from, as the first word of its [sources] entry says:
@@ -125,10 +125,6 @@ class MethodCard:
         """The card with some hyper-parameters replaced, validated like the file."""
         config = replace(self.config, changes, source)
         return dataclasses.replace(self, config=config)
-
-
-def reference_card_names(root: Path | None = None) -> list[str]:
-    return card_names("baselines", root)
 
 
 def _check_complete(config_cls: type, header: _CardHeader, path: Path) -> None:

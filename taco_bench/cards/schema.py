@@ -33,7 +33,8 @@ class CardError(ValueError):
 
 
 def param(default: Any = MISSING, *, help: str, factory: Any = MISSING) -> Any:
-    """A dataclass field with its help text (shown by ``--list`` and in errors)."""
+    """A dataclass field with its help text (shown in docs/FIDELITY.md and in the card
+    errors that name the field)."""
     if factory is not MISSING:
         return dataclasses.field(default_factory=factory, metadata={"help": help})
     return dataclasses.field(default=default, metadata={"help": help})

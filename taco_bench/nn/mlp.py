@@ -19,11 +19,10 @@ from taco_bench.nn.layers import (
 
 @dataclass(frozen=True)
 class Family:
-    """Which layer type goes first, in the middle and last, and its size argument.
-
-    ``size`` is the number of tasks (one-hot, multi-head) or of parameter sets K
-    (compositional); shared layers ignore it.
-    """
+    """Which layer type goes first, in the middle and last, and whether the layers are
+    compositional (they then read each chunk's w). The size the layers take (the number
+    of tasks for one-hot and multi-head layers, K for compositional ones; shared layers
+    ignore it) is the agent's ``network_size()``, not the family's."""
 
     first: type[nn.Module]
     middle: type[nn.Module]

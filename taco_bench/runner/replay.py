@@ -70,19 +70,6 @@ class ReplayBuffer:
     def _stores(self) -> list[torch.Tensor]:
         return [getattr(self, name) for name in FIELDS]
 
-    def memory_bytes(self) -> dict[str, int]:
-        """What the buffer holds, where it lives: the per-transition stores (the same
-        whatever the number of tasks) and the per-task position queues, which grow as
-        ``num_tasks x capacity`` (each task may fill the whole buffer)."""
-        stores = sum(t.element_size() * t.numel() for t in self._stores())
-        host = self.task_of.nbytes + self.queue.nbytes + self.head.nbytes + self.count.nbytes
-        device = 0 if self.sampler == "host" else sum(
-            t.element_size() * t.numel()
-            for t in (self._queue_dev, self._head_dev, self._count_dev))
-        per_task = self.queue.nbytes // self.num_tasks
-        return {"stores": stores, "host_index": host, "device_index": device,
-                "per_task_queue": per_task, "per_transition": stores // self.capacity}
-
     def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray,
             next_obs: np.ndarray, terminated: np.ndarray, task: np.ndarray) -> None:
         """Append one transition per env; ``next_obs`` is the real next observation
@@ -146,9 +133,6 @@ class ReplayBuffer:
             cached = torch.as_tensor(layout.chunk_task, dtype=torch.long, device=self.device)
             self._chunk_tasks[layout.chunk_task] = cached
         return cached
-
-    def task_sizes(self) -> np.ndarray:
-        return self.count.copy()
 
     def sample(self, layout: BatchLayout) -> Batch:
         """``layout.num_chunks`` chunks of ``layout.chunk_size`` transitions, chunk k

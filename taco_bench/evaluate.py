@@ -2,7 +2,10 @@
 
 Runs a method through a protocol (every seed asked for), writes each run's files
 under ``--out``, and prints the protocol's numbers. Exit status 2 means the
-command line named something that does not exist; the message lists what does.
+command line named something that does not exist (the message lists what does), 3 a
+run folder not in a state to continue, 4 a method that failed (its update or act
+raised, or it acted with NaN or Inf), 1 the operating system refused a read or write,
+130 a stop by Ctrl-C.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from taco_bench.runner.sinks import SinkError, check_sinks
 EXIT_USAGE = 2  # the command line named something that does not exist
 EXIT_RUN = 3  # a run folder or checkpoint is not in a state to continue
 EXIT_OS = 1  # the operating system refused a read or write (permission, disk full, ...)
+EXIT_METHOD = 4  # the method failed: its update or act raised, or it acted with NaN or Inf
 EXIT_INTERRUPTED = 130  # 128 + SIGINT
 
 
@@ -170,11 +174,16 @@ def _run(job, run_dir: Path) -> int:
     """Run ``job`` (one run, or one stack) with a clean stop on SIGINT / SIGTERM: the
     exit status, 0 when it ran to its end."""
     from taco_bench.runner.stopping import Stopped, stop_on_signals
+    from taco_bench.runner.train import MethodFailed
 
     resume = f"python -m taco_bench.evaluate --resume {Path(run_dir).resolve()}"
     try:
         with stop_on_signals():
             job()
+    except MethodFailed as err:
+        print(f"error: {one_line(err)}; the run's checkpoints are kept: once the method is "
+              f"fixed, continue from the last one with: {resume}", file=sys.stderr)
+        return EXIT_METHOD
     except Stopped as stop:
         print(f"{stop} at a checkpoint; continue with: {resume}", file=sys.stderr)
         return stop.exit_status

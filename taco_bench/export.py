@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import json
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,6 +25,38 @@ from taco_bench.runner.metrics_log import read_metrics
 from taco_bench.runner.scalars import header_of, line_scalars, line_step
 
 COLUMNS = ("run", "method", "protocol", "seed", "env_steps", "task", "metric", "value")
+
+
+EXIT_USAGE = 2  # the command line or the files it names are not what it needs
+EXIT_OS = 1  # the operating system refused the write (permission, disk full, ...)
+
+
+def output_problem(path: Path, flag: str, folder: bool = False, example: str = "out"
+                   ) -> str | None:
+    """Why ``path`` (a command's ``flag``) cannot be written as a file (or, ``folder``,
+    made a folder of files), said with the fix; None if it can be. Checked before
+    anything is computed or written, so that a refused command leaves nothing."""
+    path = Path(path)
+    if folder and path.exists() and not path.is_dir():
+        return (f"{flag} {path} is a file, and {flag} names the folder to write into: name "
+                "a folder (it is made if missing)")
+    if not folder and path.is_dir():
+        return f"{flag} {path} is a folder: name the file to write, e.g. {path / example}"
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                return (f"{flag} {path}: {parent} is a file, so nothing can be written "
+                        "under it: choose a path in a folder")
+            break
+    return None
+
+
+def os_error_line(err: OSError, target: Path, atomic: bool = True) -> str:
+    """An OSError met writing ``target``, as one line (``atomic``: written whole or not
+    at all, so nothing was left half-written)."""
+    return f"error: cannot write {target}: {err.strerror or err}" + (
+        "; nothing was left half-written (files are written whole or not at all)"
+        if atomic else "")
 
 
 def metrics_files(roots: list[Path]) -> list[Path]:
@@ -45,9 +78,22 @@ def split_task(metric: str, tasks: frozenset[str]) -> tuple[str, str]:
     return (last, head) if head and last in tasks else ("", metric)
 
 
+def _not_an_object(path: Path) -> str:
+    """The first line of ``path`` that is JSON but not an object, named by its number."""
+    with open(path, encoding="utf-8") as handle:
+        for number, text in enumerate(handle, 1):
+            if text.strip() and not isinstance(value := json.loads(text), dict):
+                return (f"{path}:{number}: a JSON {type(value).__name__}, and every line of a "
+                        "metrics file is an object; the file was edited since its run wrote "
+                        "it: restore it, or leave its run out")
+    return f"{path}: a line is not a JSON object"
+
+
 def tidy_rows(path: Path, run: str) -> Iterator[tuple]:
     tasks = frozenset(metaworld_task_names())
     lines = read_metrics(path)
+    if not all(isinstance(line, dict) for line in lines):
+        raise ValueError(_not_an_object(path))
     header = header_of(lines)
     if header is None:
         raise ValueError(f"{path}: no header line, so not a taco-bench metrics file")
@@ -83,17 +129,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run_dirs", nargs="+", type=Path, help="run folders (or --out roots)")
     parser.add_argument("--csv", required=True, type=Path, help="the table to write")
     args = parser.parse_args(argv)
+    problem = output_problem(args.csv, "--csv", example="metrics.csv")
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return EXIT_USAGE
     try:
         text, rows, files = export_csv(args.run_dirs)
     except (OSError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     if not files:
         print(f"error: no {METRICS_FILE} under {', '.join(map(str, args.run_dirs))}",
               file=sys.stderr)
-        return 2
-    args.csv.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(args.csv, text)
+        return EXIT_USAGE
+    try:
+        atomic_write_text(args.csv, text)  # makes its folder
+    except OSError as err:
+        print(os_error_line(err, args.csv), file=sys.stderr)
+        return EXIT_OS
     print(f"{args.csv}: {rows} rows from {files} metrics files")
     return 0
 

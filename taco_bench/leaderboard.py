@@ -34,6 +34,7 @@ from taco_bench.atomic import atomic_write_text
 from taco_bench.cards.files import tomllib
 from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard, load_protocol, protocol_names
 from taco_bench.cards.tasksets import load_task_set
+from taco_bench.export import os_error_line, output_problem
 from taco_bench.metrics import (
     iqm,
     mean_std,
@@ -58,6 +59,7 @@ BOOTSTRAP_SEED = 0
 BOOTSTRAP_REPS = 2000
 MTRL_REFERENCE = "mtsac"  # the probability of improvement is against this baseline
 FIGURES = "leaderboard"  # the folder of the sections' figures, beside the page
+EXIT_INTERRUPTED = 130  # 128 + SIGINT: Ctrl-C during --verify
 
 
 def load_results(results_dir: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
@@ -76,6 +78,33 @@ def load_results(results_dir: Path) -> dict[str, dict[str, list[dict[str, Any]]]
                               f"it belongs in results/{'/'.join(expected)}.json")
         found[protocol][record["method"]["name"]].append(record)  # its name, not its folder
     return found
+
+
+def _record_path(results_dir: Path, protocol: str, record: dict[str, Any]) -> Path:
+    return (Path(results_dir) / protocol / folder_name(record["method"]["name"])
+            / f"seed-{record['seed']}.json")
+
+
+def skipped_records(results_dir: Path, results: dict | None = None) -> list[str]:
+    """The records in ``results_dir`` that no section shows, each as ``path: why`` (a
+    protocol this taco-bench has no card for; a card changed since the run)."""
+    results = load_results(results_dir) if results is None else results
+    known, skipped = set(protocol_names()), []
+    for protocol, by_method in sorted(results.items()):
+        card = load_protocol(protocol) if protocol in known else None
+        for _, records in sorted(by_method.items()):
+            for record in sorted(records, key=lambda r: r["seed"]):
+                path = _record_path(results_dir, protocol, record)
+                if card is None:
+                    skipped.append(f"{path}: protocol '{protocol}' has no card in this "
+                                   "taco-bench, so no section shows it (remove the record, or "
+                                   "use the taco-bench whose card it names)")
+                elif record["protocol"]["hash"] != card.hash:
+                    skipped.append(f"{path}: made under an earlier {protocol} card "
+                                   f"({record['protocol']['hash'][:19]}; the card is now "
+                                   f"{card.hash[:19]}), so not shown: rerun it under the "
+                                   "current card")
+    return skipped
 
 
 def _pct(value: float) -> str:
@@ -407,31 +436,72 @@ def write_figures(folder: Path, figures: dict[str, stats.Aggregates]) -> list[Pa
             for name, result in sorted(figures.items())]
 
 
-def verify(results_dir: Path, policies: Path) -> int:
-    """Every record in ``results_dir`` against its final policies in ``policies``
-    (``<protocol>/<method>/seed-<n>/final.pt`` or ``<target>.pt``), evaluated again."""
+def _verify_record(record: dict[str, Any], card: ProtocolCard, folder: Path, name: str
+                   ) -> tuple[bool, list[str]]:
+    """Whether one record (``name``: protocol/method/seed-n) was evaluated, and its
+    problems against its policies in ``folder``, each stage's policy evaluated again."""
+    from taco_bench.cards.files import UnknownNameError
     from taco_bench.evidence import reevaluation_problems
+    from taco_bench.methods.registry import get_method
+    from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint
+    from taco_bench.runner.policy import policy_error
 
+    method = record["method"]["name"]
+    try:
+        get_method(method)
+    except UnknownNameError:
+        return False, [f"{name}: method '{method}' is not installed, so its policies cannot "
+                       "be evaluated: install the plugin that provides it, then verify again"]
+    files = {stage: folder / policy_file_name(stage) for stage in stage_curves(record)}
+    missing = [str(path) for path in files.values() if not path.exists()]
+    if missing:
+        return False, [f"{name}: no policy {', '.join(missing)}"]
+    problems = []
+    for stage, path in files.items():  # one at a time, so that a failure names its file
+        try:
+            found = reevaluation_problems(record, {stage: path}, card)
+        except CheckpointError as err:
+            found = [(f"policy ({stage})", str(err))]
+        except Exception as err:  # a file that does not fit the method's network, or an
+            # act that fails: named by record, file and tensor, the other records go on
+            try:
+                state = load_checkpoint(path).get("policy")
+            except (CheckpointError, AttributeError):
+                state = None
+            found = [(f"policy ({stage})", f"{path} {policy_error(err, state)}")]
+        problems += [f"{name}: {field}: {reason}" for field, reason in found]
+    return True, problems
+
+
+def verify(results_dir: Path, policies: Path) -> int:
+    """Every record the page shows (those of ``results_dir`` made under a current card)
+    against its final policies in ``policies`` (``<protocol>/<method>/seed-<n>/final.pt``
+    or ``<target>.pt``), evaluated again; the records it leaves out are listed, with why."""
+    results = load_results(results_dir)
+    skipped = skipped_records(results_dir, results)
     problems, checked = [], 0
-    for protocol, by_method in sorted(load_results(results_dir).items()):
+    for protocol, by_method in sorted(results.items()):
+        if protocol not in protocol_names():
+            continue  # listed as skipped
         card = load_protocol(protocol)
         for method, records in sorted(by_method.items()):
-            for record in records:
+            for record in sorted(records, key=lambda r: r["seed"]):
+                if record["protocol"]["hash"] != card.hash:
+                    continue  # listed as skipped
+                name = f"{protocol}/{method}/seed-{record['seed']}"
+                print(f"verifying {name} ...", flush=True)
                 folder = policies / protocol / folder_name(method) / f"seed-{record['seed']}"
-                files = {stage: folder / policy_file_name(stage)
-                         for stage in stage_curves(record)}
-                missing = [str(path) for path in files.values() if not path.exists()]
-                if missing:
-                    problems.append(f"{protocol}/{method}/seed-{record['seed']}: no policy "
-                                    f"{', '.join(missing)}")
-                    continue
-                problems += [f"{protocol}/{method}/seed-{record['seed']}: {field}: {reason}"
-                             for field, reason in reevaluation_problems(record, files, card)]
-                checked += 1
+                evaluated, found = _verify_record(record, card, folder, name)
+                problems += found
+                checked += evaluated
+    for line in skipped:
+        print(f"skipped {line}", file=sys.stderr)
     for line in problems:
         print(f"  - {line}", file=sys.stderr)
     print(f"verified {checked} record(s) against their policies in {policies}: "
-          f"{len(problems)} problem(s)", file=sys.stderr if problems else sys.stdout)
+          f"{len(problems)} problem(s)" + (f", {len(skipped)} record(s) skipped (not on the "
+                                           "page)" if skipped else ""),
+          file=sys.stderr if problems else sys.stdout)
     return 1 if problems else 0
 
 
@@ -453,15 +523,31 @@ def main(argv: list[str] | None = None) -> int:
               "results/ at the repository's root, or where submit --results put them)",
               file=sys.stderr)
         return 2
+    out = Path(args.out)
+    folder = out.parent / FIGURES
+    if args.verify is None:
+        problem = output_problem(out, "--out", example="leaderboard.md")
+        if problem is None and folder.exists() and not folder.is_dir():
+            problem = (f"--out {out}: its figures go into {folder}, which is a file: move "
+                       "the file, or choose another --out")
+        if problem:
+            print(f"error: {problem}", file=sys.stderr)
+            return 2
     try:
         if args.verify is not None:
             return verify(Path(args.results), Path(args.verify))
         page, figures = build(Path(args.results))
+        skipped = skipped_records(Path(args.results))
     except ResultError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    out = Path(args.out)
-    folder = out.parent / FIGURES
+    except KeyboardInterrupt:  # Ctrl-C: --verify evaluates for minutes; nothing was
+        # written yet (verify writes nothing; a build writes after this)
+        print("stopped by Ctrl-C before anything was written: run the same command again",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    for line in skipped:
+        print(f"skipped {line}", file=sys.stderr)
     if args.check:
         current = out.read_text() if out.exists() else ""
         problems = figure_problems(folder, figures)
@@ -475,8 +561,18 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         print(f"{out} and its {len(figures)} figure(s) match {args.results}")
         return 0
-    atomic_write_text(out, page)
-    drawn = write_figures(folder, figures)
+    try:
+        atomic_write_text(out, page)
+    except OSError as err:
+        print(os_error_line(err, out), file=sys.stderr)
+        return 1
+    try:
+        drawn = write_figures(folder, figures)
+    except OSError as err:  # a figure is drawn in place, not written whole or not at all
+        print(os_error_line(err, Path(err.filename or folder), atomic=False)
+              + f"; {out} was written: rerun the same command to draw the figures",
+              file=sys.stderr)
+        return 1
     print(f"wrote {out}" + (f" and {', '.join(map(str, drawn))}" if drawn else ""))
     return 0
 

@@ -30,6 +30,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from taco_bench import stats
+from taco_bench.export import EXIT_OS, EXIT_USAGE, os_error_line, output_problem
 from taco_bench.metrics import relative_transfer_cost
 from taco_bench.results import RESULT_FILE, ResultError, read_record
 from taco_bench.runner.checkpoint import load_checkpoint
@@ -277,24 +278,33 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run_dirs", nargs="+", help="run folders (or folders holding them)")
     parser.add_argument("--out", default="plots", help="folder for the PNG files")
     args = parser.parse_args(argv)
+    out = Path(args.out)
+    problem = output_problem(out, "--out", folder=True)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return EXIT_USAGE
     try:
         records = find_records([Path(d) for d in args.run_dirs])
     except ResultError as err:
         print(f"error: {err} (not a valid result record: rerun its run, or leave its folder "
               "out)", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     if not records:
         print(f"no {RESULT_FILE} under {', '.join(args.run_dirs)}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    for name, plot in (("success curves", plot_success_curves),
-                       ("transfer cost", plot_transfer_cost), ("PCA of w", plot_w_pca),
-                       ("aggregates", plot_aggregates)):
-        made = plot(records, out)
-        paths = made if isinstance(made, list) else [made] if made else []
-        print(f"{name}: {', '.join(map(str, paths))}" if paths
-              else f"{name}: nothing to draw in these runs")
+        return EXIT_USAGE
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for name, plot in (("success curves", plot_success_curves),
+                           ("transfer cost", plot_transfer_cost), ("PCA of w", plot_w_pca),
+                           ("aggregates", plot_aggregates)):
+            made = plot(records, out)
+            paths = made if isinstance(made, list) else [made] if made else []
+            print(f"{name}: {', '.join(map(str, paths))}" if paths
+                  else f"{name}: nothing to draw in these runs")
+    except OSError as err:  # permission, disk full, a figure's name taken by a folder
+        print(os_error_line(err, Path(err.filename or out), atomic=False),
+              file=sys.stderr)
+        return EXIT_OS
     return 0
 
 

@@ -7,6 +7,8 @@ numpy observations from the envs and step the envs with numpy actions.
 from __future__ import annotations
 
 import contextlib
+import re
+import traceback
 from typing import Any
 
 import numpy as np
@@ -64,3 +66,63 @@ class UniformExplorer:
 
     def restore(self, state: dict[str, Any]) -> None:
         self.rng.bit_generator.state = state
+
+
+# -- a policy file that does not fit its method's network (leaderboard --verify) ----------
+_SIZE = re.compile(r"size mismatch for (\S+): copying a param with shape "
+                   r"torch\.Size\(\[([^\]]*)\]\) from checkpoint, the shape in current "
+                   r"model is torch\.Size\(\[([^\]]*)\]\)")
+_KEYS = re.compile(r"(Missing|Unexpected) key\(s\) in state_dict: (.*?)\.?\s*$", re.MULTILINE)
+_LOADERS = frozenset({"load_policy_state", "load_state_dict"})
+
+
+def _tensor_paths(state: Any, prefix: str = "") -> dict[str, list[int]]:
+    """Every tensor in a (nested) policy state: dotted path -> shape."""
+    if isinstance(state, torch.Tensor):
+        return {prefix: list(state.shape)}
+    if not isinstance(state, dict):
+        return {}
+    found: dict[str, list[int]] = {}
+    for key, value in state.items():
+        found.update(_tensor_paths(value, f"{prefix}.{key}" if prefix else str(key)))
+    return found
+
+
+def _full_name(name: str, tensors: dict[str, list[int]], shape: list[int] | None = None) -> str:
+    """torch names a tensor within its module (``layers.1.weight``); the file's path to it
+    (``actor.layers.1.weight``) where one path alone ends so (and has that shape)."""
+    paths = [path for path, found in tensors.items()
+             if (path == name or path.endswith("." + name)) and shape in (None, found)]
+    return paths[0] if len(paths) == 1 else name
+
+
+def policy_error(err: BaseException, state: Any) -> str:
+    """One line for an error raised while a policy file's ``state`` was loaded into its
+    method's network and evaluated: a file that does not fit the network (a policy of
+    another card, method or task set) names each tensor that is missing, unexpected or
+    of another shape; any other error is named by its type and message."""
+    message = " ".join(str(err).split())
+    if isinstance(err, KeyError) and err.args:
+        message = str(err.args[0])
+    loading = any(frame.f_code.co_name in _LOADERS
+                  for frame, _ in traceback.walk_tb(err.__traceback__))
+    if not loading:
+        return f"re-evaluating it raised {type(err).__name__}: {message}"
+    tensors = _tensor_paths(state)
+    parts = []
+    for name, found, wanted in _SIZE.findall(str(err)):
+        shape = [int(n) for n in found.split(",") if n.strip()]
+        parts.append(f"tensor {_full_name(name, tensors, shape)} is [{found}] in the file, "
+                     f"[{wanted}] in the network")
+    for kind, names in _KEYS.findall(str(err)):
+        listed = ", ".join(_full_name(n, tensors) if kind == "Unexpected" else n
+                           for n in re.findall(r'"([^"]+)"', names))
+        parts.append(f"{'no tensor' if kind == 'Missing' else 'an unexpected tensor'} "
+                     f"{listed}" + (" in the file" if kind == "Missing" else ""))
+    if not parts and isinstance(err, KeyError):  # a part of the state the method reads
+        held = ", ".join(map(str, state)) if isinstance(state, dict) else type(state).__name__
+        parts.append(f"no {message!r} in the file (it holds: {held or 'nothing'})")
+    if not parts:  # not torch's own message
+        parts.append(f"{type(err).__name__}: {message}")
+    return ("does not fit the network its method and card build (a policy of another "
+            "card, method or task set?): " + "; ".join(parts))

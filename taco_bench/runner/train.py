@@ -53,6 +53,12 @@ BEST = "best.pt"
 POLICY = "policy.pt"  # the final policy alone (Method.policy_state), the record's evidence
 
 
+class MethodFailed(RuntimeError):
+    """The method being trained failed: its act or update raised, or it acted with
+    NaN or Inf. Says which method and at which env step; the stage stops there, and
+    its checkpoints are left as they are (evaluate exits with its own status)."""
+
+
 @dataclass
 class StageRun:
     """Everything one stage of training needs, and the options it runs with."""
@@ -145,7 +151,8 @@ class StageLoop:
         self.elapsed = 0.0  # wall time of earlier sessions of this run (resume)
         self.timers: dict[str, float] = {}
         self.act_policy = agent_policy(self.agent, run.device, deterministic=False)
-        self.eval_policy = agent_policy(self.agent, run.device, deterministic=True)
+        eval_policy = agent_policy(self.agent, run.device, deterministic=True)
+        self.eval_policy = lambda obs, ids: self._checked(eval_policy, obs, ids, "evaluation")
         self.pending: tuple | None = None  # the last step's transitions, not yet stored
         self.window = TrainWindow(run.tasks, 0)
         self.checkpoint_name = CHECKPOINT  # a stack writes its rounds aside first
@@ -446,13 +453,40 @@ class StageLoop:
 
     def _actions(self, obs: np.ndarray, task_ids: np.ndarray, exploring: bool) -> np.ndarray:
         if not exploring:
-            return self.act_policy(obs, task_ids)
-        actions = self.agent.explore(obs, task_ids)
+            return self._checked(self.act_policy, obs, task_ids, "training")
+        actions = self._checked(self.agent.explore, obs, task_ids, "exploration")
         return self.explorer(self.num_envs) if actions is None else actions
+
+    def _failed(self, what: str) -> MethodFailed:
+        return MethodFailed(f"method '{self.agent.name}' failed at env step "
+                            f"{self.vstep * self.num_envs} of {self.run.run_dir}: {what}")
+
+    def _checked(self, policy, obs: np.ndarray, task_ids: np.ndarray, part: str):
+        """``policy(obs, task_ids)``, with a method's failure there said as MethodFailed:
+        it raised, or gave NaN or Inf (the env would refuse them, in a worker process)."""
+        try:
+            actions = policy(obs, task_ids)
+        except Exception as err:
+            raise self._failed(f"acting ({part}), it raised {type(err).__name__}: "
+                               f"{' '.join(str(err).split())}") from err
+        if actions is not None:
+            values = np.asarray(actions)
+            if values.dtype.kind == "f" and not np.isfinite(values).all():
+                rows = values.reshape(len(values), -1) if values.ndim else values.reshape(1, 1)
+                bad = rows[~np.isfinite(rows).all(axis=1)][0].tolist()
+                raise self._failed(f"it gave non-finite actions ({part}), e.g. {bad} (a NaN or "
+                                   "Inf often means a policy that diverged)")
+        return actions
 
     def _learn(self, exploring: bool) -> None:
         for _ in range(self._updates_now(exploring)):
-            self.window.add_update(self.agent.update(self.replay.sample(self.layout)))
+            batch = self.replay.sample(self.layout)
+            try:
+                stats = self.agent.update(batch)
+            except Exception as err:
+                raise self._failed(f"its update raised {type(err).__name__}: "
+                                   f"{' '.join(str(err).split())}") from err
+            self.window.add_update(stats)
 
     def _finished_episodes(self, done: np.ndarray, task_ids: np.ndarray,
                            episode_success: np.ndarray) -> None:

@@ -7,6 +7,8 @@ numbers (``data/reported.toml``) follow as separate rows labelled as reported, e
 pointing to a note with the code and protocol it was measured under and where each is
 stated, and marked where that protocol is not the card's. Only records
 made under the protocol card as it is now count; smoke-budget records are refused.
+The build, ``--check`` and ``--verify`` list on stderr each record they leave out (an
+older card's, or one of a protocol this taco-bench has no card for), with why.
 The bootstrap uses a fixed seed, so the same results give the same page, byte for
 byte (``--check`` compares the committed page with what the records give).
 

@@ -6,7 +6,10 @@ hash equals the current card's; the method card's hash equals the installed
 method's; the pinned packages (Meta-World, MuJoCo) at the pinned versions; and, per
 (protocol, method), the protocol's number of seeds. Anything wrong is reported with
 the file, the field and the fix, and then nothing is written: a submission lands
-whole or not at all. Accepted records go to ``results/<protocol>/<method>/seed-<n>.json``.
+whole or not at all. Two submits into one results/ at once go one after the other (a
+lock on the folder): the second sees the first's records, and refuses to replace one
+with other numbers unless it is given --replace. Accepted records go to
+``results/<protocol>/<method>/seed-<n>.json``.
 """
 
 from __future__ import annotations
@@ -19,10 +22,11 @@ from importlib.metadata import PackageNotFoundError, requires
 from pathlib import Path
 from typing import Any
 
-from taco_bench.atomic import atomic_write_bytes
+from taco_bench.atomic import atomic_write_bytes, folder_lock
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.overrides import Overrides, method_card_for
 from taco_bench.cards.protocols import FULL_BUDGET, load_protocol
+from taco_bench.evaluate import one_line
 from taco_bench.evidence import folder_problems, record_problems, reevaluation_problems
 from taco_bench.methods.registry import get_method
 from taco_bench.results import (
@@ -154,6 +158,33 @@ def collect(run_dir: Path, verify: bool = False
     return groups, problems
 
 
+def _write(groups: dict[tuple[str, str], dict[int, tuple]], results: Path, policies: Path,
+           replace: bool, refuse: bool) -> list[str]:
+    """Write the accepted records into ``results`` and their policies into ``policies``,
+    unless a record would silently replace one with other numbers (without
+    ``replace``) or ``refuse``; returns those problems (then nothing is written). Call
+    it holding the results folder's lock."""
+    problems, writes = [], []
+    for (protocol, method), seeds in sorted(groups.items()):
+        for seed, (path, record) in sorted(seeds.items()):
+            target = results / protocol / folder_name(method) / f"seed-{seed}.json"
+            text = json.dumps(record, indent=2, sort_keys=True) + "\n"
+            if target.exists() and target.read_text() != text and not replace:
+                problems.append(f"{path}: seed: results already hold {target}, with other "
+                                "numbers; pass --replace to supersede it")
+            writes.append((target, text.encode()))
+            folder = policies / protocol / folder_name(method) / f"seed-{seed}"
+            for stage in stage_curves(record):
+                source = stage_folder(path.parent, stage) / STAGE_FILES["policy"]
+                if source.exists():
+                    writes.append((folder / policy_file_name(stage), source.read_bytes()))
+    if problems or refuse:
+        return problems
+    for target, data in writes:
+        atomic_write_bytes(target, data)
+    return []
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m taco_bench.submit", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -168,29 +199,27 @@ def main(argv: list[str] | None = None) -> int:
                         help="where the final policies go (not into git: see SUBMITTING.md)")
     args = parser.parse_args(argv)
     groups, problems = collect(Path(args.run_dir), args.verify)
-    writes = []
-    for (protocol, method), seeds in sorted(groups.items()):
-        for seed, (path, record) in sorted(seeds.items()):
-            target = (Path(args.results) / protocol / folder_name(method)
-                      / f"seed-{seed}.json")
-            text = json.dumps(record, indent=2, sort_keys=True) + "\n"
-            if target.exists() and target.read_text() != text and not args.replace:
-                problems.append(f"{path}: seed: results already hold {target}, with other "
-                                "numbers; pass --replace to supersede it")
-            writes.append((target, text.encode()))
-            policies = Path(args.policies) / protocol / folder_name(method) / f"seed-{seed}"
-            for stage in stage_curves(record):
-                source = stage_folder(path.parent, stage) / STAGE_FILES["policy"]
-                if source.exists():
-                    writes.append((policies / policy_file_name(stage), source.read_bytes()))
+    results, policies = Path(args.results), Path(args.policies)
+    try:
+        if problems:  # refused already: the records results/ holds only reported
+            problems += _write(groups, results, policies, args.replace, refuse=True)
+        else:
+            # The check against results/ and the writes under one lock: two submits at
+            # once go one after the other, and the second sees the first's records.
+            with folder_lock(results, on_wait=lambda: print(
+                    f"{results} is in use by another submit: waiting for it to finish",
+                    file=sys.stderr, flush=True)):
+                problems += _write(groups, results, policies, args.replace, refuse=False)
+    except OSError as err:
+        print(f"error: {one_line(err)} (--results {results}, --policies {policies}: "
+              "folders this user can write to)", file=sys.stderr)
+        return 1
     if problems:
         print(f"submission refused; nothing was written ({len(problems)} problem(s)):",
               file=sys.stderr)
         for line in problems:
             print(f"  - {line}", file=sys.stderr)
         return 1
-    for target, data in writes:
-        atomic_write_bytes(target, data)
     records = sum(len(seeds) for seeds in groups.values())
     print(f"accepted {records} record(s) into {args.results}, their final policies into "
           f"{args.policies}; now run `python -m taco_bench.leaderboard`, commit results/ and "

@@ -8,13 +8,24 @@ before anything runs, and ``--dry-run`` stops there. Finished runs are reported,
 rerun; stopped ones resume; a run that fails fails alone. ``<out>/sweep.json`` says
 how far the sweep is; each node logs to ``<out>/sweep-logs/<node>.log``; the run
 folders are those ``evaluate`` writes, so ``submit`` and ``plot`` take ``<out>`` as it is.
+
+One sweep at a time in an ``--out``: a sweep holds ``<out>/.sweep.lock`` (an advisory
+lock that ends with its process, however it ends), and a second one is refused in one
+line naming the process that holds it. A folder of ``--out`` that cannot be read (a
+corrupt ``run.json`` or ``result.json``) fails its node, said why in the plan; the others
+run. Ctrl-C (SIGINT) or SIGTERM stops the sweep cleanly: the nodes in flight stop at
+their next checkpoint, ``sweep.json`` is written, and the same command continues it.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import os
+import shlex
+import socket
 import sys
 import time
 from pathlib import Path
@@ -24,16 +35,90 @@ from taco_bench.atomic import atomic_write_text
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.protocols import BUDGETS, FULL_BUDGET, load_protocol
 from taco_bench.cards.schema import CardError
-from taco_bench.evaluate import OneLineParser, one_line, parse_seeds, parse_sinks
+from taco_bench.evaluate import (
+    EXIT_INTERRUPTED,
+    EXIT_OS,
+    EXIT_RUN,
+    EXIT_USAGE,
+    OneLineParser,
+    one_line,
+    parse_seeds,
+    parse_sinks,
+)
+from taco_bench.results import ResultError
+from taco_bench.runner import stopping
 from taco_bench.runner.checkpoint import CheckpointError
 from taco_bench.runner.request import COMPILE_MODES, RunDirError
 from taco_bench.runner.sinks import SinkError
-from taco_bench.sweep.engines import EngineMissing, run_local, run_ray, run_slurm
-from taco_bench.sweep.execute import node_state
+from taco_bench.sweep.engines import (
+    EngineMissing,
+    engine_module,
+    run_local,
+    run_ray,
+    run_slurm,
+)
+from taco_bench.sweep.execute import FINISHED, node_state
 from taco_bench.sweep.plan import SweepSpec, build_plan, describe, misfits
 
 PROGRESS = "sweep.json"
+LOCK = ".sweep.lock"  # held (flock) by the sweep running in this --out
 ENGINES = ("local", "ray", "slurm")
+
+
+class OutInUse(RuntimeError):
+    """Another sweep is running in this --out."""
+
+
+def check_out(out: Path) -> None:
+    """--out is a folder, or a path where one can be made (not under a file)."""
+    for path in (out, *out.parents):
+        if path.exists():
+            if not path.is_dir():
+                where = "is a file" if path == out else f"is under {path}, a file"
+                raise ValueError(f"--out {out} {where}: choose a folder for the run folders")
+            return
+
+
+@contextlib.contextmanager
+def hold_out(out: Path):
+    """Hold ``out`` for this sweep (made if need be): OutInUse while another process
+    holds it. The lock ends with the process, so a killed sweep leaves none behind."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644), "r+") as handle:
+        try:
+            import fcntl
+        except ImportError:  # no advisory locks (Windows): unguarded
+            yield
+            return
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = handle.read().strip() or "another process"
+            raise OutInUse(f"{out} is in use by another sweep ({holder}): wait for it to end "
+                           "or stop it (Ctrl-C, or kill -INT its PID), then run this command "
+                           "again; or choose another --out") from None
+        handle.truncate(0)
+        handle.write(f"process {os.getpid()} on {socket.gethostname()}, since "
+                     f"{time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+        handle.flush()
+        yield
+
+
+def continue_command(argv: list[str], out: str) -> str:
+    """The command line that continues this sweep, from any folder (--out absolute)."""
+    words, given, index = [], False, 0
+    while index < len(argv):
+        word = argv[index]
+        if word == "--out" and index + 1 < len(argv):
+            words += ["--out", out]
+            given, index = True, index + 2
+            continue
+        if word.startswith("--out="):
+            word, given = f"--out={out}", True
+        words.append(word)
+        index += 1
+    return shlex.join(["python", "-m", "taco_bench.sweep", *words,
+                       *([] if given else ["--out", out])])
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,7 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", default="runs", help="the run folders (shared storage)")
     parser.add_argument("--engine", default="local", choices=ENGINES)
     parser.add_argument("--address", default=None,
-                        help="ray: a running cluster's address (default: start a local one)")
+                        help="ray: a running cluster's address, or 'auto' to join the one "
+                        "this machine runs (RAY_ADDRESS, else the latest started) (default: "
+                        "start a cluster of this sweep's own, never another process's)")
     parser.add_argument("--stack", action="store_true", help="each grid cell's seeds as one stack")
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     parser.add_argument("--vector-mode", default="async", choices=["async", "sync"])
@@ -107,9 +194,19 @@ def check_resources(args: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     try:
+        return _main(args, argv)
+    except KeyboardInterrupt:  # before the sweep began: nothing ran
+        print("stopped before the sweep began; nothing ran", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _main(args: argparse.Namespace, argv: list[str]) -> int:
+    try:
         check_resources(args)
+        check_out(Path(args.out).resolve())
         methods, protocols = args.methods.split(","), args.protocols.split(",")
         protocols = [load_protocol(name).name for name in protocols]
         seeds = args.seeds
@@ -124,35 +221,79 @@ def main(argv: list[str] | None = None) -> int:
         plan = [node.as_dict() for node in build_plan(spec)]
     except (UnknownNameError, CardError, ValueError, SinkError) as err:
         print(f"error: {one_line(err)}", file=sys.stderr)
-        return 2
-    spec_dict = spec.as_dict()
-    try:
-        states = {node["name"]: node_state(node, spec_dict) for node in plan}
-    except (RunDirError, CheckpointError) as err:  # a folder of --out not as it should be
-        print(f"error: {one_line(err)}", file=sys.stderr)
-        return 3
+        return EXIT_USAGE
     for reason in misfits(spec):
         print(f"left out: {reason}")
     if not plan:
         print("error: nothing in this grid can run", file=sys.stderr)
-        return 2
-    print(describe([_node(n) for n in plan], states, _estimate(plan, states, spec.budget)),
-          flush=True)
-    if args.dry_run:
+        return EXIT_USAGE
+    if args.dry_run:  # reads only: beside a running sweep too
+        print(_describe(plan, spec), flush=True)
         return 0
+    try:
+        if args.engine != "local":  # a missing package refused before --out is touched
+            engine_module(args.engine)
+        with hold_out(Path(spec.out)), stopping.stop_on_signals():
+            return _sweep(args, spec, plan, argv)
+    except OutInUse as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_RUN
+    except EngineMissing as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as err:  # --out not writable, under /proc, a full disk
+        print(f"error: {one_line(err)} (--out {spec.out}: choose a folder you can write "
+              "to, or free space there)", file=sys.stderr)
+        return EXIT_OS
+    except KeyboardInterrupt:  # a second signal, or one before the handlers were held
+        print(f"stopped at once; continue with: {continue_command(argv, spec.out)}",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def node_states(plan: list[dict[str, Any]], spec: SweepSpec) -> dict[str, str]:
+    """Each node's state; a node whose folder cannot be read (a corrupt run.json,
+    result.json or checkpoint) 'fails: <why>': that node fails, the others run."""
+    spec_dict, states = spec.as_dict(), {}
+    for node in plan:
+        try:
+            states[node["name"]] = node_state(node, spec_dict)
+        except ResultError as err:
+            states[node["name"]] = (f"fails: {one_line(err)} (move its run folder away to "
+                                    "run that run again)")
+        except (RunDirError, CheckpointError, OSError) as err:
+            states[node["name"]] = f"fails: {one_line(err)}"
+        except Exception as err:  # e.g. a run.json of JSON that is not an object
+            states[node["name"]] = f"fails: {type(err).__name__}: {one_line(err)}"
+    return states
+
+
+def _describe(plan: list[dict[str, Any]], spec: SweepSpec) -> str:
+    states = node_states(plan, spec)
+    return describe([_node(n) for n in plan], states, _estimate(plan, states, spec.budget))
+
+
+def _sweep(args: argparse.Namespace, spec: SweepSpec, plan: list[dict[str, Any]],
+           argv: list[str]) -> int:
+    """The sweep itself, with --out held and the signals asking for a clean stop."""
+    print(_describe(plan, spec), flush=True)
+    spec_dict = spec.as_dict()
     progress = Path(spec.out) / PROGRESS
     outcomes: dict[str, dict[str, Any]] = {}
     started = time.perf_counter()
 
-    def on_outcome(outcome: dict[str, Any]) -> None:
-        outcomes[outcome["name"]] = outcome
-        print(f"[{len(outcomes)}/{len(plan)}] {outcome['name']}: {outcome['state']}"
-              + (f" ({outcome['error']})" if outcome.get("error") else ""), flush=True)
+    def write_progress() -> None:
         atomic_write_text(progress, json.dumps({
             "spec": spec_dict, "nodes": len(plan), "done": len(outcomes),
             "elapsed_s": time.perf_counter() - started,
             "states": {n["name"]: outcomes.get(n["name"], {}).get("state", "waiting")
                        for n in plan}, "outcomes": list(outcomes.values())}, indent=2) + "\n")
+
+    def on_outcome(outcome: dict[str, Any]) -> None:
+        outcomes[outcome["name"]] = outcome
+        print(f"[{len(outcomes)}/{len(plan)}] {outcome['name']}: {outcome['state']}"
+              + (f" ({outcome['error']})" if outcome.get("error") else ""), flush=True)
+        write_progress()
 
     try:
         if args.engine == "local":
@@ -162,11 +303,19 @@ def main(argv: list[str] | None = None) -> int:
         else:
             results = run_slurm(plan, spec_dict, on_outcome, args.slurm_cluster,
                                 args.slurm_partition, args.slurm_time_min)
-    except EngineMissing as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:  # the second signal: at once, from the last checkpoints
+        write_progress()
+        raise
+    signum = stopping.requested()
+    if signum is not None:
+        write_progress()
+        finished = sum(o["state"] in FINISHED for o in outcomes.values())
+        print(f"{stopping.Stopped(signum)}: the sweep stopped cleanly, {finished} of "
+              f"{len(plan)} node(s) done, those in flight at a checkpoint; continue with: "
+              f"{continue_command(argv, spec.out)}", file=sys.stderr)
+        return stopping.Stopped(signum).exit_status
     print(summary(results))
-    return 0 if all(o["state"] in ("ran", "resumed", "finished") for o in results) else 1
+    return 0 if all(o["state"] in FINISHED for o in results) else 1
 
 
 def _node(data: dict[str, Any]):

@@ -7,6 +7,13 @@ results as arguments (so it starts as soon as they finish and resources allow) a
 retried by Ray when its worker dies (``max_retries``): the retry resumes the node's
 runs from their checkpoints. Slurm: one job per node, submitted once its needs have
 finished (awaited here, in the driver); partition, time and GPUs pass through.
+
+A stop (SIGINT or SIGTERM on the driver, :mod:`taco_bench.runner.stopping`) starts no
+further node and asks the nodes in flight to stop at their next checkpoint (local: the
+same process; Ray: the task is cancelled, which interrupts its worker's main thread
+into its own clean stop; Slurm: the job is cancelled, a SIGTERM); their outcome is
+``stopped``; the nodes never started are not reported (nor, on Ray, a cancelled task
+that ended in an error rather than in its outcome).
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from taco_bench.runner import stopping
 from taco_bench.sweep.execute import execute
 
 Outcome = dict[str, Any]
@@ -24,6 +32,12 @@ RAY_RETRIES = 3  # a lost node or a killed worker, not an error of the run's own
 
 class EngineMissing(RuntimeError):
     """The package an engine runs on is not installed."""
+
+
+def engine_module(engine: str):
+    """The package the engine ``engine`` ('ray' or 'slurm') runs on; EngineMissing if it
+    is not installed."""
+    return _engine_module({"ray": "ray", "slurm": "submitit"}[engine])
 
 
 def _engine_module(name: str):
@@ -38,22 +52,35 @@ def _engine_module(name: str):
 
 def run_local(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
               on_outcome: Callable[[Outcome], None]) -> list[Outcome]:
-    """Every node in this process, in the plan's order (needs come first)."""
+    """Every node in this process, in the plan's order (needs come first); the caller
+    holds the signals (a stop asked ends the node in flight at its next checkpoint and
+    starts no other)."""
     done: dict[str, Outcome] = {}
     for node in plan:
-        done[node["name"]] = execute(node, spec, *(done[n] for n in node["needs"]))
+        if stopping.requested() is not None:
+            break
+        done[node["name"]] = execute(node, spec, *(done[n] for n in node["needs"]),
+                                     own_signals=False)
         on_outcome(done[node["name"]])
-    return [done[node["name"]] for node in plan]
+    return [done[node["name"]] for node in plan if node["name"] in done]
+
+
+def _stopped(name: str) -> Outcome:
+    return {"name": name, "state": "stopped", "wall_s": 0.0, "records": [],
+            "error": "stopped by the sweep's driver"}
 
 
 def run_ray(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
             on_outcome: Callable[[Outcome], None], address: str | None = None
             ) -> list[Outcome]:
-    """Every node as a Ray task on the cluster at ``address`` (None: a local one)."""
+    """Every node as a Ray task on the cluster at ``address``: None starts a cluster of
+    this sweep's own (``ray.init(address="local")``), never joining one that another
+    process on this machine started (RAY_ADDRESS, or the latest started, is what
+    ``address="auto"`` joins, when asked)."""
     ray = _engine_module("ray")
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(address=address, log_to_driver=False,
+        ray.init(address="local" if address is None else address, log_to_driver=False,
                  runtime_env={"env_vars": {"PYTHONUNBUFFERED": "1"}})
     try:
         largest = max((n["Resources"].get("CPU", 0) for n in ray.nodes() if n["Alive"]),
@@ -68,16 +95,24 @@ def run_ray(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
         outcomes: dict[Any, Outcome] = {}
         pending = list(refs.values())
         names = {ref: name for name, ref in refs.items()}
+        cancelled = False
         while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
+            if stopping.requested() is not None and not cancelled:
+                cancelled = True
+                for ref in pending:  # a running task stops at its next checkpoint
+                    ray.cancel(ref, force=False)
+            ready, pending = ray.wait(pending, num_returns=1, timeout=0.5)
             for ref in ready:
                 try:
                     outcomes[ref] = ray.get(ref)
-                except Exception as err:  # retries spent: the worker kept dying
+                except Exception as err:
+                    if cancelled:  # stopped at a checkpoint, or never begun
+                        continue
+                    # retries spent: the worker kept dying
                     outcomes[ref] = {"name": names[ref], "state": "failed", "wall_s": 0.0,
                                      "records": [], "error": f"{type(err).__name__}: {err}"}
                 on_outcome(outcomes[ref])
-        return [outcomes[refs[node["name"]]] for node in plan]
+        return [outcomes[refs[node["name"]]] for node in plan if refs[node["name"]] in outcomes]
     finally:
         if started_here:
             ray.shutdown()
@@ -94,7 +129,14 @@ def run_slurm(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
     done: dict[str, Outcome] = {}
     running: dict[str, Any] = {}
     waiting = list(plan)
+    cancelled = False
     while waiting or running:
+        if stopping.requested() is not None:
+            waiting = []  # never submitted
+            if not cancelled:
+                cancelled = True
+                for job in running.values():  # a SIGTERM: a stop at its next checkpoint
+                    job.cancel(check=False)
         for node in [n for n in waiting if all(need in done for need in n["needs"])]:
             waiting.remove(node)
             executor = submitit.AutoExecutor(folder=folder, cluster=cluster)
@@ -112,10 +154,11 @@ def run_slurm(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
                 try:
                     done[name] = job.result()
                 except Exception as err:  # the job itself died (time limit, node lost)
-                    done[name] = {"name": name, "state": "failed", "wall_s": 0.0,
-                                  "records": [], "error": f"{type(err).__name__}: {err}"}
+                    done[name] = _stopped(name) if cancelled else {
+                        "name": name, "state": "failed", "wall_s": 0.0, "records": [],
+                        "error": f"{type(err).__name__}: {err}"}
                 del running[name]
                 on_outcome(done[name])
         if running:
             time.sleep(poll_s)
-    return [done[node["name"]] for node in plan]
+    return [done[node["name"]] for node in plan if node["name"] in done]

@@ -5,7 +5,9 @@ from its checkpoints (a retry after a lost worker continues where it stopped).""
 from __future__ import annotations
 
 import contextlib
+import json
 import os
+import threading
 import time
 import traceback
 from pathlib import Path
@@ -32,15 +34,19 @@ def _requests(node: dict[str, Any], spec: dict[str, Any]):
 
 
 def node_state(node: dict[str, Any], spec: dict[str, Any]) -> str:
-    """'finished', 'started' (a folder with a checkpoint or a run.json) or 'new'."""
+    """'finished', 'started' (a folder with a checkpoint or a run.json) or 'new'; raises
+    (RunDirError, ResultError, CheckpointError) where a folder's run.json, result.json
+    or checkpoint cannot be read."""
     from taco_bench.runner.request import REQUEST_FILE, finished_record, run_dir_for
 
     requests = _requests(node, spec)
     if node["kind"] == "run":
+        started = [r for r in requests if (run_dir_for(r) / REQUEST_FILE).exists()]
+        for request in started:  # a run.json that does not parse fails here, not later
+            _check_request_file(run_dir_for(request) / REQUEST_FILE)
         if all(finished_record(r) is not None for r in requests):
             return "finished"
-        return "started" if any((run_dir_for(r) / REQUEST_FILE).exists()
-                                for r in requests) else "new"
+        return "started" if started else "new"
     from taco_bench.runner.checkpoint import load_checkpoint
 
     folders = _source_folders(node, spec)
@@ -49,6 +55,22 @@ def node_state(node: dict[str, Any], spec: dict[str, Any]) -> str:
     if all(states):
         return "finished"
     return "started" if any(s is not None for s in states) else "new"
+
+
+def _check_request_file(path: Path) -> None:
+    """RunDirError unless ``path`` (a run folder's run.json) holds a JSON object."""
+    from taco_bench.runner.request import RunDirError
+
+    try:
+        saved = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        reason = f"not valid JSON ({err})"
+    else:
+        if isinstance(saved, dict):
+            return
+        reason = f"a JSON {type(saved).__name__}, not an object"
+    raise RunDirError(f"{path} is corrupt: {reason}; it was left untouched (move its run "
+                      "folder away to run that run afresh)")
 
 
 def _source_folders(node: dict[str, Any], spec: dict[str, Any]) -> list[Path]:
@@ -67,14 +89,33 @@ def _finished_records(node: dict[str, Any], spec: dict[str, Any]) -> list[str]:
     return [str(folder) for folder in _source_folders(node, spec)]
 
 
-def execute(node: dict[str, Any], spec: dict[str, Any], *needed: dict[str, Any]
-            ) -> dict[str, Any]:
+FINISHED = ("ran", "resumed", "finished")  # the states of a node that got to its end
+
+
+def execute(node: dict[str, Any], spec: dict[str, Any], *needed: dict[str, Any],
+            own_signals: bool = True) -> dict[str, Any]:
     """Run ``node`` (a plan node as a dict) of ``spec``; ``needed`` are the outcomes of
     the nodes it needs (an engine passes them, so that it waits for them). Output goes
-    to ``<out>/sweep-logs/<name>.log``; returns the node's outcome, never raises."""
+    to ``<out>/sweep-logs/<name>.log``; returns the node's outcome, never raises but
+    on a second signal (KeyboardInterrupt). SIGINT and SIGTERM stop its runs at their
+    next checkpoint (state ``stopped``): ``own_signals`` installs that here (a Ray
+    worker's or a Slurm job's main thread); the local engine's driver holds them."""
+    from taco_bench.runner import stopping
+
+    held = stopping.stop_on_signals() if (
+        own_signals and threading.current_thread() is threading.main_thread()) \
+        else contextlib.nullcontext()
+    with held:
+        return _execute(node, spec, needed)
+
+
+def _execute(node: dict[str, Any], spec: dict[str, Any], needed: tuple[dict[str, Any], ...]
+             ) -> dict[str, Any]:
+    from taco_bench.runner.stopping import Stopped
+
     start = time.perf_counter()
     outcome: dict[str, Any] = {"name": node["name"], "pid": os.getpid(), "records": []}
-    failed = [n["name"] for n in needed if n["state"] == "failed" or n["state"] == "skipped"]
+    failed = [n["name"] for n in needed if n["state"] not in FINISHED]
     if failed:
         return {**outcome, "state": "skipped", "wall_s": 0.0,
                 "error": f"needs {', '.join(failed)}, which did not finish"}
@@ -106,6 +147,10 @@ def execute(node: dict[str, Any], spec: dict[str, Any], *needed: dict[str, Any]
         state = "finished" if before == "finished" else ("resumed" if before == "started"
                                                           else "ran")
         outcome.update(state=state)
+    except Stopped as stop:  # at a checkpoint: the next sweep resumes it
+        with open(log, "a", encoding="utf-8") as handle:
+            handle.write(f"{stop} at a checkpoint\n")
+        outcome.update(state="stopped", error=f"{stop} at a checkpoint")
     except Exception as err:  # a run that fails for a reason of its own fails alone
         with open(log, "a", encoding="utf-8") as handle:
             handle.write(traceback.format_exc())

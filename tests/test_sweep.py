@@ -40,13 +40,20 @@ def test_the_plan_shares_sources_and_baselines_and_leaves_misfits_out():
     spec = SweepSpec(methods=("taco", "mtsac", "random"), protocols=("transfer-mt10",
                      "transfer-12", "mtrl-mt10"), seeds=(0, 1), out="/tmp/x", budget="smoke")
     plan = {node.name: node for node in build_plan(spec)}
-    sources = [n for n in plan.values() if n.kind == "source"]
-    # transfer-mt10 and transfer-12 train taco's MT10 source alike: one node a seed
-    assert sorted(n.seeds for n in sources) == [(0,), (1,)]
+    # transfer-mt10 and transfer-12 train taco's MT10 source alike, and mtrl-mt10 trains
+    # that very stage (cards/twins.py): its run is their source, one node a seed
+    assert not [n for n in plan.values() if n.kind == "source"]
+    sources = [plan[f"mtrl-mt10-taco-smoke-s{seed}"] for seed in (0, 1)]
     baselines = [n for n in plan.values() if n.method == "sac"]
     assert len(baselines) == 4  # two protocols x two seeds, shared by taco and random
     transfer = plan["transfer-12-taco-smoke-s1"]
     assert set(transfer.needs) == {sources[1].name, "transfer-12-sac-smoke-s1"}
+    assert len([n for n in plan.values() if n.method == "taco"]) == 2 + 4  # no twice-run
+    # a source set no MTRL protocol trains keeps a source node of its own
+    three = build_plan(SweepSpec(methods=("taco",), protocols=("transfer-3to1",), seeds=(0,),
+                                 out="/tmp/x", budget="smoke"))
+    assert sorted(n.source_set for n in three if n.kind == "source") == [
+        "reach-door-drawer", "reach-push-peg"]
     assert not any("mtsac" in name and "transfer" in name for name in plan)
     order = list(plan)
     assert all(order.index(need) < order.index(name) for name, node in plan.items()
@@ -94,7 +101,8 @@ def test_a_local_sweep_gives_evaluates_records_and_reruns_nothing(tmp_path, refe
     assert set(progress["states"].values()) == {"finished"}
 
 
-# On Ray, one seed of the grid: a source, its baseline and two transfers, four nodes,
+# On Ray, one seed of the grid: a source (paco's mtrl-mt10 run), its baseline and two
+# transfers, four nodes,
 # enough for a worker killed mid-run and a driver stopped half-way. Each node steps its
 # envs in its own process (sync): env worker processes for every node would cost the
 # test a third of its time and prove nothing the local sweep does not.
@@ -128,15 +136,14 @@ def test_a_ray_sweep_on_two_nodes_survives_a_killed_worker_and_a_stopped_driver(
     out = tmp_path / "runs"
     plan = build_plan(SweepSpec(methods=("paco", "random"), protocols=("transfer-mt10",),
                                 seeds=(0,), out=str(out), budget="smoke"))
-    (source,) = [n for n in plan if n.kind == "source" and n.seeds == (0,)]
+    (source,) = [n for n in plan if n.method == "paco" and n.protocol == "mtrl-mt10"]
     pid_file = out / "sweep-logs" / f"{source.name}.pid"
     progress = out / "sweep.json"
     drivers = [ray_sweep(out, cluster.address)]
     try:
         # a worker killed mid-run, after its run's first checkpoint: Ray retries it
-        wait_for(lambda: pid_file.exists() and list(
-            (out / "sources" / "paco" / "mt10" / "smoke").glob("seed-0-*/checkpoint.pt")),
-            "the source run's first checkpoint")
+        wait_for(lambda: pid_file.exists() and (Path(source.folders[0]) / "checkpoint.pt")
+                 .exists(), "the source run's first checkpoint")
         os.kill(int(pid_file.read_text()), signal.SIGKILL)
         # then the driver itself stopped, half-way through the sweep
         wait_for(lambda: progress.exists() and json.loads(progress.read_text())["done"] >= 2,

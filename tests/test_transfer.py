@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -46,13 +48,26 @@ def test_anil_freezes_the_trunk_and_learns_a_new_head():
 
 
 @pytest.mark.slow
-def test_taco_transfer_end_to_end_and_the_source_is_shared(smoke_runs):
+def test_taco_transfer_end_to_end_its_source_the_mtrl_run_of_the_same_stage(smoke_runs,
+                                                                             capsys):
+    """The source stage of transfer-mt10 (and transfer-12) is mtrl-mt10's training stage
+    (cards/twins.py): one run serves all three, whichever comes first."""
+    from taco_bench.evaluate import main as evaluate_main
+
     first = smoke_runs.get("taco", "transfer-mt10")
-    assert "training it first" in first
+    mtrl_run = smoke_runs.out / "mtrl-mt10" / "taco" / "smoke" / "seed-0"
+    assert f"source policy: {mtrl_run} " in first
     assert "transfer cost" in first and "relative transfer cost" in first
     assert "mt10 -> sweep" in first
+    assert not (smoke_runs.out / "sources" / "taco" / "mt10").exists()  # no run of its own
+    record = json.loads((smoke_runs.out / "transfer-mt10" / "taco" / "smoke" / "seed-0"
+                         / "result.json").read_text())
+    assert {t["source_run"]["dir"] for t in record["targets"]} == {str(mtrl_run)}
     second = smoke_runs.get("taco", "transfer-12")
-    assert "training it first" not in second and "source policy:" in second
+    assert "training it first" not in second and f"source policy: {mtrl_run} " in second
+    assert evaluate_main(["--method", "taco", "--protocol", "mtrl-mt10", "--budget", "smoke",
+                          "--vector-mode", "sync", "--out", str(smoke_runs.out)]) == 0
+    assert "already holds this finished run" in capsys.readouterr().out  # nothing trained
 
 
 @pytest.mark.slow

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from taco_bench.atomic import atomic_write_text
@@ -28,6 +29,7 @@ from taco_bench.cards.overrides import (
 )
 from taco_bench.cards.schema import to_plain
 from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
+from taco_bench.cards.twins import mtrl_twin
 from taco_bench.envs.registration import task_set_id
 from taco_bench.methods.registry import get_method
 from taco_bench.provenance import device_description, git_state, package_versions
@@ -56,8 +58,9 @@ from taco_bench.runner.request import (
     run_dir_for,
 )
 from taco_bench.runner.seeding import derive_seeds
-from taco_bench.runner.sources import SourcePolicy, source_policies
+from taco_bench.runner.sources import SourcePolicy, source_dir, source_policies
 from taco_bench.runner.stages import Context, StageJob, evaluate_only, say, train
+from taco_bench.runner.train import CHECKPOINT
 from taco_bench.runner.transfer import run_transfer
 
 __all__ = ["RunRequest", "request_from_run_dir", "run_dir_for", "run_protocol", "run_protocols"]
@@ -118,11 +121,43 @@ def _source_policies(ctxs: Sequence[Context]) -> list[dict[str, SourcePolicy]]:
     for pair in protocol.transfers:
         if pair.source in sources[0]:
             continue
-        policies = source_policies(ctxs, load_task_set(pair.source), stage, card,
-                                   protocol.transfer_mode)
+        source_set = load_task_set(pair.source)
+        policies = source_policies(ctxs, source_set, stage, card, protocol.transfer_mode,
+                                   _twin_runs(ctxs, source_set, stage, card))
         for mine, policy in zip(sources, policies):
             mine[pair.source] = policy
     return sources
+
+
+def _twin_runs(ctxs: Sequence[Context], source_set, stage, card) -> list[Path | None]:
+    """Each seed's finished run of the MTRL protocol whose stage is this source stage
+    (``cards/twins.py``), run first where it is missing: the transfer's source run. None
+    for a seed that has a source run of its own already (started before twins were one
+    run: it goes on as it was) or whose MTRL folder holds another run, and for every
+    seed when no MTRL protocol is this stage's twin or --source names the run."""
+    first = ctxs[0]
+    twin = mtrl_twin(first.request.protocol, source_set.name, first.request.budget,
+                     first.card, first.overrides)
+    if twin is None or first.request.source is not None:
+        return [None for _ in ctxs]
+    folders: list[Path | None] = []
+    missing: list[RunRequest] = []
+    for ctx in ctxs:
+        request = dataclasses.replace(ctx.request, protocol=twin, source=None, overrides=())
+        folder = run_dir_for(request)
+        own = source_dir(ctx, source_set, stage, card) / CHECKPOINT
+        taken = (folder / REQUEST_FILE).exists() and not holds_request(folder, request)
+        folders.append(None if own.exists() or taken else folder)
+        if folders[-1] is not None and finished_record(request) is None:
+            missing.append(request)
+    if missing:
+        resumes = [(run_dir_for(r) / REQUEST_FILE).exists() for r in missing]
+        for request, resume in zip(missing, resumes):
+            say(f"the source run of {request.method.name} on {source_set.name} seed "
+                f"{request.seed} is the {twin.name} run (the same stage): "
+                f"{'resuming' if resume else 'running'} it in {run_dir_for(request)}")
+        run_protocols(missing, resumes, first.restart)
+    return folders
 
 
 def _scratch_targets(ctxs: Sequence[Context]) -> list[dict[str, dict[str, Any]] | None]:

@@ -2,10 +2,12 @@
 
 By default it is the method's own source run under ``<out>/sources/``, trained
 first when absent (or resumed when it was stopped); ``--source RUN_DIR`` names an
-existing one instead. A source run is keyed by the method card, the task set and
-the stage it trained with, so transfer protocols that share a source
-(transfer-mt10 and transfer-12) share its run, and a changed card never reuses a
-stale one. The seeds of a stacked run train their missing source runs as one stack.
+existing one instead, and where an MTRL protocol trains this very stage
+(``cards/twins.py``) the source run is that protocol's run (``runner/protocol.py``
+runs it first). A source run is keyed by the method card, the task set and the stage
+it trained with, so transfer protocols that share a source (transfer-mt10 and
+transfer-12) share its run, and a changed card never reuses a stale one. The seeds
+of a stacked run train their missing source runs as one stack.
 """
 
 from __future__ import annotations
@@ -57,18 +59,23 @@ def _finished(folder: Path) -> bool:
 
 
 def source_policies(ctxs: Sequence[Context], source_set: TaskSetCard, stage: Stage,
-                    card: MethodCard, mode: str) -> list[SourcePolicy]:
+                    card: MethodCard, mode: str,
+                    twins: Sequence[Path | None] | None = None) -> list[SourcePolicy]:
     """Each seed's best policy of the method's MTRL run on ``source_set`` under
-    ``stage``, trained (or finished) first where need be; ``--source`` names the run."""
+    ``stage``, trained (or finished) first where need be; ``--source`` names the run,
+    and ``twins[i]`` (a finished MTRL protocol run of this very stage) is seed i's."""
     given = [ctx.request.source for ctx in ctxs]
     if given[0] is not None:
-        method = ctxs[0].request.method.name
-        return [_best_of(Path(folder), source_set, mode,
-                         check_source(Path(folder), method, card, source_set, stage))
-                for folder in given]
-    folders = [source_dir(ctx, source_set, stage, card) for ctx in ctxs]
+        twins = [Path(folder) for folder in given]
+    twins = list(twins) if twins is not None else [None for _ in ctxs]
+    method = ctxs[0].request.method.name
+    folders = [source_dir(ctx, source_set, stage, card) if twin is None else twin
+               for ctx, twin in zip(ctxs, twins)]
     jobs = []
-    for ctx, folder in zip(ctxs, folders):
+    for ctx, folder, twin in zip(ctxs, folders, twins):
+        if twin is not None:
+            check_source(folder, method, card, source_set, stage)
+            continue
         if _finished(folder):
             continue
         verb = "resuming" if (folder / CHECKPOINT).exists() else "training it first"

@@ -5,7 +5,9 @@ Three kinds of node, each trained once and shared by every node that needs it:
 
 * ``source``: a method's source MTRL runs on one source set under one source stage
   (the runs a transfer starts from; ``<out>/sources/...``, keyed as the runner keys
-  them, so transfer-mt10 and transfer-12 share MT10's);
+  them, so transfer-mt10 and transfer-12 share MT10's). Where an MTRL protocol trains
+  that very stage (``cards/twins.py``: mtrl-mt10 for MT10's) its ``run`` node is the
+  source, one node for both;
 * ``run``: one ``evaluate`` run (one seed, or a stack of seeds): a protocol's MTRL run,
   or a transfer, which needs its method's source nodes and the SAC-scratch baseline;
 * the baseline is itself a ``run`` node (sac on the transfer protocol), shared by
@@ -22,7 +24,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from taco_bench.cards.overrides import Overrides
 from taco_bench.cards.protocols import ProtocolCard, load_protocol
+from taco_bench.cards.twins import mtrl_twin
 from taco_bench.methods.registry import get_method
 
 
@@ -136,6 +140,11 @@ def build_plan(spec: SweepSpec) -> list[Node]:
                 if protocol.kind == "transfer":
                     if cls.needs_source:
                         for source_set, key in _source_keys(spec, entry, protocol):
+                            twin = mtrl_twin(protocol, source_set, spec.budget, entry.card(),
+                                             Overrides())
+                            if twin is not None:  # the MTRL run is the source run
+                                needs.append(add(_run_node(spec, entry.name, twin, seeds)))
+                                continue
                             needs.append(add(Node(
                                 name=f"source-{entry.name}-{source_set}-{key}-{spec.budget}-"
                                      f"{_seeds_label(seeds)}".replace(":", "__"),
@@ -154,7 +163,7 @@ def build_plan(spec: SweepSpec) -> list[Node]:
 def _source_keys(spec: SweepSpec, entry, protocol: ProtocolCard) -> list[tuple[str, str]]:
     """(source set, key) of each source run a transfer needs: two protocols whose
     source runs have one key share them (the runner's own keying)."""
-    from taco_bench.cards.overrides import Overrides, method_card_for
+    from taco_bench.cards.overrides import method_card_for
     from taco_bench.cards.tasksets import load_task_set
     from taco_bench.runner.sources import source_key
 

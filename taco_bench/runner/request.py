@@ -6,6 +6,10 @@ Layout of ``--out``::
         metrics.jsonl, checkpoint.pt, best.pt            (MTRL: the one stage)
         <target>/metrics.jsonl, checkpoint.pt, ...       (transfer: one stage per target)
     <out>/sources/<method>/<task-set>/<budget>/seed-<n>-<key>/   source MTRL runs
+
+A source stage that an MTRL protocol trains as it is (mtrl-mt10's is MT10's source
+stage: ``cards/twins.py``) has no folder under ``sources/``: that protocol's run folder
+is the source run.
 """
 
 from __future__ import annotations

@@ -222,6 +222,7 @@ def test_ctrl_c_during_verify_exits_130_in_one_line(submitted, tiny_cards, tmp_p
 # -- a method that fails during training ------------------------------------------------------
 FAULTY = '''
 from taco_bench.methods.mtsac import MTSAC
+from taco_bench.methods.random_agent import RandomMethod
 
 
 class RaisingUpdate(MTSAC):
@@ -241,6 +242,24 @@ class NaNActions(MTSAC):
     def act(self, obs, task_ids, deterministic):
         actions = super().act(obs, task_ids, deterministic)
         return actions if deterministic else actions * float("nan")
+
+
+class RaisingLosses(MTSAC):
+    """MT-SAC whose losses raise: a lone update and a stacked one alike."""
+
+    name = "taco_bench_faulty:losses"
+
+    def losses(self, batch, noise):
+        raise ZeroDivisionError("the plugin's loss bug")
+
+
+class NaNRandom(RandomMethod):
+    """A method that never learns (scored once) and acts NaN."""
+
+    name = "taco_bench_faulty:nan-random"
+
+    def act(self, obs, task_ids, deterministic):
+        return super().act(obs, task_ids, deterministic) * float("nan")
 '''
 
 
@@ -256,7 +275,8 @@ def faulty_plugin(tmp_path, monkeypatch):
                                    "Version: 0.1\n")
     (info / "entry_points.txt").write_text(
         "[taco_bench.methods]\nraising = taco_bench_faulty:RaisingUpdate\n"
-        "nan = taco_bench_faulty:NaNActions\n")
+        "nan = taco_bench_faulty:NaNActions\nlosses = taco_bench_faulty:RaisingLosses\n"
+        "nan-random = taco_bench_faulty:NaNRandom\n")
     monkeypatch.syspath_prepend(str(site))
 
 
@@ -280,3 +300,34 @@ def test_a_method_that_fails_stops_in_one_line_with_its_checkpoint_kept(
     assert f"--resume {run.resolve()}" in line
     assert load_checkpoint(run / "checkpoint.pt")["vstep"] * 2 == 200  # kept, loads
     assert not (run / "result.json").exists()
+
+
+def test_a_method_that_never_learns_and_acts_nan_stops_in_one_line(faulty_plugin, tmp_path,
+                                                                    capsys):
+    """Scored once, at env step 0 (stages.evaluate_only): the env's ValueError and a
+    traceback before."""
+    out = tmp_path / "runs"
+    status = evaluate_main(["--method", "taco_bench_faulty:nan-random", "--protocol", "mtrl",
+                            "--budget", "smoke", "--vector-mode", "sync", "--out", str(out)])
+    assert status == EXIT_METHOD
+    run = out / "mtrl-mt10" / "taco_bench_faulty__nan-random" / "smoke" / "seed-0"
+    line = one_error_line(capsys.readouterr().err)
+    assert (f"method 'taco_bench_faulty:nan-random' failed at env step 0 of {run}: it gave "
+            "non-finite actions (evaluation)") in line
+    assert not (run / "result.json").exists()
+
+
+def test_a_stacked_update_that_raises_stops_in_one_line(faulty_plugin, tmp_path, capsys):
+    """Seeds stacked into one update (runner/stacked.py): a traceback before."""
+    out = tmp_path / "runs"
+    status = evaluate_main(["--method", "taco_bench_faulty:losses", "--protocol", "mtrl",
+                            "--budget", "smoke", "--vector-mode", "sync", "--out", str(out),
+                            "--seeds", "0-1", "--stack", "--set", "exploration_env_steps=200"])
+    assert status == EXIT_METHOD
+    run = out / "mtrl-mt10" / "taco_bench_faulty__losses" / "smoke" / "seed-0"
+    line = one_error_line(capsys.readouterr().err)
+    assert (f"method 'taco_bench_faulty:losses' failed at env step 200 of {run}: the stacked "
+            "update of 2 seeds raised ZeroDivisionError: the plugin's loss bug") in line
+    for seed in (0, 1):
+        kept = out / "mtrl-mt10" / "taco_bench_faulty__losses" / "smoke" / f"seed-{seed}"
+        assert load_checkpoint(kept / "checkpoint.pt")["vstep"] * 2 == 200

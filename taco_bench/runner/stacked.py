@@ -24,7 +24,7 @@ from taco_bench.methods.base import Method
 from taco_bench.runner import stopping
 from taco_bench.runner.checkpoint import load_checkpoint
 from taco_bench.runner.progress import Progress, SeedProgress
-from taco_bench.runner.train import CHECKPOINT, StageLoop, StageOutcome, StageRun
+from taco_bench.runner.train import CHECKPOINT, StageLoop, StageOutcome, StageRun, raised
 
 PENDING = CHECKPOINT + ".pending"
 
@@ -115,7 +115,12 @@ class StackedStages:
         active = [loop.running() for loop in self.loops]
         for _ in range(updates):
             batches = [loop.replay.sample(loop.layout) for loop in self.loops]
-            stats = self.learner.update(batches, active)
+            try:
+                stats = self.learner.update(batches, active)
+            except Exception as err:  # one update for every seed: the first live one says it
+                first = next(loop for loop, live in zip(self.loops, active) if live)
+                raise first._failed(f"the stacked update of {len(self.loops)} seeds "
+                                    f"{raised(err)}") from err
             for loop, seed_stats, live in zip(self.loops, stats, active):
                 if live:
                     loop.window.add_update(seed_stats)

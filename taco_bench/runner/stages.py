@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,8 +37,10 @@ from taco_bench.runner.train import (
     CHECKPOINT,
     METRICS,
     POLICY,
+    MethodFailed,
     StageOutcome,
     StageRun,
+    checked_actions,
     train_stage,
 )
 
@@ -197,16 +199,24 @@ def stage_lock(stage_dir: Path):
 
 
 def evaluate_agent(agent: Method, stage: Stage, env_id: str, tasks: tuple[str, ...],
-                   env_kwargs: dict, seed: int, vector_mode: str, device) -> EvalResult:
+                   env_kwargs: dict, seed: int, vector_mode: str, device,
+                   failed: Callable[[str], MethodFailed] | None = None) -> EvalResult:
     """One evaluation of ``agent`` as a stage of run seed ``seed`` makes it: the same
-    envs, goals and waves, deterministic actions (what --verify repeats)."""
+    envs, goals and waves, deterministic actions (what --verify repeats). ``failed``:
+    the method's own failure (it raised, or acted NaN) is said as that error."""
     seeds = derive_seeds(seed, stage.num_envs)
+    policy = agent_policy(agent, device, deterministic=True)
+    if failed is not None:
+        acting = policy
+
+        def policy(obs, task_ids):
+            return checked_actions(acting, obs, task_ids, "evaluation", failed)
     envs = make_vector_env(env_id, stage.num_envs, mode=vector_mode,
                            episode_length=stage.episode_length, goal_seed=seeds.goal_seed,
                            autoreset=gym.vector.AutoresetMode.DISABLED, **env_kwargs)
     try:
         goals = evaluation_goals(len(tasks), stage.eval_episodes_per_task, seeds.eval_goals)
-        return evaluate(agent_policy(agent, device, deterministic=True), envs, tasks, goals)
+        return evaluate(policy, envs, tasks, goals)
     finally:
         envs.close()
 
@@ -218,8 +228,12 @@ def evaluate_only(ctx: Context, agent: Method, stage: Stage, env_id: str,
     stage folder gets what a trained stage's has for the evidence: metrics.jsonl (its
     header and the one evaluation) and policy.pt."""
     policy = agent.policy_state()  # before the evaluation: what it evaluates with
+
+    def failed(what: str) -> MethodFailed:
+        return MethodFailed(f"method '{agent.name}' failed at env step 0 of {stage_dir}: "
+                            f"{what}")
     result = evaluate_agent(agent, stage, env_id, tasks, env_kwargs, ctx.request.seed,
-                            ctx.request.vector_mode, ctx.device)
+                            ctx.request.vector_mode, ctx.device, failed)
     point = {"env_steps": 0, "updates": 0, "success": result.per_task(),
              "mean_success": result.mean_success,
              "returns": dict(zip(result.tasks, result.returns.mean(axis=1).tolist()))}

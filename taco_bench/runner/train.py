@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,6 +57,29 @@ class MethodFailed(RuntimeError):
     """The method being trained failed: its act or update raised, or it acted with
     NaN or Inf. Says which method and at which env step; the stage stops there, and
     its checkpoints are left as they are (evaluate exits with its own status)."""
+
+
+def raised(err: BaseException) -> str:
+    """'raised Name: message', the message on one line."""
+    return f"raised {type(err).__name__}: {' '.join(str(err).split())}"
+
+
+def checked_actions(policy: Callable, obs: np.ndarray, task_ids: np.ndarray, part: str,
+                    failed: Callable[[str], MethodFailed]):
+    """``policy(obs, task_ids)``, with a method's failure there said as ``failed(what)``:
+    it raised, or gave NaN or Inf (the env would refuse them, in a worker process)."""
+    try:
+        actions = policy(obs, task_ids)
+    except Exception as err:
+        raise failed(f"acting ({part}), it {raised(err)}") from err
+    if actions is not None:
+        values = np.asarray(actions)
+        if values.dtype.kind == "f" and not np.isfinite(values).all():
+            rows = values.reshape(len(values), -1) if values.ndim else values.reshape(1, 1)
+            bad = rows[~np.isfinite(rows).all(axis=1)][0].tolist()
+            raise failed(f"it gave non-finite actions ({part}), e.g. {bad} (a NaN or Inf "
+                         "often means a policy that diverged)")
+    return actions
 
 
 @dataclass
@@ -462,21 +485,7 @@ class StageLoop:
                             f"{self.vstep * self.num_envs} of {self.run.run_dir}: {what}")
 
     def _checked(self, policy, obs: np.ndarray, task_ids: np.ndarray, part: str):
-        """``policy(obs, task_ids)``, with a method's failure there said as MethodFailed:
-        it raised, or gave NaN or Inf (the env would refuse them, in a worker process)."""
-        try:
-            actions = policy(obs, task_ids)
-        except Exception as err:
-            raise self._failed(f"acting ({part}), it raised {type(err).__name__}: "
-                               f"{' '.join(str(err).split())}") from err
-        if actions is not None:
-            values = np.asarray(actions)
-            if values.dtype.kind == "f" and not np.isfinite(values).all():
-                rows = values.reshape(len(values), -1) if values.ndim else values.reshape(1, 1)
-                bad = rows[~np.isfinite(rows).all(axis=1)][0].tolist()
-                raise self._failed(f"it gave non-finite actions ({part}), e.g. {bad} (a NaN or "
-                                   "Inf often means a policy that diverged)")
-        return actions
+        return checked_actions(policy, obs, task_ids, part, self._failed)
 
     def _learn(self, exploring: bool) -> None:
         for _ in range(self._updates_now(exploring)):
@@ -484,8 +493,7 @@ class StageLoop:
             try:
                 stats = self.agent.update(batch)
             except Exception as err:
-                raise self._failed(f"its update raised {type(err).__name__}: "
-                                   f"{' '.join(str(err).split())}") from err
+                raise self._failed(f"its update {raised(err)}") from err
             self.window.add_update(stats)
 
     def _finished_episodes(self, done: np.ndarray, task_ids: np.ndarray,

@@ -78,7 +78,12 @@ def check_record(path: Path, record: dict[str, Any], pins: dict[str, str],
     card = None
     try:
         card = load_protocol(record["protocol"]["name"])
-        if record["protocol"]["hash"] != card.hash:
+        if card.name != record["protocol"]["name"]:  # results/ files records by card name
+            problem("protocol.name", f"'{record['protocol']['name']}' is an alias of the "
+                    f"protocol card '{card.name}'; a record names its card (runs write it "
+                    "so): the record was edited, rerun it")
+            card = None
+        elif record["protocol"]["hash"] != card.hash:
             problem("protocol.hash", f"differs from the current {card.name} card "
                     f"({card.hash[:19]}): the card changed since; rerun under the current card")
             card = None

@@ -240,3 +240,19 @@ def test_a_finite_value_that_is_not_an_integer_stays_refused(tmp_path, capsys):
     assert evaluate_main([*MTSAC, "--out", str(out), "--set", "batch_size=inf"]) == 2
     assert "batch_size: expected an integer, got inf" in refusal(capsys)
     assert not out.exists()
+
+
+def test_a_record_naming_a_protocol_alias_is_refused_by_submit(smoke_runs):
+    """results/ files records by the card's name: a record that says 'mtrl' (an edit; runs
+    write the card's name) would be filed apart from its protocol's."""
+    from taco_bench.results import read_record
+    from taco_bench.submit import check_record, pinned_versions
+
+    smoke_runs.get("random", "mtrl-mt10")
+    path = smoke_runs.out / "mtrl-mt10" / "random" / "smoke" / "seed-0" / "result.json"
+    record = read_record(path)
+    assert not any("alias" in p for p in check_record(path, record, pinned_versions()))
+    record["protocol"]["name"] = "mtrl"
+    problems = check_record(path, record, pinned_versions())
+    assert any("protocol.name: 'mtrl' is an alias of the protocol card 'mtrl-mt10'" in p
+               for p in problems)

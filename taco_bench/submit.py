@@ -58,6 +58,9 @@ def pinned_versions() -> dict[str, str]:
     return pins
 
 
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
+
+
 def check_record(path: Path, record: dict[str, Any], pins: dict[str, str],
                  verify: bool = False) -> list[str]:
     """Problems with one (schema-valid) record, each naming the field and the fix: its
@@ -121,6 +124,7 @@ def check_record(path: Path, record: dict[str, Any], pins: dict[str, str],
         return problems  # the checks below compare against the card's full budget
     found = record_problems(record, card) + folder_problems(record, path.parent)
     if verify and not found:
+        print(f"verifying {path}: evaluating its final policies again", flush=True)
         policies = {stage: stage_folder(path.parent, stage) / STAGE_FILES["policy"]
                     for stage in stage_curves(record)}
         found = reevaluation_problems(record, policies, card)
@@ -203,7 +207,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--policies", default=str(REPO / "policies"),
                         help="where the final policies go (not into git: see SUBMITTING.md)")
     args = parser.parse_args(argv)
-    groups, problems = collect(Path(args.run_dir), args.verify)
+    try:
+        groups, problems = collect(Path(args.run_dir), args.verify)
+    except KeyboardInterrupt:  # --verify evaluates for minutes; nothing is written yet
+        print("stopped by Ctrl-C before anything was written: run the same command again",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
     results, policies = Path(args.results), Path(args.policies)
     try:
         if problems:  # refused already: the records results/ holds only reported
@@ -219,6 +228,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {one_line(err)} (--results {results}, --policies {policies}: "
               "folders this user can write to)", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # each file is written whole (atomic), so a rerun finishes
+        print("stopped by Ctrl-C while writing: the files written are whole; run the same "
+              "command again to write the rest", file=sys.stderr)
+        return EXIT_INTERRUPTED
     if problems:
         print(f"submission refused; nothing was written ({len(problems)} problem(s)):",
               file=sys.stderr)

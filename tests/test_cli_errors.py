@@ -219,6 +219,31 @@ def test_ctrl_c_during_verify_exits_130_in_one_line(submitted, tiny_cards, tmp_p
     assert tree(tmp_path) == before
 
 
+def test_ctrl_c_during_submit_verify_exits_130_in_one_line(tiny_cards, tmp_path,
+                                                          monkeypatch):
+    monkeypatch.setenv("TACO_BENCH_CARDS", str(tiny_cards))
+    runs = tmp_path / "runs"
+    assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "full",
+                          "--seeds", "0", "--vector-mode", "sync", "--out", str(runs),
+                          "--set", "exploration_env_steps=400"]) == 0
+    before = tree(tmp_path)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "taco_bench.submit", str(runs), "--verify", "--results",
+         str(tmp_path / "results"), "--policies", str(tmp_path / "policies")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        first = process.stdout.readline()  # evaluating the record's policy now
+        process.send_signal(signal.SIGINT)
+        _, err = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert first.startswith("verifying ") and "result.json" in first
+    assert process.returncode == 130, err
+    assert err.strip().splitlines() == [
+        "stopped by Ctrl-C before anything was written: run the same command again"]
+    assert tree(tmp_path) == before
+
+
 # -- a method that fails during training ------------------------------------------------------
 FAULTY = '''
 from taco_bench.methods.mtsac import MTSAC

@@ -155,7 +155,7 @@ def test_a_ray_sweep_without_address_starts_its_own_cluster(tmp_path):
     out = tmp_path / "runs"
     command = sweep_cli(out, "random")
     command[command.index("local")] = "ray"
-    done = subprocess.run(command, capture_output=True, text=True, timeout=300,
+    done = subprocess.run(command, capture_output=True, text=True, timeout=180,
                           env={**os.environ, "RAY_ADDRESS": "127.0.0.1:1"})
     assert done.returncode == 0, done.stdout + done.stderr
     assert (run_dir(out, "random") / "result.json").exists()

@@ -224,3 +224,18 @@ def test_a_node_that_fails_fails_alone_and_its_dependents_are_skipped(tmp_path):
     outcome = execute(plan["transfer-mt10-paco-smoke-s0"], spec, failed)
     assert outcome["state"] == "skipped" and "transfer-mt10-sac-smoke-s0" in outcome["error"]
     assert not (tmp_path / "transfer-mt10").exists()
+
+
+def test_without_seeds_each_protocol_plans_its_own_count_and_the_plan_has_totals(capsys):
+    """transfer-mt10's 5 seeds stay 5 beside mtrl's 10 (the help says each its own)."""
+    spec = dict(methods=("paco",), protocols=("transfer-mt10", "mtrl-mt10"), seeds=None,
+                out="/tmp/x", budget="full")
+    plan = build_plan(SweepSpec(**spec))
+    transfers = [n for n in plan if n.protocol == "transfer-mt10" and n.method == "paco"]
+    mtrl = [n for n in plan if n.protocol == "mtrl-mt10"]
+    assert sorted(n.seeds for n in transfers) == [(s,) for s in range(5)]
+    assert sorted(n.seeds for n in mtrl) == [(s,) for s in range(10)]
+    assert sweep_main(["--methods", "paco", "--protocols", "transfer-mt10,mtrl", "--out",
+                       "/tmp/x", "--dry-run"]) == 0
+    # 10 x 20M (MTRL, 5 of them the sources) + 5 x 2 x 4 targets x 6M (paco and sac)
+    assert "20 node(s), 440.0M env steps in all" in capsys.readouterr().out

@@ -58,7 +58,7 @@ from taco_bench.sweep.engines import (
     run_slurm,
 )
 from taco_bench.sweep.execute import FINISHED, node_state
-from taco_bench.sweep.plan import SweepSpec, build_plan, describe, misfits
+from taco_bench.sweep.plan import SweepSpec, build_plan, describe, env_steps, misfits
 
 PROGRESS = "sweep.json"
 LOCK = ".sweep.lock"  # held (flock) by the sweep running in this --out
@@ -162,13 +162,10 @@ def _estimate(plan: list[dict[str, Any]], states: dict[str, str], budget: str) -
     speed = last_speed()
     if speed is None:
         return "unknown (no speed measured on this machine: python -m taco_bench.bench accel)"
-    steps = 0
-    for node in plan:
-        if states[node["name"]] == "finished":
-            continue
-        stage = load_protocol(node["protocol"]).budget(budget).train
-        steps += stage.total_env_steps * len(node["seeds"])
-    return f"{steps / speed / 3600:.1f} h of runs at {speed:.0f} env steps/s (bench accel)"
+    steps = sum(env_steps(_node(node), budget) for node in plan
+                if states[node["name"]] != "finished")
+    return (f"at most {steps / speed / 3600:.1f} h of runs at {speed:.0f} env steps/s "
+            "(bench accel)")
 
 
 def summary(outcomes: list[dict[str, Any]]) -> str:
@@ -209,11 +206,9 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         check_out(Path(args.out).resolve())
         methods, protocols = args.methods.split(","), args.protocols.split(",")
         protocols = [load_protocol(name).name for name in protocols]
-        seeds = args.seeds
-        if seeds is None:
-            seeds = list(range(max(load_protocol(p).seeds for p in protocols)))
+        seeds = None if args.seeds is None else tuple(args.seeds)  # None: each its own
         spec = SweepSpec(methods=tuple(methods), protocols=tuple(protocols),
-                         seeds=tuple(seeds), out=str(Path(args.out).resolve()),
+                         seeds=seeds, out=str(Path(args.out).resolve()),
                          budget=args.budget, stack=args.stack, device=args.device,
                          vector_mode=args.vector_mode, compile=args.compile,
                          log=parse_sinks(args.log), cpus_per_run=args.cpus_per_run,
@@ -229,6 +224,11 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         return EXIT_USAGE
     if args.dry_run:  # reads only: beside a running sweep too
         print(_describe(plan, spec), flush=True)
+        if args.engine != "local":
+            try:
+                engine_module(args.engine)
+            except EngineMissing as err:  # the plan is fine; its engine would refuse
+                print(f"note: {err}")
         return 0
     try:
         if args.engine != "local":  # a missing package refused before --out is touched
@@ -270,7 +270,8 @@ def node_states(plan: list[dict[str, Any]], spec: SweepSpec) -> dict[str, str]:
 
 def _describe(plan: list[dict[str, Any]], spec: SweepSpec) -> str:
     states = node_states(plan, spec)
-    return describe([_node(n) for n in plan], states, _estimate(plan, states, spec.budget))
+    return describe([_node(n) for n in plan], states, _estimate(plan, states, spec.budget),
+                    spec.budget)
 
 
 def _sweep(args: argparse.Namespace, spec: SweepSpec, plan: list[dict[str, Any]],

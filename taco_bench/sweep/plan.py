@@ -56,7 +56,7 @@ class SweepSpec:
 
     methods: tuple[str, ...]
     protocols: tuple[str, ...]
-    seeds: tuple[int, ...]
+    seeds: tuple[int, ...] | None  # None: each protocol's own count (0 to seeds-1)
     out: str
     budget: str = "full"
     stack: bool = False
@@ -71,9 +71,14 @@ class SweepSpec:
         return asdict(self)
 
 
-def _groups(spec: SweepSpec, method: str) -> list[tuple[int, ...]]:
-    stackable = spec.stack and len(spec.seeds) > 1 and get_method(method).load().stackable
-    return [tuple(spec.seeds)] if stackable else [(seed,) for seed in spec.seeds]
+def seeds_of(spec: SweepSpec, protocol: ProtocolCard) -> tuple[int, ...]:
+    """The seeds a protocol's cells run: the grid's, or the protocol's own count."""
+    return tuple(range(protocol.seeds)) if spec.seeds is None else tuple(spec.seeds)
+
+
+def _groups(spec: SweepSpec, method: str, seeds: tuple[int, ...]) -> list[tuple[int, ...]]:
+    stackable = spec.stack and len(seeds) > 1 and get_method(method).load().stackable
+    return [seeds] if stackable else [(seed,) for seed in seeds]
 
 
 def _resources(spec: SweepSpec, protocol: ProtocolCard, seeds: tuple[int, ...]
@@ -134,7 +139,7 @@ def build_plan(spec: SweepSpec) -> list[Node]:
             cls = entry.load()
             if check_fit(cls, protocol) is not None:
                 continue
-            for seeds in _groups(spec, method):
+            for seeds in _groups(spec, method, seeds_of(spec, protocol)):
                 cpus, gpus = _resources(spec, protocol, seeds)
                 needs: list[str] = []
                 if protocol.kind == "transfer":
@@ -154,7 +159,8 @@ def build_plan(spec: SweepSpec) -> list[Node]:
                     scratch = protocol.scratch_method
                     if entry.name != scratch:  # the baseline's own stacks that hold my seeds
                         needs += [add(_run_node(spec, scratch, protocol, group))
-                                  for group in _groups(spec, scratch)
+                                  for group in _groups(spec, scratch,
+                                                       seeds_of(spec, protocol))
                                   if set(group) & set(seeds)]
                 add(_run_node(spec, entry.name, protocol, seeds, tuple(needs)))
     return _ordered(list(nodes.values()))
@@ -197,9 +203,35 @@ def _ordered(nodes: list[Node]) -> list[Node]:
     return done
 
 
-def describe(plan: Sequence[Node], states: dict[str, str], estimate: str) -> str:
+def env_steps(node: Node, budget: str) -> int:
+    """The env steps a node trains at most: its stage's total a seed (a transfer: each
+    target's, which stops early once it reaches the threshold)."""
+    protocol = load_protocol(node.protocol)
+    stages = protocol.budget(budget)
+    if node.kind == "source":
+        return stages.source.total_env_steps * len(node.seeds)
+    if protocol.kind == "mtrl":
+        return stages.train.total_env_steps * len(node.seeds)
+    from taco_bench.cards.tasksets import load_task_set
+
+    targets = sum(len(load_task_set(pair.targets).tasks[:stages.max_targets])
+                  for pair in protocol.transfers)
+    return targets * stages.train.total_env_steps * len(node.seeds)
+
+
+def totals(plan: Sequence[Node], states: dict[str, str], budget: str) -> str:
+    """The plan's env steps, all and still to run (transfer targets at their cap)."""
+    every = sum(env_steps(node, budget) for node in plan)
+    left = sum(env_steps(node, budget) for node in plan
+               if states.get(node.name) != "finished")
+    return (f"{every / 1e6:,.1f}M env steps in all, {left / 1e6:,.1f}M still to run "
+            "(transfer targets counted at their cap)")
+
+
+def describe(plan: Sequence[Node], states: dict[str, str], estimate: str,
+             budget: str = "full") -> str:
     """The plan as a person reads it, before anything runs."""
-    lines = [f"{len(plan)} node(s); estimate: {estimate}"]
+    lines = [f"{len(plan)} node(s), {totals(plan, states, budget)}; estimate: {estimate}"]
     for node in plan:
         needs = f" after {', '.join(node.needs)}" if node.needs else ""
         lines.append(f"  {node.name}: {node.kind} {node.method} on {node.protocol}, seeds "

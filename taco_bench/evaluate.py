@@ -95,17 +95,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--method", help="method name (see --list)")
     parser.add_argument("--protocol", help="protocol name or alias (see --list)")
     parser.add_argument("--budget", default=FULL_BUDGET, choices=BUDGETS,
-                        help="full: the paper's budget; smoke: every stage at a tiny size")
+                        help="full (the default): the paper's budget, e.g. 20M env steps for "
+                        "MTRL, hours to days; smoke: every stage at a tiny size, a minute or "
+                        "two on a CPU")
     parser.add_argument("--seeds", type=parse_seeds, default=None,
                         help="e.g. 0,1,2 or 0-9 (default: the protocol's seed count for "
                         "--budget full, seed 0 for smoke)")
     parser.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
-                        help="torch device; auto takes cuda when available")
-    parser.add_argument("--out", default="runs", help="folder for run directories")
+                        help="torch device; auto (the default) takes cuda when available")
+    parser.add_argument("--out", default="runs",
+                        help="folder for run directories (default: runs, in the current "
+                        "folder)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="KEY=VALUE",
                         help="override a card value (method hyper-parameter or stage field), "
-                        "e.g. --set batch_size=256 --set num_envs=1; repeatable")
+                        "e.g. --set batch_size=256 --set num_envs=1; repeatable (default: "
+                        "none, the cards as they are)")
     parser.add_argument("--resume", metavar="RUN_DIR", default=None,
                         help="continue a run that was stopped, from its last checkpoint")
     parser.add_argument("--restart", action="store_true",
@@ -113,9 +118,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "checkpoint (else that is an error, so no compute is redone unasked)")
     parser.add_argument("--source", metavar="RUN_DIR", default=None,
                         help="transfer: the MTRL run whose best policy to transfer from "
-                        "(default: the method's own source run, trained first if absent)")
+                        "(default: the method's own source run, trained first if absent; "
+                        "where an MTRL protocol trains that very stage, e.g. mtrl-mt10 for "
+                        "MT10, its run)")
     parser.add_argument("--vector-mode", default="async", choices=["async", "sync"],
-                        help="async: one subprocess per env (default); sync: in-process")
+                        help="async (the default): one subprocess per env; sync: in-process")
     parser.add_argument("--compile", nargs="?", const="auto", default=None,
                         choices=COMPILE_MODES, metavar="MODE",
                         help="compile each update with torch.compile (speed only: the record "
@@ -123,12 +130,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "(the default) is reduce-overhead, i.e. CUDA graphs, on CUDA")
     parser.add_argument("--stack", action="store_true",
                         help="train the --seeds together, as one batched update (speed only: "
-                        "each seed writes the files and record of a lone run of it)")
+                        "each seed writes the files and record of a lone run of it; default: "
+                        "each seed on its own, one after the other)")
     parser.add_argument("--log", action="append", default=[], metavar="SINK[,SINK]",
                         help="also log every metrics line to tensorboard and/or wandb (offline "
                         "unless WANDB_MODE says otherwise), beside metrics.jsonl; extras: pip "
                         "install 'taco-bench[tensorboard]' / '[wandb]'; a resumed run keeps "
-                        "its sinks")
+                        "its sinks; default: metrics.jsonl only)")
     parser.add_argument("--list", action="store_true", help="list methods and protocols")
     return parser
 

@@ -30,6 +30,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from taco_bench import stats
+from taco_bench.cards.files import UnknownNameError
+from taco_bench.cards.protocols import load_protocol
 from taco_bench.export import EXIT_OS, EXIT_USAGE, os_error_line, output_problem
 from taco_bench.metrics import relative_transfer_cost
 from taco_bench.results import RESULT_FILE, ResultError, read_record
@@ -90,7 +92,9 @@ def _panels(count: int):
 def plot_success_curves(records: list[tuple[Path, dict]], out: Path) -> Path | None:
     panels: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     for _, record in records:
-        protocol, method = record["protocol"]["name"], record["method"]["name"]
+        method = record["method"]["name"]
+        # one panel a protocol and budget: a smoke curve never shares a full one's axes
+        protocol = f"{record['protocol']['name']} ({record['budget']} budget)"
         if record["kind"] == "mtrl":
             curve = [(p["env_steps"], float(np.mean(list(p["success"].values()))))
                      for p in record["curve"]]
@@ -107,7 +111,8 @@ def plot_success_curves(records: list[tuple[Path, dict]], out: Path) -> Path | N
     for ax, (title, methods) in zip(axes, sorted(panels.items())):
         for method, curves in sorted(methods.items()):
             xs, mean, low, high = mean_band(curves, rng)
-            ax.plot(xs, mean, label=f"{method} ({len(curves)} seeds)")
+            seeds = f"{len(curves)} seed{'' if len(curves) == 1 else 's'}"
+            ax.plot(xs, mean, label=f"{method} ({seeds})")
             ax.fill_between(xs, low, high, alpha=0.25)
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("env steps")
@@ -146,8 +151,14 @@ def plot_transfer_cost(records: list[tuple[Path, dict]], out: Path) -> Path | No
         positions = np.arange(len(labels)) + j * width
         ax.bar(positions, shown, width, label=method)
         for x, v in zip(positions, values):
-            if not np.isfinite(v):  # n/a or inf: neither, or only scratch, reached it
-                ax.annotate("inf" if np.isinf(v) else "n/a", (x, 0.02), ha="center", fontsize=7)
+            if not np.isfinite(v):  # inf: only scratch reached it; nan: neither did
+                ax.annotate("only SAC-scratch\nreached it" if np.isinf(v) else
+                            "neither\nreached it", (x, 0.02), ha="center", fontsize=6)
+    if not any(np.isfinite(v) for _, _, v in bars):
+        ax.text(0.5, 0.6, "No transfer cost to draw: no target was reached by both the method "
+                "and SAC-scratch\n(the cost needs both runs to reach the success threshold; "
+                "smoke budgets are far too short to)", transform=ax.transAxes, ha="center",
+                va="center", fontsize=8, wrap=True)
     ax.axhline(1.0, color="black", linewidth=1, linestyle="--", label="SAC-scratch = 1")
     ax.set_xticks(np.arange(len(labels)) + 0.4 - width / 2, labels, fontsize=7)
     ax.set_ylabel("relative transfer cost (lower is better)")
@@ -185,15 +196,17 @@ def plot_w_pca(records: list[tuple[Path, dict]], out: Path) -> Path | None:
     fig, axes = _panels(min(len(unique), 6))
     for ax, (title, (w, tasks)) in zip(axes, sorted(unique.items())):
         centred = w - w.mean(axis=0)
-        _, _, vt = np.linalg.svd(centred, full_matrices=False)
+        _, singular, vt = np.linalg.svd(centred, full_matrices=False)
+        total = float((singular ** 2).sum())
+        share = [float(v ** 2) / total if total > 0 else 0.0 for v in singular[:2]] + [0.0]
         points = centred @ vt[:2].T if vt.shape[0] >= 2 else np.c_[centred @ vt[:1].T,
                                                                    np.zeros(len(w))]
         ax.scatter(points[:, 0], points[:, 1])
         for (x, y), task in zip(points, tasks):
             ax.annotate(task, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
         ax.set_title(f"PCA of w_tau: {title}", fontsize=9)
-        ax.set_xlabel("PC 1")
-        ax.set_ylabel("PC 2")
+        ax.set_xlabel(f"PC 1 ({share[0]:.0%} of the variance of w)")
+        ax.set_ylabel(f"PC 2 ({share[1]:.0%})")
     return _save(fig, out / "w_pca.png")
 
 
@@ -230,7 +243,9 @@ def draw_aggregate(title: str, result: stats.Aggregates, path: Path, score: str 
     profile.legend(fontsize=7)
     _pair_panel(axes[1, 1], result)
     columns = score.rsplit(" ", 1)[-1]  # "task" or "target"
-    fig.suptitle(f"{title}: {score} over {len(result.tasks)} {columns}s; (n): runs of a method",
+    count = len(result.tasks)
+    fig.suptitle(f"{title}: {score} over {count} {columns}{'' if count == 1 else 's'}; (n): "
+                 "runs of a method",
                  fontsize=10)
     return _save(fig, path, {stats.DIGEST_KEY: stats.digest(result)})
 
@@ -262,8 +277,14 @@ def plot_aggregates(records: list[tuple[Path, dict]], out: Path) -> list[Path]:
     score matrix is named and left out, the others are still drawn."""
     paths = []
     for protocol, found in records_by_protocol(records).items():
+        # a transfer's pairs: each method against SAC-scratch, the method first
         try:
-            result = stats.aggregate(*stats.score_matrices(found))
+            card = load_protocol(protocol)
+            reference = card.scratch_method if card.kind == "transfer" else None
+        except UnknownNameError:  # a protocol this install has no card for: every pair
+            reference = None
+        try:
+            result = stats.aggregate(*stats.score_matrices(found), reference=reference)
         except stats.StatsError as err:
             print(f"aggregates: {err}", file=sys.stderr)
             continue

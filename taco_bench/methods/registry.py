@@ -4,6 +4,11 @@ Plugins register a class in the ``taco_bench.methods`` entry-point group; a
 plugin's name is namespaced by its top-level package (``mypkg:mymethod``) so it
 can never shadow a reference method. A plugin that fails to import is skipped
 with a warning naming it, and ``TACO_BENCH_NO_PLUGINS=1`` turns plugins off.
+
+A class written against the 0.1 contract (duck-typed: every required member, no
+``Method`` base) is still accepted in 0.2.x, with ``Method``'s defaults for the
+optional members and one :class:`MethodContractDeprecation` warning saying what to
+change; from :data:`DUCK_TYPED_REFUSED_FROM` on it is refused (CHANGELOG.md).
 """
 
 from __future__ import annotations
@@ -11,13 +16,14 @@ from __future__ import annotations
 import importlib
 import os
 import re
+import sys
 import warnings
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.methods import MethodCard, load_method_card, plugin_card
-from taco_bench.methods.base import Method, contract_problems
+from taco_bench.methods.base import CONTRACT, Method, contract_problems
 
 ENTRY_POINT_GROUP = "taco_bench.methods"
 
@@ -47,6 +53,21 @@ class PluginWarning(UserWarning):
     """A method plugin could not be loaded; it is skipped."""
 
 
+class MethodContractDeprecation(DeprecationWarning):
+    """A method class meets the contract by duck typing, which a later version refuses."""
+
+
+# The 0.1 contract was duck-typed; 0.2.0 made Method the base every method subclasses,
+# and accepts a duck-typed class for one minor version (tests/test_release.py fails
+# once the package reaches this version with the adapter still here).
+DUCK_TYPED_REFUSED_FROM = "0.3.0"
+# Python hides a DeprecationWarning not raised in __main__, so a plugin's author running
+# `python -m taco_bench.evaluate` would never see this one: shown once, unless the user
+# set warning filters of their own (-W, PYTHONWARNINGS).
+if not sys.warnoptions:
+    warnings.filterwarnings("default", category=MethodContractDeprecation)
+
+
 @dataclass(frozen=True)
 class MethodEntry:
     name: str
@@ -71,17 +92,88 @@ class MethodEntry:
 def load_method_class(name: str, target: str) -> type[Method]:
     """The class at ``target`` ("module:Class"), checked against the method contract."""
     module_name, _, attr = target.partition(":")
-    cls = getattr(importlib.import_module(module_name), attr)
+    cls = original = getattr(importlib.import_module(module_name), attr)
+    if isinstance(original, type) and not issubclass(original, Method):
+        cls = _adopt_duck_typed(name, target, original)
     problems = contract_problems(cls)
     if not problems and cls.name != name:
         problems = [f"its name is '{cls.name}' but it is registered as '{name}' (records and "
                     "the leaderboard name a method by its registered name)"]
+    if problems and cls is not original and hasattr(original, "start_transfer"):
+        problems.append("the 0.1 contract's start_transfer(source_state, mode) is now the "
+                        "classmethod from_source(config, spec, source, device, seed)")
     if problems:
         raise MethodContractError(
             f"method '{name}' ({target}) does not meet the method contract: "
             + "; ".join(problems)
             + " (the contract: taco_bench/methods/base.py and SUBMITTING.md)")
+    if cls is not original and original not in _WARNED:
+        _WARNED.add(original)
+        warnings.warn(
+            f"method '{name}' ({target}): {original.__name__} does not subclass "
+            "taco_bench.methods.base.Method, as the method contract asks since taco-bench "
+            "0.2.0; it runs with Method's defaults for the optional hooks it lacks, and "
+            f"taco-bench {DUCK_TYPED_REFUSED_FROM} will refuse it. To change: 'from "
+            f"taco_bench.methods.base import Method' and 'class {original.__name__}(Method):' "
+            "(CHANGELOG.md, 0.2.0)",
+            MethodContractDeprecation, stacklevel=2)
     return cls
+
+
+def duck_typed_missing(cls: type) -> list[str]:
+    """The required members of the contract that a class not subclassing Method lacks."""
+    missing = []
+    for member in CONTRACT:
+        if not member.required or member.kind == "attribute":  # set by __init__: unseen here
+            continue
+        if member.name == "__init__":
+            if cls.__init__ is object.__init__:
+                missing.append("__init__(config, spec, device, seed)")
+        elif not hasattr(cls, member.name):
+            missing.append(f"{member.name}()" if member.kind in ("method", "classmethod")
+                           else member.name)
+    return missing
+
+
+# duck-typed class -> its Method subclass, and the classes warned of (once a process)
+_ADOPTED: dict[type, type[Method]] = {}
+_WARNED: set[type] = set()
+
+
+def _adopt_duck_typed(name: str, target: str, cls: type) -> type[Method]:
+    """A Method subclass of a class written against the 0.1 (duck-typed) contract.
+
+    Its own members come first in the MRO, ``Method`` supplies the defaults of the
+    optional hooks the 0.1 contract did not have (policy_state, compile_update, ...).
+    A class lacking a required member is refused with the members it lacks.
+    """
+    if cls in _ADOPTED:
+        return _ADOPTED[cls]
+    missing = duck_typed_missing(cls)
+    if missing:
+        raise MethodContractError(
+            f"method '{name}' ({target}) does not meet the method contract: {cls.__name__} "
+            f"does not subclass taco_bench.methods.base.Method and lacks {', '.join(missing)} "
+            "(the contract: taco_bench/methods/base.py and SUBMITTING.md)")
+    try:
+        adopted = type(Method)(cls.__name__, (cls, _DuckTypedBase), {
+            "__doc__": cls.__doc__, "__module__": cls.__module__,
+            "__qualname__": cls.__qualname__})
+    except TypeError as err:  # a metaclass or layout that cannot sit beside Method's
+        raise MethodContractError(
+            f"method '{name}' ({target}): {cls.__name__} does not subclass "
+            f"taco_bench.methods.base.Method and cannot be adapted to it ({err}); "
+            "subclass Method") from None
+    _ADOPTED[cls] = adopted
+    return adopted
+
+
+class _DuckTypedBase(Method):
+    """Between an adopted duck-typed class and Method: its __init__ owes Method nothing
+    (it never called Method.__init__), so a bare super().__init__() in it stays harmless."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        pass
 
 
 # A method's name becomes a folder name (run folders, results/, policies): letters,

@@ -181,16 +181,21 @@ def plot_w_pca(records: list[tuple[Path, dict]], out: Path) -> Path | None:
         if record["kind"] == "mtrl":
             w = _w_of(run_dir)
             if w is not None:
-                runs.append((f"{record['method']['name']} {record['protocol']['name']} "
+                runs.append((run_dir, f"{record['method']['name']} {record['protocol']['name']} "
                              f"seed {record['seed']}", w, record["env"]["tasks"]))
         else:
             for target in record["targets"]:
                 source = target.get("source_run")
                 w = _w_of(Path(source["dir"])) if source else None
                 if w is not None:
-                    runs.append((f"{record['method']['name']} source {source['task_set']} "
-                                 f"seed {record['seed']}", w, source["tasks"]))
-    unique = {title: (w, tasks) for title, w, tasks in runs}
+                    runs.append((Path(source["dir"]), f"{record['method']['name']} source "
+                                 f"{source['task_set']} seed {record['seed']}", w,
+                                 source["tasks"]))
+    # one panel a run: a transfer's source may be an MTRL record's own run (cards/twins.py)
+    by_run: dict[Path, tuple] = {}
+    for folder, title, w, tasks in runs:
+        by_run.setdefault(folder.resolve(), (title, w, tasks))
+    unique = {title: (w, tasks) for title, w, tasks in by_run.values()}
     if not unique:
         return None
     fig, axes = _panels(min(len(unique), 6))

@@ -17,14 +17,20 @@ import json
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from taco_bench.atomic import atomic_write_text
 from taco_bench.cards.tasksets import metaworld_task_names
+from taco_bench.results import RESULT_FILE, ResultError, read_record
 from taco_bench.runner.metrics_log import METRICS as METRICS_FILE
 from taco_bench.runner.metrics_log import read_metrics
 from taco_bench.runner.scalars import header_of, line_scalars, line_step
 
-COLUMNS = ("run", "method", "protocol", "seed", "env_steps", "task", "metric", "value")
+COLUMNS = ("run", "method", "protocol", "budget", "overrides", "seed", "env_steps", "task",
+           "metric", "value")
+# A transfer target's outcome, from its run's result.json, as rows of its stage: the
+# protocol's alpha is the mean of transfer/reached over seeds.
+TARGET_FIELDS = ("n", "reached", "transfer_cost", "relative_transfer_cost", "final_success")
 
 
 EXIT_USAGE = 2  # the command line or the files it names are not what it needs
@@ -99,13 +105,38 @@ def tidy_rows(path: Path, run: str) -> Iterator[tuple]:
         raise ValueError(f"{path}: no header line, so not a taco-bench metrics file")
     method = header.get("method", {}).get("name", "")
     protocol = header.get("protocol", {}).get("name", "")
+    budget = header.get("budget", "")
+    overrides = json.dumps(header.get("overrides") or {}, sort_keys=True)
     seed = header.get("seed", "")
     step = 0
     for line in lines:
         step = line_step(line, step)
         for metric, value in line_scalars(line).items():
             task, name = split_task(metric, tasks)
-            yield (run, method, protocol, seed, step, task, name, value)
+            yield (run, method, protocol, budget, overrides, seed, step, task, name, value)
+    for field, value in _target_outcome(path).items():
+        yield (run, method, protocol, budget, overrides, seed, step, path.parent.name,
+               f"transfer/{field}", value)
+
+
+def _target_outcome(path: Path) -> dict[str, Any]:
+    """A transfer target stage's outcome from its run's record (n, reached, the costs;
+    empty where the stage is no target of a finished transfer run). Absent numbers
+    (n/a: not reached) are left empty, not zero."""
+    record_path = path.parent.parent / RESULT_FILE
+    if not record_path.exists():
+        return {}
+    try:
+        record = read_record(record_path)
+    except ResultError as err:
+        raise ValueError(str(err)) from None
+    if record["kind"] != "transfer":
+        return {}
+    target = next((t for t in record["targets"] if t["task"] == path.parent.name), None)
+    if target is None:
+        return {}
+    return {field: "" if target.get(field) is None else float(target[field])
+            for field in TARGET_FIELDS}
 
 
 def export_csv(roots: list[Path]) -> tuple[str, int, int]:

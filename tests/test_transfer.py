@@ -110,3 +110,27 @@ def test_the_scratch_baseline_a_transfer_ran_is_reported_not_rerun(tmp_path, cap
     assert (run_dir / "result.json").read_bytes() == saved
     assert main(["--method", "sac", *common]) == 3
     assert "already holds a run" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_csv_export_carries_budget_overrides_and_each_targets_outcome(smoke_runs, tmp_path):
+    import csv
+
+    from taco_bench.export import main as export_main
+
+    smoke_runs.get("taco", "transfer-mt10")
+    run = smoke_runs.out / "transfer-mt10" / "taco" / "smoke" / "seed-0"
+    record = json.loads((run / "result.json").read_text())
+    table = tmp_path / "t.csv"
+    assert export_main([str(run), "--csv", str(table)]) == 0
+    with open(table, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert {(r["budget"], r["overrides"]) for r in rows} == {("smoke", "{}")}
+    for target in record["targets"]:
+        mine = {r["metric"]: r["value"] for r in rows
+                if r["task"] == target["task"] and r["metric"].startswith("transfer/")}
+        assert mine["transfer/reached"] == str(float(target["reached"]))
+        assert mine["transfer/n"] == ("" if target["n"] is None else str(float(target["n"])))
+        assert set(mine) == {f"transfer/{k}" for k in ("n", "reached", "transfer_cost",
+                                                        "relative_transfer_cost",
+                                                        "final_success")}

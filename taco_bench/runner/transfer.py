@@ -24,7 +24,7 @@ from taco_bench.metrics import seed_transfer_costs
 from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.seeding import derive_seeds
 from taco_bench.runner.sources import SourcePolicy
-from taco_bench.runner.stages import Context, StageJob, evaluate_only, index_kwargs, train
+from taco_bench.runner.stages import Context, StageJob, evaluate_only, index_kwargs, say, train
 
 
 def _target_agent(ctx: Context, card: MethodCard, task: str, source: SourcePolicy | None,
@@ -51,7 +51,12 @@ def run_transfer(ctxs: Sequence[Context], sources: Sequence[Mapping[str, SourceP
     targets: list[list[dict[str, Any]]] = [[] for _ in ctxs]
     walls = [0.0 for _ in ctxs]
     for pair in protocol.transfers:
-        for task in load_task_set(pair.targets).tasks[: budget.max_targets]:
+        every = load_task_set(pair.targets).tasks
+        if len(every) > len(every[: budget.max_targets]):  # said: the record has fewer
+            say(f"{protocol.name} {first.request.budget} budget: {budget.max_targets} of "
+                f"the {len(every)} targets of {pair.source} -> {pair.targets} "
+                f"(max_targets = {budget.max_targets}; the full budget runs all)")
+        for task in every[: budget.max_targets]:
             pair_sources = [mine.get(pair.source) for mine in sources]
             agents = [_target_agent(ctx, card, task, source,
                                     derive_seeds(ctx.request.seed, stage.num_envs).method)

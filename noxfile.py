@@ -97,3 +97,65 @@ def bench(session: nox.Session) -> None:
     install_project(session, "test")
     session.run("pytest", "-m", "benchmark", "--benchmark-only", "tests/test_benchmarks.py")
     session.run("python", "-m", "taco_bench.bench", *(session.posargs or ["env", "update"]))
+
+
+@nox.session(default=False)
+def build(session: nox.Session) -> None:
+    """Release check: the sdist and the wheel (built from the sdist), `twine check`, and
+    the wheel alone installed in a fresh venv outside the repository, run from there."""
+    import tempfile
+    from pathlib import Path
+
+    session.install(*nox.project.dependency_groups(PYPROJECT, "release"))
+    dist = Path(session.create_tmp()) / "dist"
+    for old in dist.glob("taco_bench-*"):
+        old.unlink()
+    # build makes the sdist, then the wheel from that sdist (not from the tree), so a file
+    # the sdist lacks fails here; uv (build[uv]) makes its isolated build env.
+    session.run("python", "-m", "build", "--installer", "uv", "--outdir", str(dist))
+    wheels, sdists = list(dist.glob("taco_bench-*.whl")), list(dist.glob("taco_bench-*.tar.gz"))
+    if len(wheels) != 1 or len(sdists) != 1:
+        session.error(f"expected one wheel and one sdist in {dist}, found "
+                      f"{[p.name for p in dist.iterdir()]}")
+    session.run("twine", "check", "--strict", str(wheels[0]), str(sdists[0]))
+
+    with tempfile.TemporaryDirectory(prefix="taco-bench-release-") as tmp:
+        where = Path(tmp)
+        python = where / "venv" / "bin" / "python"
+        # the session's Python (uv takes the interpreter that venv was made from)
+        session.run("uv", "venv", "--quiet", "--python", str(Path(session.bin) / "python"),
+                    str(python.parent.parent))
+        # the torch the other sessions install (TACO_BENCH_TORCH; uv finds pip's
+        # find-links through UV_FIND_LINKS above), hard-linked from uv's cache, then the
+        # wheel alone. Without the bytecode compile set above: this venv runs three
+        # processes once, and compiling all of torch and its neighbours up front took
+        # 100 of the session's 170 s (the first import writes what they use).
+        quick = {"UV_COMPILE_BYTECODE": None}
+        session.run("uv", "pip", "install", "--quiet", "--python", str(python),
+                    *TORCH.split(), env=quick)
+        session.run("uv", "pip", "install", "--quiet", "--python", str(python),
+                    str(wheels[0]), env=quick)
+        # nothing of the checkout may leak in: no cards override, no PYTHONPATH, and a
+        # working directory outside the repository
+        env = {"TACO_BENCH_CARDS": None, "PYTHONPATH": None, "VIRTUAL_ENV": None}
+        with session.chdir(where):
+            session.run(str(python), "-c", (
+                "import pathlib, sys, torch, taco_bench; from taco_bench.cards.files import "
+                "cards_root; here = pathlib.Path(taco_bench.__file__).resolve(); "
+                f"venv = pathlib.Path({str(python.parent.parent)!r}).resolve(); "
+                "ok = here.is_relative_to(venv) and cards_root().name == '_cards'; "
+                "print('taco_bench', taco_bench.__version__, 'from', here.parent, 'cards', "
+                "cards_root(), 'torch', torch.__version__); "
+                "sys.exit(0 if ok else 'not the installed wheel')"),
+                env=env, external=True)
+            session.run(str(python), "-m", "taco_bench.evaluate", "--list",
+                        env=env, external=True)
+            out = where / "runs"
+            session.run(str(python), "-m", "taco_bench.evaluate", "--method", "random",
+                        "--protocol", "mtrl", "--budget", "smoke", "--vector-mode", "sync",
+                        "--out", str(out), env=env, external=True)
+            records = list(out.rglob("result.json"))
+            if not records:
+                session.error(f"the smoke run wrote no result.json under {out}")
+            session.log(f"smoke record: {records[0].relative_to(where)}")
+

@@ -16,6 +16,8 @@ resume without a step twice:
   repeats itself) are not logged twice, and a row W&B lost to a kill comes again.
 
 Both are optional extras: ``pip install taco-bench[tensorboard]`` / ``[wandb]``.
+A new sink is one class with the three methods of :class:`Sink` (built from its stage
+folder) and one entry in :data:`SINKS`, as SB3's output formats are.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ import secrets
 import shlex
 import string
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -38,7 +42,6 @@ from taco_bench.runner.scalars import (
     line_step,
 )
 
-SINKS = ("tensorboard", "wandb")
 TENSORBOARD_DIR = "tensorboard"
 WANDB_DIR = "wandb"
 WANDB_STATE = "wandb-state.json"
@@ -58,25 +61,32 @@ class Sink(Protocol):
     def close(self) -> None: ...
 
 
+@dataclass(frozen=True)
+class SinkKind:
+    """What ``--log NAME`` makes: the sink of a stage folder, and the package it needs
+    (checked before any run starts) with the extra that installs it."""
+
+    make: Callable[[Path], Sink]
+    module: str
+    extra: str
+
+
 def check_sinks(names: tuple[str, ...]) -> None:
     """Fail before any run starts if a sink is unknown or its package is missing."""
     for name in names:
         if name not in SINKS:
             raise SinkError(f"unknown --log sink {name!r}; the sinks are: {', '.join(SINKS)}")
-        module = "torch.utils.tensorboard" if name == "tensorboard" else "wandb"
+        kind = SINKS[name]
         try:
-            __import__(module)
+            __import__(kind.module)
         except ImportError as err:
             raise SinkError(f"--log {name} needs the {name} package ({err}); install it with "
-                            f"pip install 'taco-bench[{name}]'") from None
+                            f"pip install 'taco-bench[{kind.extra}]'") from None
 
 
 def make_sinks(names: tuple[str, ...], stage_dir: Path) -> list[Sink]:
     check_sinks(names)
-    made: list[Sink] = []
-    for name in names:
-        made.append(TensorBoardSink(stage_dir) if name == "tensorboard" else WandbSink(stage_dir))
-    return made
+    return [SINKS[name].make(stage_dir) for name in names]
 
 
 def run_name(stage_dir: Path, header: dict[str, Any]) -> str:
@@ -190,3 +200,10 @@ class WandbSink:
     def close(self) -> None:
         if self.run is not None:
             self.run.finish()
+
+
+# The sinks by their --log name.
+SINKS: dict[str, SinkKind] = {
+    "tensorboard": SinkKind(TensorBoardSink, "torch.utils.tensorboard", "tensorboard"),
+    "wandb": SinkKind(WandbSink, "wandb", "wandb"),
+}

@@ -159,3 +159,16 @@ def build(session: nox.Session) -> None:
                 session.error(f"the smoke run wrote no result.json under {out}")
             session.log(f"smoke record: {records[0].relative_to(where)}")
 
+
+
+@nox.session(default=False)
+def docs(session: nox.Session) -> None:
+    """The docs site: `mkdocs build --strict` (docs/gen_pages.py writes the card pages and
+    the figures of a smoke run first), then docs/check_site.py: every internal link, and
+    every page opened in headless Chromium. Needs the system's chromium (Debian:
+    `apt-get install -y chromium`); TACO_BENCH_DOCS_NO_BROWSER=1 skips the browser part."""
+    install_project(session, "docs")
+    # Material prints a banner about MkDocs 2 at every build: not a warning of this site
+    env = {"NO_MKDOCS_2_WARNING": "1"}
+    session.run("mkdocs", "build", "--strict", env=env)
+    session.run("python", "docs/check_site.py", *session.posargs, env=env)

@@ -160,7 +160,6 @@ def build(session: nox.Session) -> None:
             session.log(f"smoke record: {records[0].relative_to(where)}")
 
 
-
 @nox.session(default=False)
 def docs(session: nox.Session) -> None:
     """The docs site: `mkdocs build --strict` (docs/gen_pages.py writes the card pages and

@@ -38,7 +38,7 @@ KINDS = (
     ("index.html", "h1", "taco-bench"),
     ("getting-started/index.html", "pre", "python -m taco_bench.evaluate"),
     ("environments/index.html", "article", "TaCoBench/MT10-v0"),
-    ("protocols/transfer-3to1/index.html", "table", "full.train.total_env_steps"),
+    ("protocols/transfer-3to1/index.html", "table", "total_env_steps"),
     ("methods/paco/index.html", "table", "num_param_sets"),
     ("running/index.html", "article", "--engine slurm"),
     ("submitting/index.html", "h1", "Submitting a method"),

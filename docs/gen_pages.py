@@ -114,56 +114,66 @@ def toml_lines(path: Path) -> dict[tuple, tuple[int, str]]:
 
 
 def protocol_rows(card: Any, path: Path) -> list[str]:
-    """Every value of a protocol card: its key, value, source and meaning."""
+    """Every value of a protocol card, a table per part: key, value, source, meaning."""
     from taco_bench.cards.protocols import Budget, ProtocolCard, Stage, TransferPair
     from taco_bench.methods.fidelity import _value
 
     lines = toml_lines(path)
-    relative = path.relative_to(REPO) if path.is_relative_to(REPO) else path
 
     def source(key: tuple, cls: type, field: str) -> str:
         if key in lines:
             number, comment = lines[key]
-            return f"`{relative}:{number}`" + (f" ({comment})" if comment else "")
-        return f"default of `{cls.__name__}.{field}` (`taco_bench/cards/protocols.py`)"
+            return f"line {number}" + (f" ({comment})" if comment else "")
+        return f"default (`{cls.__name__}.{field}`)"
 
     def helptext(cls: type, field: str) -> str:
         return next(f.metadata.get("help", "") for f in dataclasses.fields(cls)
                     if f.name == field)
 
-    rows = ["| value | ours | source | what it is |", "|---|---|---|---|"]
+    out: list[str] = []
+
+    def table(title: str) -> None:
+        out.extend(["", f"### {title}", "", "| value | ours | source | what it is |",
+                    "|---|---|---|---|"])
 
     def row(name: str, value: Any, key: tuple, cls: type, field: str) -> None:
         shown = f"{value:_}" if isinstance(value, int) and not isinstance(value, bool) \
             else _value(value)  # 6_000_000, as the cards write it
-        rows.append(f"| `{name}` | {_cell(shown)} | {_cell(source(key, cls, field))} | "
-                    f"{_cell(helptext(cls, field))} |")
+        out.append(f"| `{name}` | {_cell(shown)} | {_cell(source(key, cls, field))} | "
+                   f"{_cell(helptext(cls, field))} |")
 
+    table("The card")
     for field in dataclasses.fields(ProtocolCard):
         value = getattr(card, field.name)
         if field.name in ("full", "smoke", "notes", "transfers"):
             continue
         row(field.name, list(value) if isinstance(value, tuple) else value,
             (field.name,), ProtocolCard, field.name)
-    for i, pair in enumerate(card.transfers):
-        for field in dataclasses.fields(TransferPair):
-            row(f"transfers[{i}].{field.name}", getattr(pair, field.name),
-                ("transfers", i, field.name), TransferPair, field.name)
+    if card.transfers:
+        table("Transfers (`[[transfers]]`)")
+        for i, pair in enumerate(card.transfers):
+            for field in dataclasses.fields(TransferPair):
+                row(f"[{i}].{field.name}", getattr(pair, field.name),
+                    ("transfers", i, field.name), TransferPair, field.name)
     for budget_name in ("full", "smoke"):
         budget = getattr(card, budget_name)
+        if card.kind == "transfer":
+            table(f"The {budget_name} budget (`[{budget_name}]`)")
+            row("max_targets", budget.max_targets, (budget_name, "max_targets"), Budget,
+                "max_targets")
         for field in dataclasses.fields(Budget):
-            value = getattr(budget, field.name)
-            if isinstance(value, Stage):
-                for stage_field in dataclasses.fields(Stage):
-                    stage_value = getattr(value, stage_field.name)
-                    if stage_field.name == "method_overrides":
-                        stage_value = dict(stage_value)
-                    row(f"{budget_name}.{field.name}.{stage_field.name}", stage_value,
-                        (budget_name, field.name, stage_field.name), Stage, stage_field.name)
-            elif value is not None or card.kind == "transfer":
-                row(f"{budget_name}.{field.name}", value, (budget_name, field.name),
-                    Budget, field.name)
-    return rows
+            stage = getattr(budget, field.name)
+            if not isinstance(stage, Stage):
+                continue
+            table(f"The {budget_name} budget, {field.name} stage (`[{budget_name}.{field.name}]`)"
+                  f": {helptext(Budget, field.name)}")
+            for stage_field in dataclasses.fields(Stage):
+                value = getattr(stage, stage_field.name)
+                if stage_field.name == "method_overrides":
+                    value = dict(value)
+                row(stage_field.name, value, (budget_name, field.name, stage_field.name),
+                    Stage, stage_field.name)
+    return out
 
 
 def protocol_page(name: str) -> str:
@@ -189,8 +199,9 @@ def protocol_page(name: str) -> str:
     if card.notes.strip():
         lines += ["## Choices the paper leaves open", "", card.notes.strip(), ""]
     lines += ["## Every value and where it comes from", "",
-              "A source is the card file and line, or, for a value the card leaves out, the "
-              "schema's default. `full` is the paper's budget; `smoke` runs every stage at a "
+              f"A source is the line of `protocols/{name}.toml` that sets the value, or, for a "
+              "value the card leaves out, the schema's default (`taco_bench/cards/protocols.py`"
+              "). `full` is the paper's budget; `smoke` runs every stage at a "
               "tiny size (CI, and a plugin's first check).", "",
               *protocol_rows(card, path), ""]
     lines += ["Run it:", "", "```bash",
@@ -324,12 +335,16 @@ def smoke_run() -> Path:
     shutil.rmtree(SMOKE_CACHE, ignore_errors=True)
     SMOKE_CACHE.mkdir(parents=True)
     print("docs/gen_pages.py: making the smoke run behind the figures "
-          f"(python {' '.join(SMOKE_COMMAND)}; 1-3 minutes, kept in {SMOKE_CACHE})",
+          f"(python {' '.join(SMOKE_COMMAND)}; about a minute, kept in {SMOKE_CACHE})",
           file=sys.stderr, flush=True)
     for args, log in (([*SMOKE_COMMAND, "--out", "runs"], "evaluate.txt"),
                       (["-m", "taco_bench.plot", "runs", "--out", "figures"], "plot.txt")):
+        # one torch thread: at the smoke budget's sizes more threads only spin (measured on
+        # 2 busy cores: 31 s of CPU for the whole run against 2-3 minutes)
+        env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1",
+               "MKL_NUM_THREADS": "1"}
         done = subprocess.run([sys.executable, *args], cwd=SMOKE_CACHE, capture_output=True,
-                              text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+                              text=True, env=env)
         (SMOKE_CACHE / log).write_text(done.stdout + done.stderr)
         if done.returncode:
             raise SystemExit(f"docs/gen_pages.py: python {' '.join(args)} failed "
@@ -358,7 +373,7 @@ def statistics_page(smoke: Path) -> str:
              "folders or submitted records, and `python -m taco_bench.leaderboard` draws one "
              "aggregate figure per leaderboard section. The figures below were drawn when this "
              "site was built, from one seed of a smoke run:", "", "```bash",
-             "python " + " ".join(SMOKE_COMMAND) + " --out runs",
+             "OMP_NUM_THREADS=1 python " + " ".join(SMOKE_COMMAND) + " --out runs",
              "python -m taco_bench.plot runs --out figures", "```", "",
              "At the smoke budget nothing learns (every success is 0): the figures show what "
              "is drawn and how, not results.", "",
@@ -387,8 +402,9 @@ def getting_started_page(smoke: Path) -> str:
         "baseline, and the transfer, all at the smoke budget, and prints one line per stage "
         "and a summary line per transfer target. This is what the same command printed for "
         "the `transfer-3to1` card when this site was built (progress bars left out; "
-        "`--vector-mode sync` steps the envs in this process, the same numbers):", "",
-        "```text", "$ python " + " ".join(SMOKE_COMMAND) + " --out runs",
+        "`--vector-mode sync` steps the envs in this process, the same numbers, and one torch "
+        "thread is all the smoke budget's tiny networks use well):", "",
+        "```text", "$ OMP_NUM_THREADS=1 python " + " ".join(SMOKE_COMMAND) + " --out runs",
         _output(smoke / "evaluate.txt"), "```", "",
         "At the smoke budget nothing reaches the 0.9 success threshold, so the transfer "
         "costs read `n/a`; the smoke budget checks that every stage runs, not what it "

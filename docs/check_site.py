@@ -224,7 +224,9 @@ def main(argv: list[str] | None = None) -> int:
         problems += check_browser(site, chromium, Path(args.screenshots))
     for problem in problems:
         print(f"FAIL {problem}", file=sys.stderr)
-    print(f"docs site check: {'FAILED, ' + str(len(problems)) + ' problems' if problems else 'ok'}")
+    skipped = " (browser checks SKIPPED)" if chromium is None and not problems else ""
+    print(f"docs site check: {'FAILED, ' + str(len(problems)) + ' problems' if problems else 'ok'}"
+          f"{skipped}")
     return 1 if problems else 0
 
 

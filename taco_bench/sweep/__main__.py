@@ -50,19 +50,12 @@ from taco_bench.runner import stopping
 from taco_bench.runner.checkpoint import CheckpointError
 from taco_bench.runner.request import COMPILE_MODES, RunDirError
 from taco_bench.runner.sinks import SinkError
-from taco_bench.sweep.engines import (
-    EngineMissing,
-    engine_module,
-    run_local,
-    run_ray,
-    run_slurm,
-)
+from taco_bench.sweep.engines import ENGINES, EngineMissing, engine_module
 from taco_bench.sweep.execute import FINISHED, node_state
 from taco_bench.sweep.plan import SweepSpec, build_plan, describe, env_steps, misfits
 
 PROGRESS = "sweep.json"
 LOCK = ".sweep.lock"  # held (flock) by the sweep running in this --out
-ENGINES = ("local", "ray", "slurm")
 
 
 class OutInUse(RuntimeError):
@@ -130,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="e.g. 0-9 (default: each protocol's seed count, full budget)")
     parser.add_argument("--budget", default=FULL_BUDGET, choices=BUDGETS)
     parser.add_argument("--out", default="runs", help="the run folders (shared storage)")
-    parser.add_argument("--engine", default="local", choices=ENGINES)
+    parser.add_argument("--engine", default="local", choices=list(ENGINES))
     parser.add_argument("--address", default=None,
                         help="ray: a running cluster's address, or 'auto' to join the one "
                         "this machine runs (RAY_ADDRESS, else the latest started) (default: "
@@ -224,15 +217,13 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         return EXIT_USAGE
     if args.dry_run:  # reads only: beside a running sweep too
         print(_describe(plan, spec), flush=True)
-        if args.engine != "local":
-            try:
-                engine_module(args.engine)
-            except EngineMissing as err:  # the plan is fine; its engine would refuse
-                print(f"note: {err}")
+        try:
+            engine_module(args.engine)
+        except EngineMissing as err:  # the plan is fine; its engine would refuse
+            print(f"note: {err}")
         return 0
     try:
-        if args.engine != "local":  # a missing package refused before --out is touched
-            engine_module(args.engine)
+        engine_module(args.engine)  # a missing package refused before --out is touched
         with hold_out(Path(spec.out)), stopping.stop_on_signals():
             return _sweep(args, spec, plan, argv)
     except OutInUse as err:
@@ -297,13 +288,7 @@ def _sweep(args: argparse.Namespace, spec: SweepSpec, plan: list[dict[str, Any]]
         write_progress()
 
     try:
-        if args.engine == "local":
-            results = run_local(plan, spec_dict, on_outcome)
-        elif args.engine == "ray":
-            results = run_ray(plan, spec_dict, on_outcome, args.address)
-        else:
-            results = run_slurm(plan, spec_dict, on_outcome, args.slurm_cluster,
-                                args.slurm_partition, args.slurm_time_min)
+        results = ENGINES[args.engine].run(plan, spec_dict, on_outcome, args)
     except KeyboardInterrupt:  # the second signal: at once, from the last checkpoints
         write_progress()
         raise

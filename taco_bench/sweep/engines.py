@@ -14,12 +14,16 @@ same process; Ray: the task is cancelled, which interrupts its worker's main thr
 into its own clean stop; Slurm: the job is cancelled, a SIGTERM); their outcome is
 ``stopped``; the nodes never started are not reported (nor, on Ray, a cancelled task
 that ended in an error rather than in its outcome).
+
+A new engine is one function that runs a plan and one entry in :data:`ENGINES`.
 """
 
 from __future__ import annotations
 
+import argparse
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,9 +39,10 @@ class EngineMissing(RuntimeError):
 
 
 def engine_module(engine: str):
-    """The package the engine ``engine`` ('ray' or 'slurm') runs on; EngineMissing if it
-    is not installed."""
-    return _engine_module({"ray": "ray", "slurm": "submitit"}[engine])
+    """The package the engine ``engine`` runs on (None for ``local``); EngineMissing if
+    it is not installed."""
+    package = ENGINES[engine].package
+    return None if package is None else _engine_module(package)
 
 
 def _engine_module(name: str):
@@ -162,3 +167,34 @@ def run_slurm(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
         if running:
             time.sleep(poll_s)
     return [done[node["name"]] for node in plan if node["name"] in done]
+
+
+@dataclass(frozen=True)
+class Engine:
+    """How ``--engine NAME`` runs a plan: ``run(plan, spec, on_outcome, options)``, where
+    ``options`` are the sweep's command-line options, and the package it runs on."""
+
+    run: Callable[[Sequence[dict[str, Any]], dict[str, Any], Callable[[Outcome], None],
+                   argparse.Namespace], list[Outcome]]
+    package: str | None  # None: nothing beyond taco-bench
+
+
+def _local(plan, spec, on_outcome, options: argparse.Namespace) -> list[Outcome]:
+    return run_local(plan, spec, on_outcome)
+
+
+def _ray(plan, spec, on_outcome, options: argparse.Namespace) -> list[Outcome]:
+    return run_ray(plan, spec, on_outcome, options.address)
+
+
+def _slurm(plan, spec, on_outcome, options: argparse.Namespace) -> list[Outcome]:
+    return run_slurm(plan, spec, on_outcome, options.slurm_cluster, options.slurm_partition,
+                     options.slurm_time_min)
+
+
+# The engines by their --engine name.
+ENGINES: dict[str, Engine] = {
+    "local": Engine(_local, None),
+    "ray": Engine(_ray, "ray"),
+    "slurm": Engine(_slurm, "submitit"),
+}

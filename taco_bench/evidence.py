@@ -13,7 +13,13 @@ Three levels, each a list of problems ``(field, reason)`` (empty: none):
   evaluated again on the protocol's evaluation goals, must give the record's final
   success. On the CPU evaluation is deterministic, so this is exact for runs made on
   the CPU; a run made on a GPU may differ by an episode where float arithmetic tips a
-  success, and the message says so.
+  success, and the message says so. Each stage's snapshots (the policies of 4 evenly
+  spaced evaluation points before its end, results.snapshot_steps) are evaluated
+  again too, and must have had the curve's success there within sampling error
+  (:func:`fisher_p`), so that a curve has to come from policies that had it.
+
+None of them proves the training budget: the policies could have been trained longer,
+or otherwise, than the record says. Only training again can show that.
 """
 
 from __future__ import annotations
@@ -30,6 +36,9 @@ from taco_bench.metrics import seed_transfer_costs, steps_to_threshold
 from taco_bench.results import (
     STAGE_FILES,
     file_sha256,
+    record_snapshot_steps,
+    snapshot_file,
+    snapshot_file_name,
     stage_curves,
     stage_folder,
 )
@@ -148,18 +157,33 @@ def folder_problems(record: Mapping[str, Any], run_dir: Path) -> list[Problem]:
     if record["schema_version"] < 2 or evidence is None:
         return [("evidence", f"missing: a record of schema {record['schema_version']} holds "
                  "no hashes of its files; rerun with this taco-bench")]
+    if record["schema_version"] < 3:
+        return [("evidence", f"a record of schema {record['schema_version']} keeps no "
+                 "snapshot policies, so its curve cannot be re-evaluated; rerun with this "
+                 "taco-bench")]
     problems: list[Problem] = []
     curves = stage_curves(record)
     problems += _header_problems(record, run_dir, curves)
     if set(evidence) != set(curves):
         problems.append(("evidence", "does not name the record's stages"))
+    points = record_snapshot_steps(record)
     for stage, curve in curves.items():
         hashes = evidence.get(stage, {})
-        for kind, name in STAGE_FILES.items():
-            path = stage_folder(run_dir, stage) / name
+        files = {kind: stage_folder(run_dir, stage) / name for kind, name in STAGE_FILES.items()}
+        named = hashes.get("snapshots", {})
+        if sorted(named, key=int) != [str(step) for step in points[stage]]:
+            problems.append((f"evidence.{stage}.snapshots", f"names the points "
+                             f"{sorted(map(int, named))}; the stage keeps those at "
+                             f"{points[stage]} env steps"))
+        for step in points[stage]:
+            files[f"snapshots.{step}"] = snapshot_file(stage_folder(run_dir, stage), step)
+            hashes = {**hashes, f"snapshots.{step}": named.get(str(step))}
+        for kind, path in files.items():
             found = file_sha256(path)
             if found is None:
-                problems.append((f"evidence.{stage}.{kind}", f"{path} is missing"))
+                why = (" (the run kept no policy at that point: it was started by a "
+                       "taco-bench before snapshots; rerun it)" if "." in kind else "")
+                problems.append((f"evidence.{stage}.{kind}", f"{path} is missing{why}"))
             elif hashes.get(kind) != found:
                 problems.append((f"evidence.{stage}.{kind}", f"{path} is not the file the "
                                  "record was made from (its sha256 differs)"))
@@ -217,10 +241,58 @@ def final_success(record: Mapping[str, Any]) -> dict[str, dict[str, float]]:
     return {stage: curve[-1]["success"] for stage, curve in stage_curves(record).items()}
 
 
+# --verify's test of a snapshot against the curve (SUBMITTING.md: "What a row proves")
+ALPHA = 1e-3  # the most a record of an honest run is refused, shared by its snapshots
+
+
+def _log_comb(n: int, k: int) -> float:
+    return math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1)
+
+
+def fisher_p(stated: int, found: int, episodes: int) -> float:
+    """Two-sided p-value of Fisher's exact test that two evaluations of ``episodes``
+    episodes each, with ``stated`` and ``found`` successes, have one success probability:
+    the chance, under that, of a split of their ``stated + found`` successes at least as
+    uneven (hypergeometric, conditional on the total)."""
+    total = stated + found
+
+    def log_p(x: int) -> float:
+        return (_log_comb(episodes, x) + _log_comb(episodes, total - x)
+                - _log_comb(2 * episodes, total))
+
+    observed = log_p(found)
+    return min(1.0, sum(math.exp(log_p(x))
+                        for x in range(max(0, total - episodes), min(total, episodes) + 1)
+                        if log_p(x) <= observed + 1e-9))
+
+
+def run_folder_policies(record: Mapping[str, Any], run_dir: Path
+                        ) -> tuple[dict[str, Path], dict[str, dict[int, Path]]]:
+    """(each stage's final policy, each stage's snapshots by env steps) in a run folder."""
+    folders = {stage: stage_folder(run_dir, stage) for stage in stage_curves(record)}
+    return ({stage: folder / STAGE_FILES["policy"] for stage, folder in folders.items()},
+            {stage: {step: snapshot_file(folders[stage], step) for step in steps}
+             for stage, steps in record_snapshot_steps(record).items()})
+
+
+def published_policies(record: Mapping[str, Any], folder: Path
+                       ) -> tuple[dict[str, Path], dict[str, dict[int, Path]]]:
+    """The same, in a seed's folder of a submission's policies (submit's layout)."""
+    return ({stage: Path(folder) / f"{stage}.pt" for stage in stage_curves(record)},
+            {stage: {step: Path(folder) / snapshot_file_name(stage, step) for step in steps}
+             for stage, steps in record_snapshot_steps(record).items()})
+
+
 def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path],
-                          protocol: ProtocolCard) -> list[Problem]:
+                          protocol: ProtocolCard,
+                          snapshots: Mapping[str, Mapping[int, Path]] | None = None
+                          ) -> list[Problem]:
     """Each stage's policy file (hash checked against the evidence), evaluated again on
-    the CPU as the run evaluated it; its per-task success must be the record's."""
+    the CPU as the run evaluated it; its per-task success must be the record's. Each of
+    its ``snapshots`` (env steps -> file, hash checked too), evaluated again, must have
+    had the curve's success at that point within the evaluation's own sampling error:
+    Fisher's exact test of the two success counts (over all the stage's evaluation
+    episodes), at ALPHA shared by every snapshot of the record."""
     import torch
 
     from taco_bench.cards.overrides import Overrides, method_card_for
@@ -234,13 +306,12 @@ def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path
                            protocol.stage_origin("full", "train"))
     problems: list[Problem] = []
     stated = final_success(record)
+    curves = stage_curves(record)
     targets = {t["task"]: t for t in record.get("targets", [])}
-    for name, path in policies.items():
-        digest = record["evidence"][name]["policy"]
-        if file_sha256(path) != digest:
-            problems.append((f"evidence.{name}.policy", f"{path} is not the policy the record "
-                             "was made with (its sha256 differs)"))
-            continue
+    snapshots = snapshots or {}
+    alpha = ALPHA / max(1, sum(map(len, record_snapshot_steps(record).values())))
+
+    def evaluated(name: str, path: Path):
         if record["kind"] == "mtrl":
             tasks, env = tuple(record["env"]["tasks"]), record["env"]
             spec, kwargs = task_spec(tasks), {}
@@ -252,8 +323,16 @@ def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path
                     else task_spec((*source["tasks"], name)))
         agent = build_agent(card, spec, torch.device("cpu"), record["seed"])
         agent.load_policy_state(load_checkpoint(path)["policy"])
-        result = evaluate_agent(agent, stage, env["id"], tasks, kwargs, record["seed"], "sync",
-                                torch.device("cpu"))
+        return evaluate_agent(agent, stage, env["id"], tasks, kwargs, record["seed"], "sync",
+                              torch.device("cpu"))
+
+    for name, path in policies.items():
+        digest = record["evidence"][name]["policy"]
+        if file_sha256(path) != digest:
+            problems.append((f"evidence.{name}.policy", f"{path} is not the policy the record "
+                             "was made with (its sha256 differs)"))
+            continue
+        result = evaluated(name, path)
         if result.per_task() != stated[name]:
             where = "" if record["device"].startswith("cpu") else (
                 f" (the run was on {record['device']}: float arithmetic there may tip an "
@@ -261,4 +340,31 @@ def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path
             problems.append((f"success ({name})", f"the policy re-evaluated gives "
                              f"{_rates(result.per_task())}; the record says "
                              f"{_rates(stated[name])}{where}"))
+        named = record["evidence"][name].get("snapshots", {})
+        points = {point["env_steps"]: point["success"] for point in curves[name]}
+        for step, snapshot in sorted(snapshots.get(name, {}).items()):
+            field = f"evidence.{name}.snapshots.{step}"
+            if not Path(snapshot).exists():
+                problems.append((field, f"{snapshot} is missing: the policy kept at {step} "
+                                 "env steps, which --verify evaluates against the curve"))
+                continue
+            if file_sha256(snapshot) != named.get(str(step)):
+                problems.append((field, f"{snapshot} is not the policy the record was made "
+                                 "with (its sha256 differs)"))
+                continue
+            if step not in points:
+                problems.append((field, f"the curve has no evaluation at {step} env steps"))
+                continue
+            result = evaluated(name, snapshot)
+            episodes = result.success.size
+            found = int(result.success.sum())
+            said = round(sum(points[step].values()) * stage.eval_episodes_per_task)
+            p = fisher_p(said, found, episodes)
+            if p < alpha:
+                problems.append((f"curve ({name}) at {step} env steps", (
+                    f"the curve says {said}/{episodes} successful evaluation episodes, and "
+                    f"the policy kept there ({snapshot}) re-evaluated has {found}/{episodes}: "
+                    f"two evaluations of one policy differ so much with probability {p:.1e} "
+                    f"(Fisher's exact test; refused below {alpha:.1e}), so the curve is not "
+                    "that policy's")))
     return problems

@@ -9,6 +9,10 @@ stated, and marked where that protocol is not the card's. Only records
 made under the protocol card as it is now count; smoke-budget records are refused.
 The build, ``--check`` and ``--verify`` list on stderr each record they leave out (an
 older card's, or one of a protocol this taco-bench has no card for), with why.
+Each row says what was checked of its records (:mod:`taco_bench.verification`):
+re-evaluated (``--verify`` evaluates every record's final policies and snapshots from
+the published policies again and stamps those that pass, by command and version), or
+consistency-checked only.
 The bootstrap uses a fixed seed, so the same results give the same page, byte for
 byte (``--check`` compares the committed page with what the records give).
 
@@ -50,10 +54,9 @@ from taco_bench.metrics import (
 from taco_bench.results import (
     ResultError,
     folder_name,
-    policy_file_name,
     read_record,
-    stage_curves,
 )
+from taco_bench.verification import LEADERBOARD, add_stamps, read_stamps, row_mark
 
 REPO = Path(__file__).resolve().parent.parent
 REPORTED = Path(__file__).resolve().parent / "data" / "reported.toml"
@@ -62,6 +65,18 @@ BOOTSTRAP_REPS = 2000
 MTRL_REFERENCE = "mtsac"  # the probability of improvement is against this baseline
 FIGURES = "leaderboard"  # the folder of the sections' figures, beside the page
 EXIT_INTERRUPTED = 130  # 128 + SIGINT: Ctrl-C during --verify
+# What the "checked" column means (SUBMITTING.md, "What a row proves", says it too)
+CHECKED_LEGEND = (
+    "**checked** says what was checked of a row's records. *consistency-checked only*: "
+    "each record agrees with its protocol card, with its own arithmetic and with the "
+    "hashed files of its run, as `submit` checks; its numbers are self-reported. "
+    "*re-evaluated*: its policies were evaluated again, by the command and taco-bench "
+    "version named, and gave the record's final success exactly and its curve's success "
+    "at the evaluation points 1/5, 2/5, 3/5 and 4/5 of the way through each stage (those "
+    "it reached) within sampling error (Fisher's exact test), so the curve came from "
+    "policies that had those successes. No check proves the training budget "
+    "(that the policies were trained as the record says, and not longer): only training "
+    "again can.",)
 
 
 def load_results(results_dir: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
@@ -267,15 +282,16 @@ def _reported(card: ProtocolCard, kinds: tuple[str, ...]) -> tuple[list, list[st
     return rows, notes
 
 
-def _mtrl_section(card: ProtocolCard, records: dict[str, list[dict]]) -> list[str]:
+def _mtrl_section(card: ProtocolCard, records: dict[str, list[dict]],
+                  marks: dict[str, str]) -> list[str]:
     tasks = load_task_set(card.task_set).tasks
     lines = [f"Success rate (%) of the final policy, {card.full.train.eval_episodes_per_task} "
              "evaluation episodes per task on distinct goals. Headline: "
              + ("IQM" if card.aggregate == "iqm" else "mean ± std over seeds (the paper's)")
              + f". P(>{MTRL_REFERENCE}) is the probability of improvement over "
              f"{MTRL_REFERENCE}.", ""]
-    header = ["method", "seeds", "mean ± std", "IQM [95% CI]", f"P(>{MTRL_REFERENCE})",
-              *tasks]
+    header = ["method", "seeds", "checked", "mean ± std", "IQM [95% CI]",
+              f"P(>{MTRL_REFERENCE})", *tasks]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     matrices = {method: np.array([[r["metrics"]["success"][t] for t in tasks] for r in rs])
                 for method, rs in records.items()}
@@ -290,13 +306,13 @@ def _mtrl_section(card: ProtocolCard, records: dict[str, list[dict]]) -> list[st
         poi = ("—" if reference is None or method == MTRL_REFERENCE
                else f"{probability_of_improvement(scores, reference):.2f}")
         lines.append("| " + " | ".join([
-            method, str(len(scores)), f"{_pct(mean)} ± {_pct(std)}",
+            method, str(len(scores)), marks[method], f"{_pct(mean)} ± {_pct(std)}",
             f"{_pct(point)} [{_pct(low)}, {_pct(high)}]", poi,
             *(_pct(v) for v in per_task)]) + " |")
     reported, notes = _reported(card, ("mtrl",))
     for _, row, label, seeds in reported:
         lines.append("| " + " | ".join([
-            f"{row['name']} — {label}", seeds,
+            f"{row['name']} — {label}", seeds, "—",
             f"{row['mean']:.1f} ± " + (f"{row['std']:.1f}" if "std" in row else "n/a"),
             "—", "—", *("—" for _ in tasks)]) + " |")
     return lines + (["", *notes] if notes else [])
@@ -310,7 +326,8 @@ def _target_runs(records: list[dict]) -> dict[str, list[dict]]:
     return runs
 
 
-def _transfer_section(card: ProtocolCard, records: dict[str, list[dict]]) -> list[str]:
+def _transfer_section(card: ProtocolCard, records: dict[str, list[dict]],
+                      marks: dict[str, str]) -> list[str]:
     scratch = _target_runs(records.get(card.scratch_method, []))
     fixed = card.transfer_mode == "fixed-phi"
     lines = [f"n: env steps (millions) to an evaluation success ≥ {card.success_threshold}, "
@@ -319,8 +336,8 @@ def _transfer_section(card: ProtocolCard, records: dict[str, list[dict]]) -> lis
              "transfer cost (n/α) / (n_scratch/α_scratch), against "
              f"{card.scratch_method} (SAC-scratch)."
              + (" Headline for fixed-Phi: final success (%), mean ± std." if fixed else ""), ""]
-    header = ["target", "method", "seeds", "n (M)", "α", "transfer cost", "relative cost",
-              "final success (%)"]
+    header = ["target", "method", "seeds", "checked", "n (M)", "α", "transfer cost",
+              "relative cost", "final success (%)"]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     rows = []
     for method, method_records in records.items():
@@ -332,7 +349,8 @@ def _transfer_section(card: ProtocolCard, records: dict[str, list[dict]]) -> lis
             relative = relative_transfer_cost(n, base) if base else np.nan
             final_mean, final_std = mean_std([r["final_success"] for r in runs])
             rows.append((task, method, [
-                task, method, str(len(runs)), _num(mean_n / 1e6, 2), f"{alpha:.1f}",
+                task, method, str(len(runs)), marks[method], _num(mean_n / 1e6, 2),
+                f"{alpha:.1f}",
                 _num(cost), _num(relative), f"{_pct(final_mean)} ± {_pct(final_std)}"]))
     if not rows:
         lines.append("| *no full-budget results yet* |" + " |" * (len(header) - 1))
@@ -344,7 +362,7 @@ def _transfer_section(card: ProtocolCard, records: dict[str, list[dict]]) -> lis
                  if kind == "transfer" else
                  ["—", "—", "—", "—", f"{row['mean']:.1f} ± {row['std']:.1f}"])
         lines.append("| " + " | ".join([row["target"], f"{row['name']} — {label}",
-                                         seeds, *cells]) + " |")
+                                         seeds, "—", *cells]) + " |")
     return lines + (["", *notes] if notes else [])
 
 
@@ -371,7 +389,8 @@ def build(results_dir: Path) -> tuple[str, dict[str, stats.Aggregates]]:
            "episode length, evaluation episodes or goals than the card's, **uncited** one "
            "whose number has no source we could cite. Only records made under a "
            "protocol card as it is now are counted; IQM intervals are 95% stratified "
-           f"bootstrap intervals ({BOOTSTRAP_REPS} replicates, seed {BOOTSTRAP_SEED}).", ""]
+           f"bootstrap intervals ({BOOTSTRAP_REPS} replicates, seed {BOOTSTRAP_SEED}).", "",
+           *CHECKED_LEGEND, ""]
     figures = {}
     for name in protocol_names():
         card = load_protocol(name)
@@ -382,7 +401,9 @@ def build(results_dir: Path) -> tuple[str, dict[str, stats.Aggregates]]:
             out += [f"({stale} record(s) made under an earlier version of this card are not "
                     "shown.)", ""]
         section = _mtrl_section if card.kind == "mtrl" else _transfer_section
-        out += [*section(card, records), ""]
+        marks = {method: row_mark(rs, read_stamps(results_dir / name / folder_name(method)))
+                 for method, rs in records.items()}
+        out += [*section(card, records, marks), ""]
         if records:
             reference = MTRL_REFERENCE if card.kind == "mtrl" else card.scratch_method
             try:
@@ -443,7 +464,7 @@ def _verify_record(record: dict[str, Any], card: ProtocolCard, folder: Path, nam
     """Whether one record (``name``: protocol/method/seed-n) was evaluated, and its
     problems against its policies in ``folder``, each stage's policy evaluated again."""
     from taco_bench.cards.files import UnknownNameError
-    from taco_bench.evidence import reevaluation_problems
+    from taco_bench.evidence import published_policies, reevaluation_problems
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint
     from taco_bench.runner.policy import policy_error
@@ -454,14 +475,19 @@ def _verify_record(record: dict[str, Any], card: ProtocolCard, folder: Path, nam
     except UnknownNameError:
         return False, [f"{name}: method '{method}' is not installed, so its policies cannot "
                        "be evaluated: install the plugin that provides it, then verify again"]
-    files = {stage: folder / policy_file_name(stage) for stage in stage_curves(record)}
+    if record["schema_version"] < 3:
+        return False, [f"{name}: a record of schema {record['schema_version']} keeps no "
+                       "snapshot policies, so its curve cannot be re-evaluated (its row stays "
+                       "consistency-checked only): resubmit it from a run of this taco-bench"]
+    files, snapshots = published_policies(record, folder)
     missing = [str(path) for path in files.values() if not path.exists()]
     if missing:
         return False, [f"{name}: no policy {', '.join(missing)}"]
     problems = []
     for stage, path in files.items():  # one at a time, so that a failure names its file
         try:
-            found = reevaluation_problems(record, {stage: path}, card)
+            found = reevaluation_problems(record, {stage: path}, card,
+                                          {stage: snapshots.get(stage, {})})
         except CheckpointError as err:
             found = [(f"policy ({stage})", str(err))]
         except Exception as err:  # a file that does not fit the method's network, or an
@@ -477,11 +503,14 @@ def _verify_record(record: dict[str, Any], card: ProtocolCard, folder: Path, nam
 
 def verify(results_dir: Path, policies: Path) -> int:
     """Every record the page shows (those of ``results_dir`` made under a current card)
-    against its final policies in ``policies`` (``<protocol>/<method>/seed-<n>/final.pt``
-    or ``<target>.pt``), evaluated again; the records it leaves out are listed, with why."""
+    against its policies in ``policies`` (``<protocol>/<method>/seed-<n>/final.pt`` or
+    ``<target>.pt``, and their snapshots ``<stage>@<env_steps>.pt``), evaluated again;
+    the records it leaves out are listed, with why. Each record that passes is stamped
+    in its row's verified.json (:mod:`taco_bench.verification`)."""
     results = load_results(results_dir)
     skipped = skipped_records(results_dir, results)
     problems, checked = [], 0
+    passed: dict[Path, list[dict[str, Any]]] = defaultdict(list)
     for protocol, by_method in sorted(results.items()):
         if protocol not in protocol_names():
             continue  # listed as skipped
@@ -496,6 +525,10 @@ def verify(results_dir: Path, policies: Path) -> int:
                 evaluated, found = _verify_record(record, card, folder, name)
                 problems += found
                 checked += evaluated
+                if evaluated and not found:
+                    passed[results_dir / protocol / folder_name(method)].append(record)
+    for row, records in sorted(passed.items()):
+        add_stamps(row, records, LEADERBOARD)
     for line in skipped:
         print(f"skipped {line}", file=sys.stderr)
     for line in problems:
@@ -504,6 +537,11 @@ def verify(results_dir: Path, policies: Path) -> int:
           f"{len(problems)} problem(s)" + (f", {len(skipped)} record(s) skipped (not on the "
                                            "page)" if skipped else ""),
           file=sys.stderr if problems else sys.stdout)
+    stamped = sum(map(len, passed.values()))
+    if stamped:
+        print(f"stamped the {stamped} record(s) that passed as re-evaluated (verified.json "
+              f"in their rows' folders of {results_dir}): rebuild the page with `python -m "
+              "taco_bench.leaderboard` and commit both", flush=True)
     return 1 if problems else 0
 
 
@@ -516,8 +554,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--check", action="store_true",
                         help="do not write: exit 1 if the page differs from what it should be")
     parser.add_argument("--verify", metavar="POLICIES", default=None,
-                        help="do not write: evaluate every record's final policies from this "
-                        "folder again (submit's --policies) and exit 1 on any difference")
+                        help="do not build the page: evaluate every record's final policies "
+                        "and snapshots from this folder again (submit's --policies), stamp "
+                        "those that pass as re-evaluated (results/<protocol>/<method>/"
+                        "verified.json), and exit 1 on any difference")
     args = parser.parse_args(argv)
     if not Path(args.results).is_dir():  # a typo must not give an empty page (and delete
         # the figures of the sections it empties)
@@ -537,7 +577,11 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     try:
         if args.verify is not None:
-            return verify(Path(args.results), Path(args.verify))
+            try:
+                return verify(Path(args.results), Path(args.verify))
+            except OSError as err:  # the stamps could not be written
+                print(os_error_line(err, Path(err.filename or args.results)), file=sys.stderr)
+                return 1
         page, figures = build(Path(args.results))
         skipped = skipped_records(Path(args.results))
     except ResultError as err:

@@ -20,10 +20,14 @@ from typing import Any
 from taco_bench.atomic import atomic_write_bytes
 from taco_bench.cards.protocols import BUDGETS
 
-SCHEMA_VERSION = 2  # 2: records carry evidence (hashes of each stage's metrics and policy)
-READABLE_VERSIONS = (1, 2)  # 1 reads on; submit needs 2's evidence
+# 2: records carry evidence (hashes of each stage's metrics and policy); 3: and of the
+# policies of a few evenly spaced evaluation points of each stage (snapshots)
+SCHEMA_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)  # 1 and 2 read on (the board marks them); submit needs 3
 RESULT_FILE = "result.json"
 STAGE_FILES = {"metrics": "metrics.jsonl", "policy": "policy.pt"}  # what evidence hashes
+SNAPSHOTS = 5  # evaluation points per stage whose policy is kept: k/5 of it, k = 1..5
+SNAPSHOT_DIR = "snapshots"  # in a stage's folder: <env_steps>.pt; the 5th is policy.pt
 
 
 class ResultError(ValueError):
@@ -60,6 +64,46 @@ def policy_file_name(stage: str) -> str:
     return f"{stage}.pt"
 
 
+def snapshot_steps(total_env_steps: int, eval_interval: int, end: int) -> list[int]:
+    """The evaluation points of a stage whose policies it keeps besides the final one:
+    k/SNAPSHOTS of its ``total_env_steps`` for k = 1..SNAPSHOTS-1, each rounded down to
+    the evaluation schedule (multiples of ``eval_interval``), after 0 and before ``end``
+    (where the stage's curve ends: the final policy, policy.pt, is that point's)."""
+    points = {total_env_steps * k // SNAPSHOTS // eval_interval * eval_interval
+              for k in range(1, SNAPSHOTS)}
+    return sorted(step for step in points if 0 < step < end)
+
+
+def record_snapshot_steps(record: Mapping[str, Any]) -> dict[str, list[int]]:
+    """Each stage's snapshot points, from the record's stage and where its curve ends."""
+    stage = record["stage"]
+    return {name: snapshot_steps(stage["total_env_steps"], stage["eval_interval"],
+                                 curve[-1]["env_steps"])
+            for name, curve in stage_curves(record).items()}
+
+
+def snapshot_file(stage_dir: Path, env_steps: int) -> Path:
+    """A stage's policy at evaluation point ``env_steps`` (written by the training loop)."""
+    return Path(stage_dir) / SNAPSHOT_DIR / f"{env_steps}.pt"
+
+
+def snapshot_file_name(stage: str, env_steps: int) -> str:
+    """A snapshot in a submission's policies folder, beside its stage's final policy."""
+    return f"{stage}@{env_steps}.pt"
+
+
+def submission_files(record: Mapping[str, Any], run_dir: Path) -> dict[str, Path]:
+    """What a submission publishes of a record's run folder: each stage's final policy
+    and its snapshots, by their names in the seed's policies folder."""
+    files = {}
+    for stage, steps in record_snapshot_steps(record).items():
+        folder = stage_folder(run_dir, stage)
+        files[policy_file_name(stage)] = folder / STAGE_FILES["policy"]
+        for step in steps:
+            files[snapshot_file_name(stage, step)] = snapshot_file(folder, step)
+    return files
+
+
 def file_sha256(path: Path) -> str | None:
     """``sha256:<hex>`` of a file's bytes, or None if it is not there."""
     try:
@@ -69,12 +113,19 @@ def file_sha256(path: Path) -> str | None:
     return f"sha256:{digest}"
 
 
-def stage_evidence(folders: Mapping[str, Path]) -> dict[str, dict[str, str | None]]:
+def stage_evidence(folders: Mapping[str, Path], snapshots: Mapping[str, list[int]]
+                   ) -> dict[str, dict[str, Any]]:
     """For each stage ('final' for MTRL, a target's task for a transfer) and its
-    folder, the hashes of its metrics.jsonl and policy.pt: a record is bound to the
-    files that produced it, and a reviewer can check both."""
-    return {stage: {kind: file_sha256(Path(folder) / name)
-                    for kind, name in STAGE_FILES.items()} for stage, folder in folders.items()}
+    folder, the hashes of its metrics.jsonl, policy.pt and the policies of its
+    ``snapshots`` points (env steps -> sha256, None for one the folder lacks): a record
+    is bound to the files that produced it, and a reviewer can check them all."""
+    evidence: dict[str, dict[str, Any]] = {}
+    for stage, folder in folders.items():
+        evidence[stage] = {kind: file_sha256(Path(folder) / name)
+                           for kind, name in STAGE_FILES.items()}
+        evidence[stage]["snapshots"] = {str(step): file_sha256(snapshot_file(folder, step))
+                                        for step in snapshots.get(stage, [])}
+    return evidence
 
 
 def now_iso() -> str:
@@ -137,6 +188,12 @@ def _curve(curve: Any, source: str, path: str) -> None:
             _rate(rate, source, f"{path}[{i}].success.{task}")
 
 
+def _digest(digest: Any, source: str, field: str) -> None:
+    if digest is not None and not (isinstance(digest, str) and digest.startswith("sha256:")
+                                   and len(digest) == 71):
+        raise ResultError(source, field, "expected sha256:<64 hex digits> or null")
+
+
 def validate_record(record: Any, source: str = "<record>") -> None:
     if not isinstance(record, Mapping):
         raise ResultError(source, "(top)", "a result record is a JSON object")
@@ -150,10 +207,14 @@ def validate_record(record: Any, source: str = "<record>") -> None:
         for stage, files in evidence.items():
             for kind in STAGE_FILES:
                 digest = _require(files, kind, (str, type(None)), source, f"evidence.{stage}.")
-                if digest is not None and not (digest.startswith("sha256:")
-                                               and len(digest) == 71):
-                    raise ResultError(source, f"evidence.{stage}.{kind}",
-                                      "expected sha256:<64 hex digits> or null")
+                _digest(digest, source, f"evidence.{stage}.{kind}")
+            if version >= 3:
+                snapshots = _require(files, "snapshots", dict, source, f"evidence.{stage}.")
+                for step, digest in snapshots.items():
+                    field = f"evidence.{stage}.snapshots.{step}"
+                    if not step.isdigit():
+                        raise ResultError(source, field, "expected env steps as the key")
+                    _digest(digest, source, field)
     kind = _require(record, "kind", str, source)
     if kind not in ("mtrl", "transfer"):
         raise ResultError(source, "kind", f"expected 'mtrl' or 'transfer', got {kind!r}")

@@ -27,18 +27,21 @@ from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.overrides import Overrides, method_card_for
 from taco_bench.cards.protocols import FULL_BUDGET, load_protocol
 from taco_bench.evaluate import one_line
-from taco_bench.evidence import folder_problems, record_problems, reevaluation_problems
+from taco_bench.evidence import (
+    folder_problems,
+    record_problems,
+    reevaluation_problems,
+    run_folder_policies,
+)
 from taco_bench.methods.registry import get_method
 from taco_bench.results import (
     RESULT_FILE,
-    STAGE_FILES,
     ResultError,
     folder_name,
-    policy_file_name,
     read_record,
-    stage_curves,
-    stage_folder,
+    submission_files,
 )
+from taco_bench.verification import SUBMIT, add_stamps
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -124,10 +127,10 @@ def check_record(path: Path, record: dict[str, Any], pins: dict[str, str],
         return problems  # the checks below compare against the card's full budget
     found = record_problems(record, card) + folder_problems(record, path.parent)
     if verify and not found:
-        print(f"verifying {path}: evaluating its final policies again", flush=True)
-        policies = {stage: stage_folder(path.parent, stage) / STAGE_FILES["policy"]
-                    for stage in stage_curves(record)}
-        found = reevaluation_problems(record, policies, card)
+        print(f"verifying {path}: evaluating its final policies and snapshots again",
+              flush=True)
+        policies, snapshots = run_folder_policies(record, path.parent)
+        found = reevaluation_problems(record, policies, card, snapshots)
     for field, reason in found:
         problem(field, reason)
     return problems
@@ -168,7 +171,7 @@ def collect(run_dir: Path, verify: bool = False
 
 
 def _write(groups: dict[tuple[str, str], dict[int, tuple]], results: Path, policies: Path,
-           replace: bool, refuse: bool) -> list[str]:
+           replace: bool, refuse: bool, verified: bool = False) -> list[str]:
     """Write the accepted records into ``results`` and their policies into ``policies``,
     unless a record would silently replace one with other numbers (without
     ``replace``) or ``refuse``; returns those problems (then nothing is written). Call
@@ -183,14 +186,16 @@ def _write(groups: dict[tuple[str, str], dict[int, tuple]], results: Path, polic
                                 "numbers; pass --replace to supersede it")
             writes.append((target, text.encode()))
             folder = policies / protocol / folder_name(method) / f"seed-{seed}"
-            for stage in stage_curves(record):
-                source = stage_folder(path.parent, stage) / STAGE_FILES["policy"]
+            for name, source in submission_files(record, path.parent).items():
                 if source.exists():
-                    writes.append((folder / policy_file_name(stage), source.read_bytes()))
+                    writes.append((folder / name, source.read_bytes()))
     if problems or refuse:
         return problems
     for target, data in writes:
         atomic_write_bytes(target, data)
+    for (protocol, method), seeds in sorted(groups.items()) if verified else ():
+        add_stamps(results / protocol / folder_name(method),
+                   [record for _, record in seeds.values()], SUBMIT)
     return []
 
 
@@ -223,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
             with folder_lock(results, on_wait=lambda: print(
                     f"{results} is in use by another submit: waiting for it to finish",
                     file=sys.stderr, flush=True)):
-                problems += _write(groups, results, policies, args.replace, refuse=False)
+                problems += _write(groups, results, policies, args.replace, refuse=False,
+                                   verified=args.verify)
     except OSError as err:
         print(f"error: {one_line(err)} (--results {results}, --policies {policies}: "
               "folders this user can write to)", file=sys.stderr)
@@ -239,9 +245,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  - {line}", file=sys.stderr)
         return 1
     records = sum(len(seeds) for seeds in groups.values())
-    print(f"accepted {records} record(s) into {args.results}, their final policies into "
+    print(f"accepted {records} record(s) into {args.results}, their policies into "
           f"{args.policies}; now run `python -m taco_bench.leaderboard`, commit results/ and "
           "leaderboard.md, and publish the policies folder (SUBMITTING.md)")
+    print("re-evaluated: their final policies and snapshots gave their curves (their rows "
+          "are marked so); the training budget stays self-reported" if args.verify else
+          "self-reported: these records were checked against their protocol, their own "
+          "arithmetic and their run's files, not re-evaluated (their rows are marked "
+          "consistency-checked only); --verify evaluates their policies again")
     return 0
 
 

@@ -28,7 +28,7 @@ from taco_bench.evaluate import EXIT_METHOD, EXIT_OS
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.export import main as export_main
 from taco_bench.plot import main as plot_main
-from taco_bench.results import file_sha256
+from taco_bench.results import file_sha256, submission_files
 from taco_bench.runner.checkpoint import load_checkpoint, save_checkpoint
 
 
@@ -120,18 +120,21 @@ def tiny_record(tiny_cards, tmp_path_factory):
                               "--seeds", "0", "--vector-mode", "sync", "--out", str(runs),
                               "--set", "exploration_env_steps=400"]) == 0
     run = runs / "mtrl-mt10" / "mtsac" / "full" / "seed-0"
-    return json.loads((run / "result.json").read_text()), (run / "policy.pt").read_bytes()
+    record = json.loads((run / "result.json").read_text())
+    return record, {name: path.read_bytes()  # final.pt and its snapshot, final@200.pt
+                    for name, path in submission_files(record, run).items()}
 
 
 @pytest.fixture
 def submitted(tiny_record, tiny_cards, tmp_path, monkeypatch):
     """(results/, policies/) holding the tiny record as submit files one."""
     monkeypatch.setenv("TACO_BENCH_CARDS", str(tiny_cards))
-    record, policy = tiny_record
+    record, files = tiny_record
     results, policies = tmp_path / "results", tmp_path / "policies"
     put(results, "mtrl-mt10", "mtsac", record)
     (policies / "mtrl-mt10" / "mtsac" / "seed-0").mkdir(parents=True)
-    (policies / "mtrl-mt10" / "mtsac" / "seed-0" / "final.pt").write_bytes(policy)
+    for name, data in files.items():
+        (policies / "mtrl-mt10" / "mtsac" / "seed-0" / name).write_bytes(data)
     return results, policies
 
 

@@ -109,7 +109,7 @@ def test_leaderboard_rows_are_deterministic(tmp_path, smoke_records):
     page = leaderboard.render(root)
     assert page == leaderboard.render(root)
     row = next(line for line in page.splitlines() if line.startswith("| paco |"))
-    assert "| 3 | 70.0 ± 8.2 |" in row and "| 1.00 |" in row  # P(paco > mtsac) = 1
+    assert "| 3 | consistency-checked only | 70.0 ± 8.2 |" in row and "| 1.00 |" in row
     assert "TaCo — *reported (Meta-World v2), tab:MT10*" in page
     assert "no full-budget results yet" in page  # the other protocols
 
@@ -220,7 +220,7 @@ def submit_to(runs: Path, tmp_path: Path, *extra: str) -> int:
 def test_a_complete_submission_is_accepted_with_its_policies(tiny_runs, tmp_path):
     assert submit_to(tiny_runs, tmp_path, "--verify") == 0
     written = sorted(p.name for p in (tmp_path / "results" / "mtrl-mt10" / "mtsac").iterdir())
-    assert written == [f"seed-{i}.json" for i in range(3)]
+    assert written == [f"seed-{i}.json" for i in range(3)] + ["verified.json"]  # --verify's
     policy = tmp_path / "policies" / "mtrl-mt10" / "mtsac" / "seed-1" / "final.pt"
     assert policy.read_bytes() == (seed_dir(tiny_runs, 1) / "policy.pt").read_bytes()
     leaderboard.render(tmp_path / "results")  # and the leaderboard takes them

@@ -37,6 +37,7 @@ from taco_bench.results import (
     RESULT_FILE,
     SCHEMA_VERSION,
     now_iso,
+    record_snapshot_steps,
     stage_curves,
     stage_evidence,
     stage_folder,
@@ -288,7 +289,8 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
             record = {
                 **{k: ctx.common[k] for k in _COMMON_FIELDS},
                 "evidence": stage_evidence({stage: stage_folder(ctx.run_dir, stage)
-                                            for stage in stage_curves(body)}),
+                                            for stage in stage_curves(body)},
+                                           record_snapshot_steps(body)),
                 "method": {"name": ctx.request.method.name, "hash": body.pop("method_hash"),
                            "distribution": ctx.request.method.distribution,
                            "card": body.pop("method_card")},

@@ -32,6 +32,7 @@ from taco_bench.envs import episodes
 from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import VectorMode, make_vector_env
 from taco_bench.methods.base import Method
+from taco_bench.results import snapshot_file, snapshot_steps
 from taco_bench.runner import stopping
 from taco_bench.runner.allocator import keep_freed_memory
 from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -169,6 +170,11 @@ class StageLoop:
         self.goals = evaluation_goals(len(run.tasks), self.stage.eval_episodes_per_task,
                                       run.seeds.eval_goals)
         self.vstep, self.best = 0, {"mean_success": -1.0, "env_steps": None}
+        # The evaluation points whose policy is kept (snapshots/<env_steps>.pt), which the
+        # record hashes and --verify evaluates again against the curve
+        self.snapshot_at = set(snapshot_steps(self.stage.total_env_steps,
+                                              self.stage.eval_interval,
+                                              self.stage.total_env_steps))
         self.evals: list[dict[str, Any]] = []
         self.reached_at: int | None = None
         self.elapsed = 0.0  # wall time of earlier sessions of this run (resume)
@@ -220,6 +226,9 @@ class StageLoop:
                   "returns": dict(zip(result.tasks, result.returns.mean(axis=1).tolist()))}
         self.evals.append(record)
         self.log.write("eval", wall_time=self.wall_time(), **record)
+        if env_steps in self.snapshot_at:
+            save_checkpoint(snapshot_file(self.run.run_dir, env_steps),
+                            {"policy": self.agent.policy_state(), "eval": record})
         if result.mean_success >= self.best["mean_success"]:  # ties: the later, more trained
             self.best = {"mean_success": result.mean_success, "env_steps": env_steps}
             save_checkpoint(self.run.run_dir / BEST, {"agent": self.agent.state_dict(),

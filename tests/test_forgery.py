@@ -1,0 +1,300 @@
+"""Issue 26, item 2: what a row proves, said and shown.
+
+A record keeps and hashes the policies of evenly spaced evaluation points of each stage
+(its snapshots), and --verify (submit's and the leaderboard's) evaluates them again
+against the curve, within the evaluation's sampling error (Fisher's exact test). The two
+forgeries a hostile tester found, each with every hash recomputed, are refused by
+--verify: a better curve written into metrics.jsonl, and an untrained network with a
+fake curve that ends at that network's true success. submit without --verify says its
+rows are self-reported; the board marks each row by what was checked of it.
+
+All on a real full-budget record made in seconds: a copy of the cards whose mtrl-mt10
+full budget is 800 env steps, evaluated every 160 on 3 goals per task, one seed.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from taco_bench import leaderboard, submit
+from taco_bench.cards.files import cards_root
+from taco_bench.evidence import ALPHA, fisher_p
+from taco_bench.results import file_sha256, snapshot_file
+
+TINY_FULL = """[full.train]
+total_env_steps = 800
+num_envs = 2
+episode_length = 20
+exploration_env_steps = 80
+eval_interval = 160
+eval_episodes_per_task = 3
+checkpoint_interval = 160
+method_overrides = { batch_size = 40, hidden_sizes = [32, 32], replay_capacity = 2000 }
+"""
+SNAPSHOTS = [160, 320, 480, 640]  # 1/5 .. 4/5 of 800; the 5th point is the final policy
+EPISODES = 10 * 3  # MT10's tasks x the evaluation episodes of each
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """A 32-wide network's matmuls on one thread (as nox's workers run them): two threads
+    on a busy 2-core machine made the run 3x slower, the same numbers."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def cards(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("forgery-cards")
+    for kind in ("envs", "protocols", "baselines"):
+        shutil.copytree(cards_root() / kind, root / kind)
+    path = root / "protocols" / "mtrl-mt10.toml"
+    text = path.read_text().replace("seeds = 10", "seeds = 1")
+    start, end = text.index("[full.train]"), text.index("[smoke.train]")
+    path.write_text(text[:start] + TINY_FULL + "\n" + text[end:])
+    return root
+
+
+@pytest.fixture(scope="module")
+def honest(cards, tmp_path_factory) -> Path:
+    """The --out of a real full-budget mtsac run on the tiny card (seed 0)."""
+    from taco_bench.evaluate import main as evaluate_main
+
+    out = tmp_path_factory.mktemp("honest")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("TACO_BENCH_CARDS", str(cards))
+        assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "full",
+                              "--seeds", "0", "--vector-mode", "sync", "--out",
+                              str(out)]) == 0
+    return out
+
+
+@pytest.fixture
+def runs(honest, cards, tmp_path, monkeypatch) -> Path:
+    """A copy of the honest run for a test to forge, with the tiny cards current."""
+    monkeypatch.setenv("TACO_BENCH_CARDS", str(cards))
+    shutil.copytree(honest, tmp_path / "runs")
+    return tmp_path / "runs"
+
+
+def run_dir(runs: Path) -> Path:
+    return runs / "mtrl-mt10" / "mtsac" / "full" / "seed-0"
+
+
+def submit_to(runs: Path, *extra: str) -> int:
+    root = runs.parent
+    return submit.main([str(runs), "--results", str(root / "results"), "--policies",
+                        str(root / "policies"), *extra])
+
+
+def lb_verify(root: Path) -> int:
+    return leaderboard.main(["--results", str(root / "results"), "--verify",
+                             str(root / "policies")])
+
+
+def mark(root: Path) -> str:
+    """The 'checked' cell of mtsac's mtrl-mt10 row on the page the results give."""
+    page = leaderboard.render(root / "results")
+    section = page.split("\n## mtrl-mt10\n", 1)[1]
+    row = next(line for line in section.splitlines() if line.startswith("| mtsac |"))
+    return row.split(" | ")[2]
+
+
+def rewrite(folder: Path, curve: list[dict]) -> None:
+    """The forger's pen: metrics.jsonl's eval lines and the record say ``curve``, and
+    every hash of the record is recomputed from the folder's files as they now are."""
+    metrics = folder / "metrics.jsonl"
+    lines = [json.loads(line) for line in metrics.read_text().splitlines()]
+    said = {point["env_steps"]: point["success"] for point in curve}
+    for line in lines:
+        if line["kind"] == "eval":
+            line["success"] = said[line["env_steps"]]
+            line["mean_success"] = sum(line["success"].values()) / len(line["success"])
+    metrics.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    path = folder / "result.json"
+    record = json.loads(path.read_text())
+    record["curve"] = curve
+    record["metrics"]["success"] = dict(curve[-1]["success"])
+    record["metrics"]["mean_success"] = (sum(curve[-1]["success"].values())
+                                         / len(curve[-1]["success"]))
+    evidence = record["evidence"]["final"]
+    evidence["metrics"] = file_sha256(metrics)
+    evidence["policy"] = file_sha256(folder / "policy.pt")
+    evidence["snapshots"] = {str(step): file_sha256(snapshot_file(folder, step))
+                             for step in SNAPSHOTS}
+    path.write_text(json.dumps(record))
+
+
+def curve_of(folder: Path) -> list[dict]:
+    return json.loads((folder / "result.json").read_text())["curve"]
+
+
+# -- the test itself ----------------------------------------------------------------------
+def test_fisher_refuses_an_honest_count_at_most_alpha_of_the_time():
+    """The false-refusal rate, exactly: two independent evaluations of one policy (the
+    worst case of another machine's rounding; on the run's own kernels the two are equal),
+    for any success probability, are refused at alpha at most alpha of the time."""
+    assert fisher_p(10, 0, 10) == pytest.approx(2 / math.comb(20, 10))  # the textbook value
+    assert fisher_p(12, 12, 30) == pytest.approx(1.0)
+    n = EPISODES
+    for p in (0.02, 0.1, 0.3, 0.5, 0.8, 0.97):
+        binom = [math.comb(n, k) * p**k * (1 - p) ** (n - k) for k in range(n + 1)]
+        refused = sum(binom[a] * binom[b] for a, b in itertools.product(range(n + 1), repeat=2)
+                      if fisher_p(a, b, n) < ALPHA)
+        assert refused <= ALPHA, p
+    assert fisher_p(EPISODES, 3, EPISODES) < ALPHA / len(SNAPSHOTS)  # 30/30 against 3/30
+
+
+# -- an honest record ---------------------------------------------------------------------
+def test_a_record_keeps_its_snapshots_and_verify_stamps_its_row(runs, capsys):
+    folder = run_dir(runs)
+    record = json.loads((folder / "result.json").read_text())
+    assert record["schema_version"] == 3
+    assert sorted(map(int, record["evidence"]["final"]["snapshots"])) == SNAPSHOTS
+    for step in SNAPSHOTS:
+        assert record["evidence"]["final"]["snapshots"][str(step)] == file_sha256(
+            folder / "snapshots" / f"{step}.pt")
+
+    assert submit_to(runs) == 0
+    assert "self-reported" in capsys.readouterr().out
+    root = runs.parent
+    published = root / "policies" / "mtrl-mt10" / "mtsac" / "seed-0"
+    assert sorted(p.name for p in published.iterdir()) == [
+        "final.pt", *(f"final@{step}.pt" for step in SNAPSHOTS)]
+    assert mark(root) == "consistency-checked only"
+
+    assert lb_verify(root) == 0
+    assert "stamped the 1 record(s)" in capsys.readouterr().out
+    assert mark(root).startswith("re-evaluated: `leaderboard --verify`, taco-bench ")
+
+    path = root / "results" / "mtrl-mt10" / "mtsac" / "seed-0.json"
+    edited = json.loads(path.read_text())
+    edited["created"] = "later"  # a record changed since its re-evaluation loses the mark
+    path.write_text(json.dumps(edited))
+    assert mark(root) == "consistency-checked only"
+
+
+# -- the two forgeries ----------------------------------------------------------------------
+def test_a_better_curve_with_its_hashes_recomputed_is_refused_by_verify(runs, capsys):
+    """Forgery 1: metrics.jsonl and the record say every task succeeded at every point
+    before the end (the final point, whose policy --verify has always re-evaluated,
+    is left true), and the record's hashes are recomputed."""
+    folder = run_dir(runs)
+    curve = curve_of(folder)
+    for point in curve[1:-1]:
+        point["success"] = {task: 1.0 for task in point["success"]}
+    rewrite(folder, curve)
+
+    assert submit_to(runs) == 0  # consistent with itself and its files: self-reported
+    assert "self-reported" in capsys.readouterr().out
+    root = runs.parent
+    assert mark(root) == "consistency-checked only"
+    assert lb_verify(root) == 1  # the published snapshots are not that curve's
+    err = capsys.readouterr().err
+    assert "mtrl-mt10/mtsac/seed-0: curve (final) at 160 env steps: the curve says 30/30" in err
+    assert "Fisher's exact test" in err and "the policy re-evaluated gives" not in err
+    assert mark(root) == "consistency-checked only"  # no stamp
+
+    shutil.rmtree(root / "results")
+    shutil.rmtree(root / "policies")
+    assert submit_to(runs, "--verify") == 1
+    err = capsys.readouterr().err
+    assert "nothing was written" in err and "curve (final) at 640 env steps" in err
+    assert not (root / "results").exists()
+
+
+def test_an_untrained_network_with_a_fake_curve_ending_at_its_success_is_refused(runs, capsys):
+    """Forgery 2: an untrained network as the final policy and as every snapshot (the
+    forger has no other), and a curve that climbs to the full budget and ends at that
+    network's true success, so that the final policy re-evaluates exactly."""
+    from taco_bench.cards.overrides import Overrides, method_card_for
+    from taco_bench.cards.protocols import load_protocol
+    from taco_bench.methods.registry import get_method
+    from taco_bench.runner.agents import build_agent, task_spec
+    from taco_bench.runner.checkpoint import save_checkpoint
+    from taco_bench.runner.stages import evaluate_agent
+
+    folder = run_dir(runs)
+    record = json.loads((folder / "result.json").read_text())
+    protocol = load_protocol("mtrl-mt10")
+    stage = protocol.full.train
+    card = method_card_for(get_method("mtsac").card(), stage, Overrides(),
+                           protocol.stage_origin("full", "train"))
+    tasks = tuple(record["env"]["tasks"])
+    untrained = build_agent(card, task_spec(tasks), torch.device("cpu"), 12345)
+    true = evaluate_agent(untrained, stage, record["env"]["id"], tasks, {}, 0, "sync",
+                          torch.device("cpu")).per_task()
+    for path in [folder / "policy.pt", *(snapshot_file(folder, s) for s in SNAPSHOTS)]:
+        save_checkpoint(path, {"policy": untrained.policy_state(), "eval": {}})
+    climb = [1 / 3, 2 / 3, 1.0, 1.0]  # whole numbers of its 3 episodes per task
+    curve = [{"env_steps": 0, "success": dict(true)},
+             *({"env_steps": step, "success": {task: rate for task in tasks}}
+               for step, rate in zip(SNAPSHOTS, climb)),
+             {"env_steps": 800, "success": dict(true)}]
+    assert sum(true.values()) * 3 <= 6  # an untrained network: far below the fake climb
+    rewrite(folder, curve)
+
+    assert submit_to(runs) == 0  # self-reported, it passes
+    capsys.readouterr()
+    root = runs.parent
+    shutil.rmtree(root / "results")
+    shutil.rmtree(root / "policies")
+    assert submit_to(runs, "--verify") == 1
+    err = capsys.readouterr().err
+    assert "the policy re-evaluated gives" not in err  # the final policy is what it says
+    for step, said in ((320, 20), (480, 30), (640, 30)):  # ...its snapshots are not the
+        # curve's (at 160 env steps, 10 of 30 against a few is within sampling error)
+        assert f"curve (final) at {step} env steps: the curve says {said}/30" in err
+
+
+def test_a_curve_its_snapshots_really_had_passes_and_the_board_says_what_that_proves(
+        runs, capsys):
+    """What cannot be refused: snapshots of policies that really had the curve's
+    successes, whatever trained them. Here the same run's policies, relabelled: its
+    curve is theirs, so --verify passes; the board says what that does and does not
+    prove (no check proves the training budget)."""
+    assert submit_to(runs, "--verify") == 0
+    assert "the training budget stays self-reported" in capsys.readouterr().out
+    root = runs.parent
+    assert mark(root).startswith("re-evaluated: `submit --verify`, taco-bench ")
+    page = leaderboard.render(root / "results")
+    assert "No check proves the training budget" in page
+    assert "*consistency-checked only*:" in page and "*re-evaluated*:" in page
+
+
+def test_a_record_of_the_schema_before_snapshots_is_refused_and_marked(runs, capsys):
+    """An old record (schema 2: no snapshots): submit refuses it in one line naming the
+    reason; in results/ already, leaderboard --verify refuses it with why (no
+    traceback) and its row stays consistency-checked only."""
+    folder = run_dir(runs)
+    path = folder / "result.json"
+    record = json.loads(path.read_text())
+    record["schema_version"] = 2
+    del record["evidence"]["final"]["snapshots"]
+    path.write_text(json.dumps(record))
+    assert submit_to(runs) == 1
+    assert "keeps no snapshot policies, so its curve cannot be re-evaluated" in (
+        capsys.readouterr().err)
+
+    root = runs.parent
+    results = root / "results" / "mtrl-mt10" / "mtsac"
+    results.mkdir(parents=True)
+    (results / "seed-0.json").write_text(json.dumps(record))
+    published = root / "policies" / "mtrl-mt10" / "mtsac" / "seed-0"
+    published.mkdir(parents=True)
+    shutil.copy(folder / "policy.pt", published / "final.pt")
+    assert mark(root) == "consistency-checked only"
+    assert lb_verify(root) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert ("mtrl-mt10/mtsac/seed-0: a record of schema 2 keeps no snapshot policies" in err)
+    assert not (results / "verified.json").exists()

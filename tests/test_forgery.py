@@ -9,7 +9,7 @@ fake curve that ends at that network's true success. submit without --verify say
 rows are self-reported; the board marks each row by what was checked of it.
 
 All on a real full-budget record made in seconds: a copy of the cards whose mtrl-mt10
-full budget is 800 env steps, evaluated every 160 on 3 goals per task, one seed.
+full budget is 800 env steps, evaluated every 160 on 2 goals per task, one seed.
 """
 
 from __future__ import annotations
@@ -34,12 +34,12 @@ num_envs = 2
 episode_length = 20
 exploration_env_steps = 80
 eval_interval = 160
-eval_episodes_per_task = 3
+eval_episodes_per_task = 2
 checkpoint_interval = 160
 method_overrides = { batch_size = 40, hidden_sizes = [32, 32], replay_capacity = 2000 }
 """
 SNAPSHOTS = [160, 320, 480, 640]  # 1/5 .. 4/5 of 800; the 5th point is the final policy
-EPISODES = 10 * 3  # MT10's tasks x the evaluation episodes of each
+EPISODES = 10 * 2  # MT10's tasks x the evaluation episodes of each
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -144,14 +144,14 @@ def test_fisher_refuses_an_honest_count_at_most_alpha_of_the_time():
     worst case of another machine's rounding; on the run's own kernels the two are equal),
     for any success probability, are refused at alpha at most alpha of the time."""
     assert fisher_p(10, 0, 10) == pytest.approx(2 / math.comb(20, 10))  # the textbook value
-    assert fisher_p(12, 12, 30) == pytest.approx(1.0)
+    assert fisher_p(12, 12, 20) == pytest.approx(1.0)
     n = EPISODES
     for p in (0.02, 0.1, 0.3, 0.5, 0.8, 0.97):
         binom = [math.comb(n, k) * p**k * (1 - p) ** (n - k) for k in range(n + 1)]
         refused = sum(binom[a] * binom[b] for a, b in itertools.product(range(n + 1), repeat=2)
                       if fisher_p(a, b, n) < ALPHA)
         assert refused <= ALPHA, p
-    assert fisher_p(EPISODES, 3, EPISODES) < ALPHA / len(SNAPSHOTS)  # 30/30 against 3/30
+    assert fisher_p(EPISODES, 3, EPISODES) < ALPHA / len(SNAPSHOTS)  # 20/20 against 3/20
 
 
 # -- an honest record ---------------------------------------------------------------------
@@ -200,7 +200,7 @@ def test_a_better_curve_with_its_hashes_recomputed_is_refused_by_verify(runs, ca
     assert mark(root) == "consistency-checked only"
     assert lb_verify(root) == 1  # the published snapshots are not that curve's
     err = capsys.readouterr().err
-    assert "mtrl-mt10/mtsac/seed-0: curve (final) at 160 env steps: the curve says 30/30" in err
+    assert "mtrl-mt10/mtsac/seed-0: curve (final) at 160 env steps: the curve says 20/20" in err
     assert "Fisher's exact test" in err and "the policy re-evaluated gives" not in err
     assert mark(root) == "consistency-checked only"  # no stamp
 
@@ -235,12 +235,12 @@ def test_an_untrained_network_with_a_fake_curve_ending_at_its_success_is_refused
                           torch.device("cpu")).per_task()
     for path in [folder / "policy.pt", *(snapshot_file(folder, s) for s in SNAPSHOTS)]:
         save_checkpoint(path, {"policy": untrained.policy_state(), "eval": {}})
-    climb = [1 / 3, 2 / 3, 1.0, 1.0]  # whole numbers of its 3 episodes per task
+    climb = [0.5, 1.0, 1.0, 1.0]  # whole numbers of its 2 episodes per task
     curve = [{"env_steps": 0, "success": dict(true)},
              *({"env_steps": step, "success": {task: rate for task in tasks}}
                for step, rate in zip(SNAPSHOTS, climb)),
              {"env_steps": 800, "success": dict(true)}]
-    assert sum(true.values()) * 3 <= 6  # an untrained network: far below the fake climb
+    assert sum(true.values()) * 2 <= 3  # an untrained network: far below the fake climb
     rewrite(folder, curve)
 
     assert submit_to(runs) == 0  # self-reported, it passes
@@ -251,9 +251,9 @@ def test_an_untrained_network_with_a_fake_curve_ending_at_its_success_is_refused
     assert submit_to(runs, "--verify") == 1
     err = capsys.readouterr().err
     assert "the policy re-evaluated gives" not in err  # the final policy is what it says
-    for step, said in ((320, 20), (480, 30), (640, 30)):  # ...its snapshots are not the
-        # curve's (at 160 env steps, 10 of 30 against a few is within sampling error)
-        assert f"curve (final) at {step} env steps: the curve says {said}/30" in err
+    for step in (320, 480, 640):  # ...its snapshots are not the curve's (at 160 env
+        # steps, 10 of 20 against a few is within sampling error)
+        assert f"curve (final) at {step} env steps: the curve says 20/20" in err
 
 
 def test_a_curve_its_snapshots_really_had_passes_and_the_board_says_what_that_proves(

@@ -224,11 +224,19 @@ def test_ctrl_c_during_verify_exits_130_in_one_line(submitted, tiny_cards, tmp_p
 
 def test_ctrl_c_during_submit_verify_exits_130_in_one_line(tiny_cards, tmp_path,
                                                           monkeypatch):
-    monkeypatch.setenv("TACO_BENCH_CARDS", str(tiny_cards))
+    """A record submit checks as far as --verify: no --set (an overridden record is
+    refused before it), so the tiny card's own exploration is the whole budget."""
+    cards = tmp_path / "cards"
+    shutil.copytree(tiny_cards, cards)
+    card = cards / "protocols" / "mtrl-mt10.toml"
+    text = card.read_text()
+    full = text.index("[full.train]")
+    card.write_text(text[:full] + text[full:].replace("exploration_env_steps = 80",
+                                                      "exploration_env_steps = 400", 1))
+    monkeypatch.setenv("TACO_BENCH_CARDS", str(cards))
     runs = tmp_path / "runs"
     assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "full",
-                          "--seeds", "0", "--vector-mode", "sync", "--out", str(runs),
-                          "--set", "exploration_env_steps=400"]) == 0
+                          "--seeds", "0", "--vector-mode", "sync", "--out", str(runs)]) == 0
     before = tree(tmp_path)
     process = subprocess.Popen(
         [sys.executable, "-m", "taco_bench.submit", str(runs), "--verify", "--results",

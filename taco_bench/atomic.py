@@ -147,20 +147,22 @@ def folder_lock(folder: Path, on_wait: Callable[[], None] | None = None) -> Iter
     fd = os.open(folder, os.O_RDONLY)
     try:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            if on_wait is not None:
-                on_wait()
-            fcntl.flock(fd, fcntl.LOCK_EX)
+            _lock_or_wait(fd, on_wait)
         except OSError:  # a folder this file system does not lock (NFS): a file in it
             os.close(fd)
             fd = os.open(folder / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                if on_wait is not None:
-                    on_wait()
-                fcntl.flock(fd, fcntl.LOCK_EX)
+            _lock_or_wait(fd, on_wait)
         yield
     finally:
         os.close(fd)
+
+
+def _lock_or_wait(fd: int, on_wait) -> None:
+    """An exclusive flock on ``fd``; when another process holds it, ``on_wait()`` first
+    (say so), then wait for it."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        if on_wait is not None:
+            on_wait()
+        fcntl.flock(fd, fcntl.LOCK_EX)

@@ -197,9 +197,11 @@ def test_a_sweeps_folder_is_what_submit_and_plot_take(tiny_cards, tmp_path, monk
     assert submit.main([str(out), "--results", str(tmp_path / "results"), "--policies",
                         str(tmp_path / "policies"), "--verify"]) == 0
     accepted = sorted(p.relative_to(tmp_path / "results").as_posix()
-                      for p in (tmp_path / "results").glob("*/*/*.json"))
+                      for p in (tmp_path / "results").glob("*/*/seed-*.json"))
     assert accepted == [f"mtrl-mt10/{m}/seed-{s}.json" for m in ("mtsac", "random")
                         for s in range(3)]
+    for method in ("mtsac", "random"):  # --verify stamps the rows it re-evaluated
+        assert (tmp_path / "results" / "mtrl-mt10" / method / "verified.json").exists()
     assert plot.main([str(out), "--out", str(tmp_path / "figures")]) == 0
     assert (tmp_path / "figures" / "success_curves.png").stat().st_size > 0
 

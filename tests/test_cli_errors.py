@@ -222,10 +222,9 @@ def test_ctrl_c_during_verify_exits_130_in_one_line(submitted, tiny_cards, tmp_p
     assert tree(tmp_path) == before
 
 
-def test_ctrl_c_during_submit_verify_exits_130_in_one_line(tiny_cards, tmp_path,
-                                                          monkeypatch):
-    """A record submit checks as far as --verify: no --set (an overridden record is
-    refused before it), so the tiny card's own exploration is the whole budget."""
+def verifiable_run(tiny_cards, tmp_path, monkeypatch) -> Path:
+    """The --out of a record submit checks as far as --verify: no --set (an overridden
+    record is refused before it), so the tiny card's own exploration is the whole budget."""
     cards = tmp_path / "cards"
     shutil.copytree(tiny_cards, cards)
     card = cards / "protocols" / "mtrl-mt10.toml"
@@ -237,6 +236,35 @@ def test_ctrl_c_during_submit_verify_exits_130_in_one_line(tiny_cards, tmp_path,
     runs = tmp_path / "runs"
     assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "full",
                           "--seeds", "0", "--vector-mode", "sync", "--out", str(runs)]) == 0
+    return runs
+
+
+def test_submit_verify_names_the_file_and_tensor_of_a_policy_of_the_wrong_shape(
+        tiny_cards, tmp_path, monkeypatch, capsys):
+    """As leaderboard --verify does: a traceback from torch before."""
+    from taco_bench import submit
+
+    runs = verifiable_run(tiny_cards, tmp_path, monkeypatch)
+    run = runs / "mtrl-mt10" / "mtsac" / "full" / "seed-0"
+    path = run / "policy.pt"
+    state = load_checkpoint(path)
+    state["policy"]["actor"]["layers.1.weight"] = torch.zeros(64, 32)
+    save_checkpoint(path, state)
+    record = json.loads((run / "result.json").read_text())
+    record["evidence"]["final"]["policy"] = file_sha256(path)  # as a forger would
+    (run / "result.json").write_text(json.dumps(record))
+    capsys.readouterr()
+    assert submit.main([str(runs), "--verify", "--results", str(tmp_path / "results"),
+                        "--policies", str(tmp_path / "policies")]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and not (tmp_path / "results").exists()
+    assert f"policy (final): {path} does not fit the network" in err
+    assert "tensor actor.layers.1.weight is [64, 32] in the file, [32, 32] in the network" in err
+
+
+def test_ctrl_c_during_submit_verify_exits_130_in_one_line(tiny_cards, tmp_path,
+                                                          monkeypatch):
+    runs = verifiable_run(tiny_cards, tmp_path, monkeypatch)
     before = tree(tmp_path)
     process = subprocess.Popen(
         [sys.executable, "-m", "taco_bench.submit", str(runs), "--verify", "--results",

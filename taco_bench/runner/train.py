@@ -368,6 +368,10 @@ class StageLoop:
         if resume:
             self.obs, self.task_ids = self.restore()
             self.progress.resume_at(self.vstep * self.num_envs)
+            if not self.finished:  # say where it goes on from: the stage's checkpoint
+                print(f"resuming {self.run.label or run_dir} at env step "
+                      f"{self.vstep * self.num_envs} of {self.stage.total_env_steps} (its "
+                      f"{CHECKPOINT})", flush=True)
         else:
             self.finished = False
             self.log.write("header", **self.run.header)

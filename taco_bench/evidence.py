@@ -368,3 +368,24 @@ def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path
                     f"(Fisher's exact test; refused below {alpha:.1e}), so the curve is not "
                     "that policy's")))
     return problems
+
+
+def stage_reevaluation_problems(record: Mapping[str, Any], stage: str, policy: Path,
+                                protocol: ProtocolCard, snapshots: Mapping[int, Path]
+                                ) -> list[Problem]:
+    """:func:`reevaluation_problems` for one stage, with a file that cannot be evaluated
+    said as a problem naming it (a corrupt file; one that does not fit the method's
+    network, by tensor; an act that fails), so that the other stages and records go on."""
+    from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint
+    from taco_bench.runner.policy import policy_error
+
+    try:
+        return reevaluation_problems(record, {stage: policy}, protocol, {stage: snapshots})
+    except CheckpointError as err:
+        return [(f"policy ({stage})", str(err))]
+    except Exception as err:
+        try:
+            state = load_checkpoint(policy).get("policy")
+        except (CheckpointError, AttributeError):
+            state = None
+        return [(f"policy ({stage})", f"{policy} {policy_error(err, state)}")]

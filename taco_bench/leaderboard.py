@@ -464,10 +464,8 @@ def _verify_record(record: dict[str, Any], card: ProtocolCard, folder: Path, nam
     """Whether one record (``name``: protocol/method/seed-n) was evaluated, and its
     problems against its policies in ``folder``, each stage's policy evaluated again."""
     from taco_bench.cards.files import UnknownNameError
-    from taco_bench.evidence import published_policies, reevaluation_problems
+    from taco_bench.evidence import published_policies, stage_reevaluation_problems
     from taco_bench.methods.registry import get_method
-    from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint
-    from taco_bench.runner.policy import policy_error
 
     method = record["method"]["name"]
     try:
@@ -485,18 +483,8 @@ def _verify_record(record: dict[str, Any], card: ProtocolCard, folder: Path, nam
         return False, [f"{name}: no policy {', '.join(missing)}"]
     problems = []
     for stage, path in files.items():  # one at a time, so that a failure names its file
-        try:
-            found = reevaluation_problems(record, {stage: path}, card,
-                                          {stage: snapshots.get(stage, {})})
-        except CheckpointError as err:
-            found = [(f"policy ({stage})", str(err))]
-        except Exception as err:  # a file that does not fit the method's network, or an
-            # act that fails: named by record, file and tensor, the other records go on
-            try:
-                state = load_checkpoint(path).get("policy")
-            except (CheckpointError, AttributeError):
-                state = None
-            found = [(f"policy ({stage})", f"{path} {policy_error(err, state)}")]
+        found = stage_reevaluation_problems(record, stage, path, card,
+                                            snapshots.get(stage, {}))
         problems += [f"{name}: {field}: {reason}" for field, reason in found]
     return True, problems
 

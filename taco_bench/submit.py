@@ -30,8 +30,8 @@ from taco_bench.evaluate import one_line
 from taco_bench.evidence import (
     folder_problems,
     record_problems,
-    reevaluation_problems,
     run_folder_policies,
+    stage_reevaluation_problems,
 )
 from taco_bench.methods.registry import get_method
 from taco_bench.results import (
@@ -41,8 +41,6 @@ from taco_bench.results import (
     read_record,
     submission_files,
 )
-from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint
-from taco_bench.runner.policy import policy_error
 from taco_bench.verification import SUBMIT, add_stamps
 
 REPO = Path(__file__).resolve().parent.parent
@@ -132,20 +130,9 @@ def check_record(path: Path, record: dict[str, Any], pins: dict[str, str],
         print(f"verifying {path}: evaluating its final policies and snapshots again",
               flush=True)
         policies, snapshots = run_folder_policies(record, path.parent)
-        found = []
-        for stage, policy in policies.items():  # one at a time: a failure names its file
-            try:
-                found += reevaluation_problems(record, {stage: policy}, card,
-                                               {stage: snapshots.get(stage, {})})
-            except CheckpointError as err:
-                found.append((f"policy ({stage})", str(err)))
-            except Exception as err:  # a file that does not fit the method's network, or
-                # an act that fails: named by file and tensor, the other records go on
-                try:
-                    state = load_checkpoint(policy).get("policy")
-                except (CheckpointError, AttributeError):
-                    state = None
-                found.append((f"policy ({stage})", f"{policy} {policy_error(err, state)}"))
+        found = [problem for stage, policy in policies.items()  # a failure names its file
+                 for problem in stage_reevaluation_problems(record, stage, policy, card,
+                                                            snapshots.get(stage, {}))]
     for field, reason in found:
         problem(field, reason)
     return problems

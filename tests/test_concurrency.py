@@ -118,6 +118,9 @@ def test_two_submits_at_once_serialise_and_the_second_sees_the_first(card_root, 
     path.write_text(text[:text.index("[full.train]")] + TINY_FULL + "\n"
                     + text[text.index("[smoke.train]"):])
     for name in ("a", "b"):
+        # a record's clock is its creation second (random's wall time is 0: it does not
+        # train), so the second run starts in a later second than the first ended in
+        time.sleep(1 - time.time() % 1 + 0.01)
         assert evaluate_main(["--method", "random", "--protocol", "mtrl", "--budget", "full",
                               "--seeds", "0", "--vector-mode", "sync", "--out",
                               str(tmp_path / name)]) == 0

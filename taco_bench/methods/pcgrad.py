@@ -109,10 +109,14 @@ class PCGrad(SACAgent):
         pairs = max(tasks * (tasks - 1), 1)
         for index, params in enumerate(parts.values()):
             # per task, the flattened gradients of this part: [T, P] without copying them
-            # into one tensor; the projection needs only their Gram matrix (in float64,
-            # since conflicts are decided on its signs), then one combination per param
+            # into one tensor; the projection needs only their Gram matrix, then one
+            # combination per param. The inner products are float32 as the gradients
+            # are, as in the official code and mtrl's; the T x T recursion on them runs
+            # in float64 (it costs nothing). A float64 Gram cost a quarter of the update
+            # on a CPU (the conversion copies every gradient, and float64 skinny matmuls
+            # are slow), for signs that differ from float32's only at a near-zero dot.
             flat = [probes[p].grad.reshape(tasks, -1) for p in params]
-            gram = sum(g.double() @ g.double().T for g in flat)
+            gram = sum(g @ g.T for g in flat).double()
             self.conflicts[index] += (gram < 0).sum() / pairs
             order = random_orders(tasks, self.generator, self.device)
             weights = projection_coefficients(gram, order).sum(0).float()  # [T]

@@ -84,22 +84,9 @@ def split_task(metric: str, tasks: frozenset[str]) -> tuple[str, str]:
     return (last, head) if head and last in tasks else ("", metric)
 
 
-def _not_an_object(path: Path) -> str:
-    """The first line of ``path`` that is JSON but not an object, named by its number."""
-    with open(path, encoding="utf-8") as handle:
-        for number, text in enumerate(handle, 1):
-            if text.strip() and not isinstance(value := json.loads(text), dict):
-                return (f"{path}:{number}: a JSON {type(value).__name__}, and every line of a "
-                        "metrics file is an object; the file was edited since its run wrote "
-                        "it: restore it, or leave its run out")
-    return f"{path}: a line is not a JSON object"
-
-
 def tidy_rows(path: Path, run: str) -> Iterator[tuple]:
     tasks = frozenset(metaworld_task_names())
-    lines = read_metrics(path)
-    if not all(isinstance(line, dict) for line in lines):
-        raise ValueError(_not_an_object(path))
+    lines = read_metrics(path)  # names a line that is not a JSON object
     header = header_of(lines)
     if header is None:
         raise ValueError(f"{path}: no header line, so not a taco-bench metrics file")

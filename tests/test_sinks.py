@@ -15,9 +15,9 @@ import pytest
 
 from taco_bench.export import main as export_main
 from taco_bench.runner.checkpoint import load_checkpoint
-from taco_bench.runner.metrics_log import read_metrics
+from taco_bench.runner.metrics_log import MetricsFileError, MetricsLog, cover_problem, read_metrics
 from taco_bench.runner.scalars import line_scalars, line_step
-from taco_bench.runner.sinks import SinkError, check_sinks
+from taco_bench.runner.sinks import SinkError, TensorBoardSink, check_sinks
 from taco_bench.runner.wandb_log import history_rows, run_logs
 
 # A smoke MTRL run long enough to be killed between two checkpoints with lines written
@@ -113,6 +113,22 @@ def test_sinks_hold_exactly_the_metrics_lines_across_a_kill(tmp_path):
         "eval/success/reach"]
     assert {r["method"] for r in exported} == {"mtsac"} and {r["seed"] for r in exported} == {
         "0"}
+
+
+@pytest.mark.parametrize("bad", ["[1, 2]", "{not json"])
+def test_a_malformed_metrics_line_is_named_and_no_sink_starts_from_it(tmp_path, bad):
+    """A line edited into JSON that is not an object, or into no JSON: a resume's check
+    of the checkpoint's lines names it (train.py's refusal adds the file and --restart),
+    every reader names the file and line, and the refused resume's close starts no sink
+    from the file (TensorBoard's sink died on it in a traceback)."""
+    path = tmp_path / "metrics.jsonl"
+    path.write_text(f'{{"kind": "header"}}\n{bad}\n{{"kind": "eval", "env_steps": 0}}\n')
+    assert cover_problem(path, path.stat().st_size).startswith("line 2 is ")
+    with pytest.raises(MetricsFileError, match=rf"{path}:2: .*--restart"):
+        read_metrics(path)
+    log = MetricsLog(path, [TensorBoardSink(tmp_path)])
+    log.close()  # what a resume refused at its check does
+    assert not (tmp_path / "tensorboard").exists()
 
 
 def test_a_missing_extra_names_its_install(monkeypatch):

@@ -40,6 +40,10 @@ class MetricsLog:
         self._handle = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - kept open
         self._sinks = list(sinks)
         self._sinks_started = False
+        # The file is this run's once it was cut back to a checkpoint (and so checked
+        # line by line) or written to; before that (a resume refused for the file it
+        # found) the sinks must not start from it.
+        self._ours = False
 
     def _start_sinks(self) -> None:
         if not self._sinks_started:
@@ -51,6 +55,7 @@ class MetricsLog:
 
     def write(self, kind: str, **fields: Any) -> None:
         line = {"kind": kind, **_plain(fields)}
+        self._ours = True
         if self._sinks:
             self._start_sinks()
         self._handle.write(json.dumps(line) + "\n")
@@ -75,10 +80,11 @@ class MetricsLog:
             raise MetricsFileError(f"{self.path}: {problem}")
         self._handle.truncate(size)
         self._handle.seek(size)
+        self._ours = True
 
     def close(self) -> None:
         try:
-            if self._sinks:
+            if self._sinks and self._ours:
                 self._start_sinks()  # a resumed stage that writes nothing more
             for sink in self._sinks:
                 sink.close()
@@ -103,24 +109,36 @@ def cover_problem(path: Path, size: int) -> str | None:
     if size and not head.endswith(b"\n"):
         return f"its byte {size} does not end a line as at the checkpoint (rewritten since)"
     for number, line in enumerate(head.splitlines(), 1):
-        try:
-            json.loads(line)
-        except ValueError:
-            return f"line {number} is not a JSON line (rewritten since)"
+        if problem := _parsed(line)[1]:
+            return f"line {number} is {problem} (rewritten since)"
     return None
 
 
+def _parsed(text: str | bytes) -> tuple[Any, str | None]:
+    """One line of a metrics file as its object, or why it is none: every reader of the
+    file (a resume's check, the sinks, export, submit, --source) says it the same way."""
+    try:
+        value = json.loads(text)
+    except ValueError as err:
+        return None, f"not a JSON line ({err})"
+    if not isinstance(value, dict):
+        return None, f"a JSON {type(value).__name__}, not the object every metrics line is"
+    return value, None
+
+
 def read_metrics(path: Path, kind: str | None = None) -> list[dict[str, Any]]:
+    """The file's lines (of ``kind`` only, if given); a line that is not a JSON object
+    raises MetricsFileError naming the file and the line."""
     lines = []
     with open(path, encoding="utf-8") as handle:
         for number, line in enumerate(handle, 1):
             if not line.strip():
                 continue
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError as err:
-                raise MetricsFileError(f"{path}:{number}: not a JSON line ({err}); the file "
-                                       "was cut or edited since its run wrote it") from None
+            record, problem = _parsed(line)
+            if problem:
+                raise MetricsFileError(f"{path}:{number}: {problem}; the file was cut or "
+                                       "edited since its run wrote it: restore it, or start "
+                                       "its stage over (evaluate --resume RUN_DIR --restart)")
             if kind is None or record.get("kind") == kind:
                 lines.append(record)
     return lines

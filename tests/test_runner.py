@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -45,12 +47,38 @@ def agent_tensors(run_dir: Path) -> dict:
     return {f"{m}.{k}": v for m, state in modules.items() for k, v in state.items()}
 
 
-def smoke(method, protocol, out, seed=0, mode="sync", overrides=(), compile=None):
-    request = RunRequest(method=get_method(method), protocol=load_protocol(protocol),
-                         budget="smoke", seed=seed, out=out, device="cpu", vector_mode=mode,
-                         overrides=tuple(overrides), compile=compile)
-    record = run_protocol(request)
-    return run_dir_for(request), record
+# Pristine smoke runs of this process, by request: most tests here damage, resume or
+# re-request a finished smoke run, and each gets a copy of one trained once (same seed,
+# same numbers: test_same_seed_same_numbers, whose second runs are fresh).
+_TRAINED: dict[tuple, tuple[Path, dict]] = {}
+_TRAINED_ROOT = Path()  # this module's folder of them (set by the fixture below)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _trained_here(tmp_path_factory):
+    global _TRAINED_ROOT
+    _TRAINED_ROOT = tmp_path_factory.mktemp("trained")
+    yield
+    _TRAINED.clear()
+
+
+def smoke(method, protocol, out, seed=0, mode="sync", overrides=(), compile=None,
+          fresh=False):
+    """A finished smoke run in ``out`` (its run folder and record): a copy of the one this
+    module trained for the same request, or (``fresh``) trained here and now."""
+    def request_in(folder: Path) -> RunRequest:
+        return RunRequest(method=get_method(method), protocol=load_protocol(protocol),
+                          budget="smoke", seed=seed, out=folder, device="cpu",
+                          vector_mode=mode, overrides=tuple(overrides), compile=compile)
+    if fresh:
+        return run_dir_for(request_in(out)), run_protocol(request_in(out))
+    key = (method, protocol, seed, mode, tuple(overrides), compile)
+    if key not in _TRAINED:
+        folder = _TRAINED_ROOT / f"run-{len(_TRAINED)}"
+        _TRAINED[key] = folder, run_protocol(request_in(folder))
+    folder, record = _TRAINED[key]
+    shutil.copytree(folder, out, dirs_exist_ok=True)
+    return run_dir_for(request_in(out)), copy.deepcopy(record)
 
 
 # A compiled run's same numbers twice: test_a_killed_run_resumes_to_the_same_metrics
@@ -60,22 +88,21 @@ def smoke(method, protocol, out, seed=0, mode="sync", overrides=(), compile=None
     ("paco", "mtrl", None)])
 def test_same_seed_same_numbers(method, protocol, compile, tmp_path):
     first, record_a = smoke(method, protocol, tmp_path / "a", compile=compile)
-    second, _ = smoke(method, protocol, tmp_path / "b", compile=compile)
+    second, _ = smoke(method, protocol, tmp_path / "b", compile=compile, fresh=True)
     if protocol == "transfer-mt10":
         target = record_a["targets"][0]["task"]
         first, second = first / target, second / target
     assert comparable_metrics(first) == comparable_metrics(second)
     a, b = agent_tensors(first), agent_tensors(second)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    other, _ = smoke(method, protocol, tmp_path / "c", seed=1, compile=compile)
-    if protocol == "transfer-mt10":
-        other = other / target
-    assert comparable_metrics(other) != comparable_metrics(first)
+    if method == "mtsac":  # the seed reaches the run: a property of the runner, not the method
+        other, _ = smoke(method, protocol, tmp_path / "c", seed=1, compile=compile)
+        assert comparable_metrics(other) != comparable_metrics(first)
 
 
 def test_async_and_sync_envs_give_the_same_numbers(tmp_path):
     sync_dir, _ = smoke("mtsac", "mtrl", tmp_path / "sync", mode="sync")
-    async_dir, _ = smoke("mtsac", "mtrl", tmp_path / "async", mode="async")
+    async_dir, _ = smoke("mtsac", "mtrl", tmp_path / "async", mode="async", fresh=True)
     assert comparable_metrics(sync_dir) == comparable_metrics(async_dir)
 
 
@@ -85,22 +112,32 @@ LONGER = ["--set", "total_env_steps=400", "--set", "checkpoint_interval=80",
           "--set", "eval_interval=200"]
 
 
+def evaluate_args(out, *extra):
+    return ["--method", "mtsac", "--protocol", "mtrl", "--budget", "smoke", "--out", str(out),
+            *LONGER, *extra]
+
+
 def cli(out, *extra):
-    return [sys.executable, "-m", "taco_bench.evaluate", "--method", "mtsac", "--protocol",
-            "mtrl", "--budget", "smoke", "--out", str(out), *LONGER, *extra]
+    return [sys.executable, "-m", "taco_bench.evaluate", *evaluate_args(out, *extra)]
+
+
+def resume_in_process(run_dir: Path) -> None:
+    """``evaluate --resume``, in this process: what is tested is the checkpoint a killed
+    or stopped process left, not a process start (which costs ~8 s of imports)."""
+    assert evaluate_main(["--resume", str(run_dir)]) == 0
 
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
-    """extra flags -> the run folder of the LONGER run, uninterrupted (made once)."""
+    """extra flags -> the run folder of the LONGER run, uninterrupted (made once, in this
+    process: the killed runs' subprocesses get the same torch threads, OMP_NUM_THREADS
+    from conftest, so the numbers are comparable)."""
     made: dict[tuple[str, ...], Path] = {}
 
     def run(*extra: str) -> Path:
         if extra not in made:
             out = tmp_path_factory.mktemp("uninterrupted")
-            done = subprocess.run(cli(out, *extra), capture_output=True, text=True,
-                                  timeout=600)
-            assert done.returncode == 0, done.stderr
+            assert evaluate_main(evaluate_args(out, *extra)) == 0
             made[extra] = out / "mtrl-mt10" / "mtsac" / "smoke" / "seed-0"
         return made[extra]
     return run
@@ -126,9 +163,7 @@ def test_a_killed_run_resumes_to_the_same_metrics(tmp_path, extra, uninterrupted
     victim.wait()
     state = load_checkpoint(run_dir / "checkpoint.pt")
     assert not state["finished"] and 0 < state["vstep"] < 200
-    resumed = subprocess.run([sys.executable, "-m", "taco_bench.evaluate", "--resume",
-                              str(run_dir)], capture_output=True, text=True, timeout=600)
-    assert resumed.returncode == 0, resumed.stderr
+    resume_in_process(run_dir)
     assert comparable_metrics(run_dir) == comparable_metrics(ref_dir)
     ref_result = json.loads((ref_dir / "result.json").read_text())
     new_result = json.loads((run_dir / "result.json").read_text())
@@ -244,8 +279,6 @@ def test_a_finished_run_trains_on_only_when_asked_for_more_steps_and_allowed_to(
 
 
 def test_resume_continues_the_folder_it_is_given_wherever_it_is(tmp_path, monkeypatch):
-    import shutil
-
     run_dir, _ = smoke("random", "mtrl", tmp_path / "a")
     original = (run_dir / "result.json").read_bytes()
     shutil.copytree(tmp_path / "a", tmp_path / "b")
@@ -258,8 +291,6 @@ def test_resume_continues_the_folder_it_is_given_wherever_it_is(tmp_path, monkey
 
 
 def test_a_run_folder_out_of_its_layout_is_refused(tmp_path, capsys):
-    import shutil
-
     run_dir, _ = smoke("random", "mtrl", tmp_path / "a")
     shutil.copytree(run_dir, tmp_path / "loose")
     assert evaluate_main(["--resume", str(tmp_path / "loose")]) == 3
@@ -383,9 +414,7 @@ def test_a_signal_stops_a_run_cleanly_and_it_resumes_to_the_same_numbers(tmp_pat
     resume_line = [line for line in err.splitlines() if "continue with:" in line]
     assert len(resume_line) == 1 and str(run_dir.resolve()) in resume_line[0]
     assert not load_checkpoint(run_dir / "checkpoint.pt")["finished"]
-    resumed = subprocess.run([sys.executable, "-m", "taco_bench.evaluate", "--resume",
-                              str(run_dir)], capture_output=True, text=True, timeout=600)
-    assert resumed.returncode == 0, resumed.stderr
+    resume_in_process(run_dir)
     assert comparable_metrics(run_dir) == comparable_metrics(ref_dir)
 
 

@@ -231,18 +231,19 @@ LONGER = ["--set", "total_env_steps=400", "--set", "checkpoint_interval=80",
           "--set", "eval_interval=200"]  # stopped between its second checkpoint and its end
 
 
-def cli(out: Path) -> list[str]:
-    return [sys.executable, "-m", "taco_bench.evaluate", "--method", "mtsac", "--protocol",
-            "mtrl", "--budget", "smoke", "--seeds", "0-1", "--stack", "--out", str(out),
-            "--vector-mode", "sync", *LONGER]  # workers killed with a run: test_runner
+def stack_args(out: Path) -> list[str]:
+    return ["--method", "mtsac", "--protocol", "mtrl", "--budget", "smoke", "--seeds", "0-1",
+            "--stack", "--out", str(out), "--vector-mode", "sync",
+            *LONGER]  # workers killed with a run: test_runner
 
 
 @pytest.mark.slow
 def test_a_killed_stack_resumes_to_the_uninterrupted_stack(tmp_path):
-    reference = subprocess.run(cli(tmp_path / "ref"), capture_output=True, text=True,
-                               timeout=600)
-    assert reference.returncode == 0, reference.stderr
-    victim = subprocess.Popen(cli(tmp_path / "killed"), stdout=subprocess.DEVNULL,
+    # the reference and the resume in this process (torch's threads as the victim's,
+    # OMP_NUM_THREADS from conftest); only the run that is killed needs a process
+    assert evaluate_main(stack_args(tmp_path / "ref")) == 0
+    victim = subprocess.Popen([sys.executable, "-m", "taco_bench.evaluate",
+                               *stack_args(tmp_path / "killed")], stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)
     checkpoint = run_dir(tmp_path / "killed", 1) / "checkpoint.pt"
     deadline = time.time() + 300
@@ -253,10 +254,7 @@ def test_a_killed_stack_resumes_to_the_uninterrupted_stack(tmp_path):
     os.killpg(victim.pid, signal.SIGKILL)
     victim.wait()
     assert not load_checkpoint(checkpoint)["finished"]
-    resumed = subprocess.run([sys.executable, "-m", "taco_bench.evaluate", "--resume",
-                              str(run_dir(tmp_path / "killed", 0))], capture_output=True,
-                             text=True, timeout=600)
-    assert resumed.returncode == 0, resumed.stderr
+    assert evaluate_main(["--resume", str(run_dir(tmp_path / "killed", 0))]) == 0
     for seed in (0, 1):  # --resume of one seed's folder resumed its whole stack
         assert comparable(run_dir(tmp_path / "killed", seed)) == comparable(
             run_dir(tmp_path / "ref", seed))

@@ -33,10 +33,15 @@ def pip_find_links() -> list[str]:
 # (a CPU build of torch, say; see .ci/run) has them found by uv too.
 if "UV_FIND_LINKS" not in os.environ and (links := pip_find_links()):
     os.environ["UV_FIND_LINKS"] = ",".join(links)
-# pip compiles a package's bytecode as it installs it, uv only when asked, and a uv venv
-# without it compiled torch anew at every import (measured: `import torch, metaworld`
-# 3.7 s each time against 1.7 s), in every process the tests start.
-os.environ.setdefault("UV_COMPILE_BYTECODE", "1")
+# Bytecode: pip compiles a package's as it installs it, uv only when asked, and asked
+# (UV_COMPILE_BYTECODE) it compiled all of torch and its neighbours into every session's
+# venv, 40-57 s a session on 2 cores (measured), most of it for modules nothing imports.
+# Without it Python writes the .pyc of what is imported, at its first import, unless
+# PYTHONDONTWRITEBYTECODE is set, as container images often set it; then every process
+# the tests start compiled torch again (`import torch, metaworld` 8-9 s each time
+# against 4). So the sessions let Python write bytecode into their own venvs (an empty
+# value is unset, for Python): the first import pays once, a few seconds.
+SESSION_ENV = {"PYTHONDONTWRITEBYTECODE": ""}
 
 PYPROJECT = nox.project.load_toml("pyproject.toml")
 # Which torch the session venvs get. A plain "torch" may resolve to a CUDA build of
@@ -49,6 +54,7 @@ JOBS = max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffin
 
 
 def install_project(session: nox.Session, *groups: str) -> None:
+    session.env.update(SESSION_ENV)
     session.install(*TORCH.split())
     session.install("-e", ".")
     for group in groups:
@@ -127,14 +133,12 @@ def build(session: nox.Session) -> None:
                     str(python.parent.parent))
         # the torch the other sessions install (TACO_BENCH_TORCH; uv finds pip's
         # find-links through UV_FIND_LINKS above), hard-linked from uv's cache, then the
-        # wheel alone. Without the bytecode compile set above: this venv runs three
-        # processes once, and compiling all of torch and its neighbours up front took
-        # 100 of the session's 170 s (the first import writes what they use).
-        quick = {"UV_COMPILE_BYTECODE": None}
+        # wheel alone (no bytecode compiled up front: see SESSION_ENV)
+        session.env.update(SESSION_ENV)
         session.run("uv", "pip", "install", "--quiet", "--python", str(python),
-                    *TORCH.split(), env=quick)
+                    *TORCH.split())
         session.run("uv", "pip", "install", "--quiet", "--python", str(python),
-                    str(wheels[0]), env=quick)
+                    str(wheels[0]))
         # nothing of the checkout may leak in: no cards override, no PYTHONPATH, and a
         # working directory outside the repository
         env = {"TACO_BENCH_CARDS": None, "PYTHONPATH": None, "VIRTUAL_ENV": None}

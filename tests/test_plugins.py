@@ -66,7 +66,8 @@ def test_the_example_plugin_installs_and_runs_a_protocol(tmp_path):
     assert "[plugin: taco-bench-example]" in listing.stdout
     run = subprocess.run(
         [sys.executable, "-m", "taco_bench.evaluate", "--method", "taco_bench_example:lnsac",
-         "--protocol", "mtrl", "--budget", "smoke", "--out", str(tmp_path / "runs")],
+         "--protocol", "mtrl", "--budget", "smoke", "--vector-mode", "sync",  # workers: elsewhere
+         "--out", str(tmp_path / "runs")],
         capture_output=True, text=True, env=env, timeout=600)
     assert run.returncode == 0, run.stderr
     result = (tmp_path / "runs" / "mtrl-mt10" / "taco_bench_example__lnsac" / "smoke" /

@@ -81,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
         figures["single_env"] = bench_single_env("reach", steps=size.env_steps,
                                                  rounds=env_rounds)
         print(json.dumps(figures["single_env"], indent=2), flush=True)
-        figures["vector_env"] = bench_vector_env(10, rounds=env_rounds)
+        figures["vector_env"] = bench_vector_env(10 if size == FULL else 2, rounds=env_rounds,
+                                                prebuild=size.prebuild)
         print(json.dumps(figures["vector_env"], indent=2), flush=True)
     if "update" in args.what:
         for method in args.methods.split(","):
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.task, seed, args.steps, args.out, compile_mode=args.compile,
                 **({} if size == FULL else {"batch_size": batch, "eval_interval": args.steps,
                                             "exploration_env_steps": args.steps // 10,
-                                            "eval_episodes": 1}))
+                                            "eval_episodes": 1, "hidden_sizes": (width,) * 3}))
             print(json.dumps(figures[key]), flush=True)
     if "learn-mtrl" in args.what:
         for seed in (int(x) for x in args.seeds.split(",")):

@@ -115,7 +115,7 @@ def bench_updates(method: str, stack: int, modes: list[str], device,
     return out
 
 
-def bench_vector_step(stack: int, steps: int = 300) -> dict[str, Any]:
+def bench_vector_step(stack: int, steps: int = 300, prebuild: bool = True) -> dict[str, Any]:
     """ms per lockstep step of ``stack`` MT10 vector envs of 10 (each seed's own, on its
     share of the cores, as a stacked run builds them), every worker stepping at once."""
     import gymnasium as gym
@@ -132,7 +132,8 @@ def bench_vector_step(stack: int, steps: int = 300) -> dict[str, Any]:
             for seed in range(stack)]
     try:
         for seed, env in enumerate(envs):
-            build_task_envs(env)
+            if prebuild:
+                build_task_envs(env)
             env.reset(seed=list(range(10 * seed, 10 * seed + 10)))
         actions = np.random.default_rng(0).uniform(-1, 1, (steps, 10, 4)).astype(np.float32)
         start = time.perf_counter()
@@ -259,7 +260,7 @@ def bench_accel(device_name: str, methods: list[str], stacks: list[int], modes: 
     figures["act_and_store"] = bench_act_and_store("mtsac", device, size)
     parts = figures["act_and_store"]
     for stack in stacks:
-        figures["vector_steps"].append(bench_vector_step(stack, size.vector_steps))
+        figures["vector_steps"].append(bench_vector_step(stack, size.vector_steps, size.prebuild))
         save()
     steps = {step["stack"]: step["vector_step_ms"] for step in figures["vector_steps"]}
     for method in methods:

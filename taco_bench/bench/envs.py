@@ -90,7 +90,8 @@ def bench_single_env(task: str, steps: int, rounds: int) -> dict:
     }
 
 
-def _free_running_shard(conn, core: int | None, count: int, keys: tuple[str, ...]) -> None:
+def _free_running_shard(conn, core: int | None, count: int, keys: tuple[str, ...],
+                        prebuild: bool = True) -> None:
     """One worker's share of a round without the lockstep: given its episodes and
     actions, it steps them to the end on its own and reports when asked to go."""
     import gymnasium as gym
@@ -104,7 +105,8 @@ def _free_running_shard(conn, core: int | None, count: int, keys: tuple[str, ...
     envs = make_vector_env("TaCoBench/MT10-v0", count, mode="sync", episode_length=EPISODE,
                            goal_seed=0, autoreset=gym.vector.AutoresetMode.DISABLED,
                            info_keys=keys)
-    build_task_envs(envs)
+    if prebuild:
+        build_task_envs(envs)
     conn.send("built")
     while (message := conn.recv()) is not None:
         upcoming, actions = message
@@ -124,7 +126,7 @@ class FreeRunningShards:
     exchange between steps. One env's time over this round's wall time is the
     speed-up a lockstep vector env with the same placement could reach at best."""
 
-    def __init__(self, sizes: list[int], keys: tuple[str, ...]):
+    def __init__(self, sizes: list[int], keys: tuple[str, ...], prebuild: bool = True):
         import multiprocessing as mp
 
         from taco_bench.envs.cores import worker_cores
@@ -135,7 +137,7 @@ class FreeRunningShards:
         for size, core in zip(sizes, worker_cores(len(sizes))):
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_free_running_shard, daemon=True,
-                               args=(child, core, size, keys))
+                               args=(child, core, size, keys, prebuild))
             proc.start()
             self.conns.append(parent)
             self.procs.append(proc)
@@ -168,7 +170,8 @@ class FreeRunningShards:
             proc.join(timeout=10)
 
 
-def bench_vector_env(num_envs: int, rounds: int, **vector_kwargs) -> dict:
+def bench_vector_env(num_envs: int, rounds: int, prebuild: bool = True,
+                     **vector_kwargs) -> dict:
     """MT10 with ``num_envs`` async envs against one env doing the same episodes.
 
     The vector env runs as the runner runs it: each sub-env draws its task and goal
@@ -202,11 +205,13 @@ def bench_vector_env(num_envs: int, rounds: int, **vector_kwargs) -> dict:
     actions = np.random.default_rng(1).uniform(-1, 1, (EPISODE, num_envs, 4)).astype(np.float32)
     episodes = {}  # the (task slot, goal) each vector env's sub-envs run next
     for name, envs in vectors.items():
-        build_task_envs(envs)  # every sub-env builds all ten task envs up front
+        if prebuild:
+            build_task_envs(envs)  # every sub-env builds all ten task envs up front
         _, info = envs.reset(seed=list(range(num_envs)))
         episodes[name] = list(zip(info["task_index"].tolist(), info["goal_index"].tolist()))
-    build_task_envs(single)
-    ceiling = FreeRunningShards(vectors["balanced"].sizes, keys)
+    if prebuild:
+        build_task_envs(single)
+    ceiling = FreeRunningShards(vectors["balanced"].sizes, keys, prebuild)
 
     def vector_round(name: str) -> float:
         envs = vectors[name]

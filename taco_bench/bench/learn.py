@@ -8,7 +8,8 @@ from taco_bench.bench.envs import EPISODE
 def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size: int = 256,
                       eval_interval: int = 2500, vector_mode: str = "async",
                       compile_mode: str | None = None, exploration_env_steps: int = 1500,
-                      eval_episodes: int = 10) -> dict:
+                      eval_episodes: int = 10, hidden_sizes: tuple[int, ...] | None = None
+                      ) -> dict:
     """SAC-core check: ``sac`` on one task, 1 env, one update per env step.
 
     Independent of any protocol's scale: if SAC itself is right, reach is solved
@@ -25,7 +26,8 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
     from taco_bench.runner.seeding import derive_seeds
     from taco_bench.runner.train import StageRun, train_stage
 
-    card = get_method("sac").card().with_config({"batch_size": batch_size}, "bench")
+    shapes = {} if hidden_sizes is None else {"hidden_sizes": hidden_sizes}  # else the card's
+    card = get_method("sac").card().with_config({"batch_size": batch_size, **shapes}, "bench")
     stage = Stage(total_env_steps=env_steps, num_envs=1, episode_length=EPISODE,
                   exploration_env_steps=exploration_env_steps, eval_interval=eval_interval,
                   eval_episodes_per_task=eval_episodes, checkpoint_interval=10 * EPISODE)

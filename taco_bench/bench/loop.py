@@ -56,7 +56,7 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str,
     run = StageRun(agent=agent, env_id=task_set_id(task_set), tasks=tasks,
                    stage=stage, seeds=seeds, run_dir=run_dir, device=device,
                    vector_mode="async", header={"bench": "loop"}, label=f"{method} loop",
-                   prebuild_envs=True,  # as the raw env it is held against
+                   prebuild_envs=size.prebuild,  # as the raw env it is held against
                    collect_only=not updates)
     loop = StageLoop(run)
     loop.run_stage(resume=False)
@@ -65,7 +65,7 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str,
     return {"env_steps": total, "updates": loop.agent.updates, **timers}
 
 
-def _raw_rate(vector_steps: int) -> float:
+def _raw_rate(vector_steps: int, prebuild: bool = True) -> float:
     """Env steps/s of the bare MT10 vector env (10 async envs, uniform random actions)."""
     import gymnasium as gym
 
@@ -77,7 +77,8 @@ def _raw_rate(vector_steps: int) -> float:
     envs = make_vector_env("TaCoBench/MT10-v0", 10, mode="async", episode_length=EPISODE,
                            goal_seed=0, autoreset=gym.vector.AutoresetMode.SAME_STEP,
                            info_keys=INFO_KEYS)
-    build_task_envs(envs)
+    if prebuild:
+        build_task_envs(envs)
     envs.reset(seed=list(range(10)))
     actions = np.random.default_rng(0).uniform(-1, 1, (vector_steps, 10, 4)).astype(np.float32)
     start = time.perf_counter()
@@ -130,7 +131,7 @@ def bench_collection(method: str, collect_steps: int, loop_steps: int, out: str,
     not do."""
     raw_rates, collect_rates, collects = [], [], []
     for _ in range(rounds):
-        raw_rates.append(_raw_rate(collect_steps))
+        raw_rates.append(_raw_rate(collect_steps, size.prebuild))
         collect = _loop_run(method, collect_steps, updates=False, out=out, size=size)
         collects.append(collect)
         collect_rates.append(collect["env_steps"] / collect["loop"])

@@ -31,6 +31,10 @@ class BenchSize:
     goals: int  # 'eval-learned': goals per task
     # 'learn-mtrl', 'eval-learned', 'accel''s real run: --set items for the run
     settings: tuple[str, ...] = ()
+    # 'env', 'collect', 'accel': every env worker builds all ten task envs before the
+    # clock starts (a measurement's); off, each builds the tasks it meets (a check's:
+    # a MuJoCo model costs ~0.2 s to build, and the quick benches start ~10 workers)
+    prebuild: bool = True
 
     @property
     def exploration_env_steps(self) -> int:
@@ -47,6 +51,7 @@ QUICK = BenchSize(name="quick", batch_size=40, width=32, rounds=1, env_steps=150
                   update_calls=2, vector_steps=10, act_calls=10, collect_steps=20,
                   loop_steps=20, stacks="1,2", real_steps=200, real_stack=1, learn_steps=400,
                   goals=1,
+                  prebuild=False,
                   settings=("num_envs=2", "batch_size=40", "hidden_sizes=[32, 32]",
                             "exploration_env_steps=40", "episode_length=20",
                             "checkpoint_interval=200", "eval_episodes_per_task=1",

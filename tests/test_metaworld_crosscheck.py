@@ -4,7 +4,8 @@ policy alike under the ``mtrl-mt10-mwplus`` card (issue 18).
 The comparison itself lives in ``scripts/crosscheck_metaworld_eval.py`` (it prints the
 full MT10 x 50 goals x 500 steps table of docs/EVIDENCE.md); here it runs on all ten
 tasks but the first 2 of each task's 50 card goals (two, so that the walk over
-distinct goals shows), to stay within CI's time.
+distinct goals shows; the random policy, whose every episode runs its 500 steps, on the
+first goal alone), to stay within CI's time.
 """
 
 from __future__ import annotations
@@ -43,6 +44,9 @@ def setting(crosscheck):
     return crosscheck.card_setting("mtrl-mt10-mwplus", seed=0, goals_per_task=GOALS_PER_TASK)
 
 
+GOALS = {"expert": GOALS_PER_TASK, "random": 1}  # per policy: see the module's docstring
+
+
 def test_the_subset_is_the_start_of_the_cards_evaluation(crosscheck, setting):
     full = crosscheck.card_setting("mtrl-mt10-mwplus", seed=0)
     assert full.episode_length == 500 and len(full.tasks) == 10
@@ -57,6 +61,9 @@ def test_the_subset_is_the_start_of_the_cards_evaluation(crosscheck, setting):
 @pytest.mark.filterwarnings("ignore:Constant\\(s\\) may be too high")
 @pytest.mark.parametrize("policy_name", ["expert", "random"])
 def test_metaworld_and_our_evaluation_agree(crosscheck, setting, policy_name):
+    goals = GOALS[policy_name]
+    if goals != GOALS_PER_TASK:
+        setting = crosscheck.card_setting("mtrl-mt10-mwplus", seed=0, goals_per_task=goals)
     tasks, length = setting.tasks, setting.episode_length
     policy = (crosscheck.ExpertPolicy(tasks) if policy_name == "expert"
               else crosscheck.RandomPolicy(len(tasks), length))
@@ -65,7 +72,7 @@ def test_metaworld_and_our_evaluation_agree(crosscheck, setting, policy_name):
 
     # the same goals ran on both sides (their first observations), and scored alike
     assert ours.starts == theirs.starts
-    assert all(len(ours.starts[t]) == GOALS_PER_TASK for t in tasks)
+    assert all(len(ours.starts[t]) == goals for t in tasks)
     assert ours.success_rate == theirs.success_rate
     # Failed episodes run all 500 steps on both sides: the same trajectories give the
     # same returns, bit for bit except where Meta-World's sum drops to float32.
@@ -73,7 +80,7 @@ def test_metaworld_and_our_evaluation_agree(crosscheck, setting, policy_name):
     assert all(crosscheck.failed_returns_match(ours, theirs, t, rtol=1e-5) for t in tasks)
 
     lengths = np.concatenate([theirs.lengths[t] for t in tasks])
-    assert len(lengths) == len(tasks) * GOALS_PER_TASK
+    assert len(lengths) == len(tasks) * goals
     if policy_name == "expert":
         assert np.mean(list(ours.success_rate.values())) >= 0.8, ours.success_rate
         # Where the two differ: Meta-World's evaluation ends an episode at its first

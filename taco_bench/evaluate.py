@@ -193,7 +193,7 @@ def _run(job, run_dir: Path) -> int:
               f"fixed, continue from the last one with: {resume}", file=sys.stderr)
         return EXIT_METHOD
     except Stopped as stop:
-        print(f"{stop} at a checkpoint; continue with: {resume}", file=sys.stderr)
+        print(f"{stop} {stop.where}; continue with: {resume}", file=sys.stderr)
         return stop.exit_status
     except KeyboardInterrupt:
         print(f"stopped at once; continue from its last checkpoint with: {resume}",

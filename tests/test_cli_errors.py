@@ -8,12 +8,14 @@ not fit its network, refuses the records of a method that is not installed, skip
 (and lists, with why) those of a protocol it has no card for, as the build and
 --check do, and stops on Ctrl-C with exit 130 and one line. A method whose update
 raises or whose actions are NaN stops its run with one line naming the method and the
-env step, exit status 4 (not an OS error's 1), its checkpoints kept.
+env step, exit status 4 (not an OS error's 1), its checkpoints kept. Ctrl-C while the
+env workers start kills no process and stops the run with exit 130, its --resume runs.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -395,3 +397,75 @@ def test_a_stacked_update_that_raises_stops_in_one_line(faulty_plugin, tmp_path,
     for seed in (0, 1):
         kept = out / "mtrl-mt10" / "taco_bench_faulty__losses" / "smoke" / f"seed-{seed}"
         assert load_checkpoint(kept / "checkpoint.pt")["vstep"] * 2 == 200
+
+
+# -- Ctrl-C while the env workers start (issue 26 item 6) -------------------------------------
+# A process in a session of its own (so that its Ctrl-C reaches no other) that starts the
+# async env workers under the runs' clean stop and, once the forkserver they fork from is
+# started (seconds of importing its preload follow), sends SIGINT to its whole group, as a
+# terminal's Ctrl-C does.
+CTRL_C_AS_WORKERS_START = """
+import os, signal, threading, time
+from taco_bench.envs.sharded import ShardedVectorEnv
+from taco_bench.runner.stopping import requested, stop_on_signals
+
+def forkserver_started():
+    me = os.getpid()
+    for tid in os.listdir(f"/proc/{me}/task"):
+        for pid in open(f"/proc/{me}/task/{tid}/children").read().split():
+            try:
+                if b"multiprocessing.forkserver" in open(f"/proc/{pid}/cmdline", "rb").read():
+                    return True
+            except OSError:
+                pass
+    return False
+
+def ctrl_c_once_the_forkserver_starts():
+    while not forkserver_started():
+        time.sleep(0.005)
+    os.killpg(0, signal.SIGINT)
+
+threading.Thread(target=ctrl_c_once_the_forkserver_starts, daemon=True).start()
+with stop_on_signals():
+    envs = ShardedVectorEnv("TaCoBench/reach-v0", 2, workers=2)
+    envs.close()
+    print("stop asked:", requested())
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc (Linux)")
+def test_ctrl_c_while_env_workers_start_kills_no_process_and_asks_the_stop():
+    """The forkserver died of it (a traceback of its own, or none) and the parent's
+    start ended in an EOFError traceback; now the workers start, no process prints a
+    traceback, and the parent's handler heard the signal (the run's clean stop)."""
+    done = subprocess.run([sys.executable, "-c", CTRL_C_AS_WORKERS_START], capture_output=True,
+                          text=True, timeout=120, start_new_session=True)
+    assert "Traceback" not in done.stderr, done.stderr
+    assert done.returncode == 0 and done.stdout.strip() == f"stop asked: {signal.SIGINT.value}"
+
+
+def test_ctrl_c_while_an_evaluation_starts_exits_130_and_its_resume_runs(tmp_path, monkeypatch,
+                                                                         capsys):
+    """A method that does not learn is scored once (stages.evaluate_only), and ran its
+    evaluation to the end with exit 0 after a Ctrl-C; now it stops before the next wave
+    of episodes, with one line naming the --resume command, which then runs."""
+    from taco_bench.runner import stages
+
+    build = stages.make_vector_env
+
+    def ctrl_c_as_the_envs_start(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)  # handled by the clean stop (runner/stopping.py)
+        return build(*args, **kwargs)
+
+    monkeypatch.setattr(stages, "make_vector_env", ctrl_c_as_the_envs_start)
+    assert evaluate_main(["--method", "random", "--protocol", "mtrl", "--budget", "smoke",
+                          "--vector-mode", "sync", "--out", str(tmp_path)]) == 130
+    run = tmp_path / "mtrl-mt10" / "random" / "smoke" / "seed-0"
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith("SIGINT: stopping") and len(err) == 2, err
+    assert err[1].startswith("stopped by SIGINT before its evaluation ended")
+    assert err[1].endswith(f"continue with: python -m taco_bench.evaluate --resume {run}")
+    assert tree(run) == ["run.json"]  # nothing half-written
+    monkeypatch.undo()
+    assert evaluate_main(["--resume", str(run)]) == 0
+    assert (run / "result.json").exists()

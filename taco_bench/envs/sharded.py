@@ -21,8 +21,11 @@ whichever process runs them.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
+import signal
 from collections.abc import Sequence
+from multiprocessing import resource_tracker
 from typing import Any
 
 import gymnasium as gym
@@ -36,6 +39,30 @@ from taco_bench.envs.shared_step import StepBuffers
 from taco_bench.envs.worker import serve_shard
 
 ASYNC_CONTEXT = "forkserver"  # not fork: a forked torch parent can deadlock its children
+
+
+HELD_SIGNALS = {signal.SIGINT, signal.SIGTERM}  # Ctrl-C, and a scheduler's stop
+
+
+@contextlib.contextmanager
+def signals_held():
+    """While the workers start, SIGINT and SIGTERM are blocked in this thread, so that
+    the processes it starts inherit them blocked (a mask survives fork and exec), as
+    multiprocessing's resource tracker starts. A Ctrl-C reaches the whole process
+    group: unblocked, the forkserver (seconds importing its preload, before it ignores
+    SIGINT) and a worker not yet in serve_shard (which ignores both) die of it with a
+    traceback of their own, and the parent's start fails with a second one. This
+    process's handlers stay as they are: its other threads take the signal meanwhile,
+    or it waits for the unblock, so the clean stop (runner/stopping.py) still hears it."""
+    # The resource tracker first: starting it unblocks both signals in this thread
+    # (multiprocessing blocks them around its start, then unblocks rather than
+    # restores), which would start the forkserver after it unmasked.
+    resource_tracker.ensure_running()
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, HELD_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 def shard_sizes(num_envs: int, workers: int) -> list[int]:
@@ -94,19 +121,20 @@ class ShardedVectorEnv(gym.vector.VectorEnv):
         self._closed = False
         pins = pinned[: len(self.sizes)] if cores is not None else worker_cores(
             len(self.sizes), pin)
-        for i, size in enumerate(self.sizes):
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(
-                target=serve_shard,
-                args=(child, env_id, env_kwargs, size,
-                      gym.vector.AutoresetMode(autoreset_mode).value, pins[i],
-                      self._buffers, int(self._offsets[i])),
-                daemon=True,
-            )
-            proc.start()
-            child.close()
-            self._conns.append(parent)
-            self._procs.append(proc)
+        with signals_held():  # the first start also starts the forkserver
+            for i, size in enumerate(self.sizes):
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(
+                    target=serve_shard,
+                    args=(child, env_id, env_kwargs, size,
+                          gym.vector.AutoresetMode(autoreset_mode).value, pins[i],
+                          self._buffers, int(self._offsets[i])),
+                    daemon=True,
+                )
+                proc.start()
+                child.close()
+                self._conns.append(parent)
+                self._procs.append(proc)
         self._gather()  # every worker built its envs
         self.single_observation_space = obs_space
         self.single_action_space = action_space

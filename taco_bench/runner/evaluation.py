@@ -61,11 +61,13 @@ def evaluate(
     envs: gym.vector.VectorEnv,
     tasks: tuple[str, ...],
     goals: np.ndarray,
+    before_wave: Callable[[], None] | None = None,
 ) -> EvalResult:
     """Run ``goals[t, i]`` of task ``tasks[t]`` once each with ``policy``.
 
     ``envs`` must be TaskSetEnvs over ``tasks`` (in that order), built with
     autoreset disabled: each wave of ``num_envs`` episodes is reset explicitly.
+    ``before_wave`` is called before each wave (it may raise to stop the evaluation).
     """
     num_tasks, per_task = goals.shape
     if num_tasks != len(tasks):
@@ -75,6 +77,8 @@ def evaluate(
     returns = np.zeros(len(jobs))
     width = envs.num_envs
     for start in range(0, len(jobs), width):
+        if before_wave is not None:
+            before_wave()
         wave = jobs[start : start + width]
         # Idle sub-envs of the last wave replay its last job; their results are dropped.
         force_episodes(envs, wave + [wave[-1]] * (width - len(wave)))

@@ -33,6 +33,7 @@ from taco_bench.runner.request import RunDirError, RunRequest
 from taco_bench.runner.seeding import derive_seeds
 from taco_bench.runner.sinks import make_sinks
 from taco_bench.runner.stacked import StackedStages, reconcile_pending
+from taco_bench.runner.stopping import raise_if_requested
 from taco_bench.runner.train import (
     CHECKPOINT,
     METRICS,
@@ -200,10 +201,12 @@ def stage_lock(stage_dir: Path):
 
 def evaluate_agent(agent: Method, stage: Stage, env_id: str, tasks: tuple[str, ...],
                    env_kwargs: dict, seed: int, vector_mode: str, device,
-                   failed: Callable[[str], MethodFailed] | None = None) -> EvalResult:
+                   failed: Callable[[str], MethodFailed] | None = None,
+                   before_wave: Callable[[], None] | None = None) -> EvalResult:
     """One evaluation of ``agent`` as a stage of run seed ``seed`` makes it: the same
     envs, goals and waves, deterministic actions (what --verify repeats). ``failed``:
-    the method's own failure (it raised, or acted NaN) is said as that error."""
+    the method's own failure (it raised, or acted NaN) is said as that error;
+    ``before_wave``: called before each wave of episodes (it may raise to stop)."""
     seeds = derive_seeds(seed, stage.num_envs)
     policy = agent_policy(agent, device, deterministic=True)
     if failed is not None:
@@ -216,9 +219,13 @@ def evaluate_agent(agent: Method, stage: Stage, env_id: str, tasks: tuple[str, .
                            autoreset=gym.vector.AutoresetMode.DISABLED, **env_kwargs)
     try:
         goals = evaluation_goals(len(tasks), stage.eval_episodes_per_task, seeds.eval_goals)
-        return evaluate(policy, envs, tasks, goals)
+        return evaluate(policy, envs, tasks, goals, before_wave)
     finally:
         envs.close()
+
+
+STOPPED_EVALUATING = ("before its evaluation ended (a method that does not learn keeps no "
+                      "checkpoint: it is evaluated again)")
 
 
 def evaluate_only(ctx: Context, agent: Method, stage: Stage, env_id: str,
@@ -232,8 +239,11 @@ def evaluate_only(ctx: Context, agent: Method, stage: Stage, env_id: str,
     def failed(what: str) -> MethodFailed:
         return MethodFailed(f"method '{agent.name}' failed at env step 0 of {stage_dir}: "
                             f"{what}")
+    # A stop asked (Ctrl-C, SIGTERM) ends the evaluation at its next wave: it keeps
+    # nothing (no checkpoint: the stage is evaluated afresh each time it is asked for).
     result = evaluate_agent(agent, stage, env_id, tasks, env_kwargs, ctx.request.seed,
-                            ctx.request.vector_mode, ctx.device, failed)
+                            ctx.request.vector_mode, ctx.device, failed,
+                            lambda: raise_if_requested(STOPPED_EVALUATING))
     point = {"env_steps": 0, "updates": 0, "success": result.per_task(),
              "mean_success": result.mean_success,
              "returns": dict(zip(result.tasks, result.returns.mean(axis=1).tolist()))}

@@ -20,10 +20,11 @@ _requested: int | None = None
 
 
 class Stopped(Exception):
-    """The run stopped cleanly at a checkpoint, as a signal asked."""
+    """The run stopped cleanly at a checkpoint (or ``where``), as a signal asked."""
 
-    def __init__(self, signum: int):
+    def __init__(self, signum: int, where: str = "at a checkpoint"):
         self.signum = signum
+        self.where = where
         super().__init__(f"stopped by {signal.Signals(signum).name}")
 
     @property
@@ -34,6 +35,13 @@ class Stopped(Exception):
 def requested() -> int | None:
     """The signal that asked for a stop, or None."""
     return _requested
+
+
+def raise_if_requested(where: str) -> None:
+    """Stop here (raise :class:`Stopped`) if a signal asked to: for work with nothing
+    to keep, which need not wait for an episode boundary."""
+    if _requested is not None:
+        raise Stopped(_requested, where)
 
 
 def _ask(signum: int, frame) -> None:

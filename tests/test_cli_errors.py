@@ -448,7 +448,8 @@ def test_ctrl_c_while_an_evaluation_starts_exits_130_and_its_resume_runs(tmp_pat
                                                                          capsys):
     """A method that does not learn is scored once (stages.evaluate_only), and ran its
     evaluation to the end with exit 0 after a Ctrl-C; now it stops before the next wave
-    of episodes, with one line naming the --resume command, which then runs."""
+    of episodes, with one line naming the --resume command, which then runs, and so does
+    the same command again (it refused: "already holds a run")."""
     from taco_bench.runner import stages
 
     build = stages.make_vector_env
@@ -458,8 +459,9 @@ def test_ctrl_c_while_an_evaluation_starts_exits_130_and_its_resume_runs(tmp_pat
         return build(*args, **kwargs)
 
     monkeypatch.setattr(stages, "make_vector_env", ctrl_c_as_the_envs_start)
-    assert evaluate_main(["--method", "random", "--protocol", "mtrl", "--budget", "smoke",
-                          "--vector-mode", "sync", "--out", str(tmp_path)]) == 130
+    command = ["--method", "random", "--protocol", "mtrl", "--budget", "smoke",
+               "--vector-mode", "sync", "--out", str(tmp_path)]
+    assert evaluate_main(command) == 130
     run = tmp_path / "mtrl-mt10" / "random" / "smoke" / "seed-0"
     err = capsys.readouterr().err.strip().splitlines()
     assert err[0].startswith("SIGINT: stopping") and len(err) == 2, err
@@ -467,5 +469,13 @@ def test_ctrl_c_while_an_evaluation_starts_exits_130_and_its_resume_runs(tmp_pat
     assert err[1].endswith(f"continue with: python -m taco_bench.evaluate --resume {run}")
     assert tree(run) == ["run.json"]  # nothing half-written
     monkeypatch.undo()
+    shutil.copytree(tmp_path, tmp_path.parent / "again")
     assert evaluate_main(["--resume", str(run)]) == 0
     assert (run / "result.json").exists()
+    capsys.readouterr()
+    copy = tmp_path.parent / "again"  # the stopped run as it was left, in another --out
+    assert evaluate_main([*command[:-1], str(copy)]) == 0  # the same command, not --resume
+    assert "holds this run, unfinished: continuing it" in capsys.readouterr().out
+    resumed = json.loads((run / "result.json").read_text())
+    again = json.loads((copy / run.relative_to(tmp_path) / "result.json").read_text())
+    assert again["metrics"] == resumed["metrics"]

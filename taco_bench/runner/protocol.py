@@ -191,9 +191,11 @@ def _scratch_targets(ctxs: Sequence[Context]) -> list[dict[str, dict[str, Any]] 
     return [{target["task"]: target for target in record["targets"]} for record in records]
 
 
-def _claim_run_dir(request: RunRequest, resume: bool) -> dict[str, Any] | None:
+def _claim_run_dir(request: RunRequest, resume: bool) -> tuple[dict[str, Any] | None, bool]:
     """Check the run folder against the request and write its run.json; returns the
-    finished record when this very run is already done (nothing to do)."""
+    finished record when this very run is already done (nothing to do), and whether
+    the run goes on from the folder: with ``resume``, or when the folder holds this
+    very request unfinished (the same command again, after a stop or a kill)."""
     run_dir = run_dir_for(request)
     request_path = run_dir / REQUEST_FILE
     if resume and not request_path.exists():
@@ -206,12 +208,16 @@ def _claim_run_dir(request: RunRequest, resume: bool) -> dict[str, Any] | None:
         if finished is not None:
             say(f"{run_dir} already holds this finished run; reporting its result "
                 "(choose another --out to run it again)")
-            return finished
+            return finished, False
+        if holds_request(run_dir, request):
+            say(f"{run_dir} holds this run, unfinished: continuing it, as "
+                f"--resume {run_dir} does")
+            return None, True
         raise RunDirError(f"{run_dir} already holds a run: continue it with --resume {run_dir}, "
                           "or choose another --out")
     if not resume:
         atomic_write_text(request_path, json.dumps(request.as_dict(), indent=2) + "\n")
-    return None
+    return None, resume
 
 
 def _checked(requests: Sequence[RunRequest]):
@@ -271,7 +277,7 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
     records: list[dict[str, Any] | None] = [None] * len(requests)
     ctxs = []
     for i, (request, again) in enumerate(zip(requests, resumes)):
-        finished = _claim_run_dir(request, again)
+        finished, again = _claim_run_dir(request, again)
         if finished is not None:
             _report(finished)
             records[i] = finished

@@ -110,7 +110,7 @@ def record_problems(record: Mapping[str, Any], protocol: ProtocolCard,
             problems += _whole_episodes(point["success"], episodes, f"curve[{i}].success")
         return problems
     if record.get("source_stage") != (None if full.source is None else to_plain(full.source)):
-        problems.append(("source_stage", f"is not {protocol.name}'s full source stage"))
+        problems.append(("source_stage", f"is not {protocol.name}'s {budget} source stage"))
     expected = {(pair.source, task) for pair in protocol.transfers
                 for task in load_task_set(pair.targets).tasks[: full.max_targets]}
     found = {(target["source"], target["task"]) for target in record["targets"]}
@@ -285,14 +285,15 @@ def published_policies(record: Mapping[str, Any], folder: Path
 
 def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path],
                           protocol: ProtocolCard,
-                          snapshots: Mapping[str, Mapping[int, Path]] | None = None
-                          ) -> list[Problem]:
+                          snapshots: Mapping[str, Mapping[int, Path]] | None = None,
+                          budget: str = FULL_BUDGET) -> list[Problem]:
     """Each stage's policy file (hash checked against the evidence), evaluated again on
     the CPU as the run evaluated it; its per-task success must be the record's. Each of
     its ``snapshots`` (env steps -> file, hash checked too), evaluated again, must have
     had the curve's success at that point within the evaluation's own sampling error:
     Fisher's exact test of the two success counts (over all the stage's evaluation
-    episodes), at ALPHA shared by every snapshot of the record."""
+    episodes), at ALPHA shared by every snapshot of the record. ``budget``: the stage
+    the record ran (a submission's: full; ``submit --dry-run`` rehearses on others)."""
     import torch
 
     from taco_bench.cards.overrides import Overrides, method_card_for
@@ -301,9 +302,9 @@ def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path
     from taco_bench.runner.checkpoint import load_checkpoint
     from taco_bench.runner.stages import evaluate_agent
 
-    stage = protocol.full.train
+    stage = protocol.budget(budget).train
     card = method_card_for(get_method(record["method"]["name"]).card(), stage, Overrides(),
-                           protocol.stage_origin("full", "train"))
+                           protocol.stage_origin(budget, "train"))
     problems: list[Problem] = []
     stated = final_success(record)
     curves = stage_curves(record)
@@ -371,8 +372,8 @@ def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path
 
 
 def stage_reevaluation_problems(record: Mapping[str, Any], stage: str, policy: Path,
-                                protocol: ProtocolCard, snapshots: Mapping[int, Path]
-                                ) -> list[Problem]:
+                                protocol: ProtocolCard, snapshots: Mapping[int, Path],
+                                budget: str = FULL_BUDGET) -> list[Problem]:
     """:func:`reevaluation_problems` for one stage, with a file that cannot be evaluated
     said as a problem naming it (a corrupt file; one that does not fit the method's
     network, by tensor; an act that fails), so that the other stages and records go on."""
@@ -380,7 +381,8 @@ def stage_reevaluation_problems(record: Mapping[str, Any], stage: str, policy: P
     from taco_bench.runner.policy import policy_error
 
     try:
-        return reevaluation_problems(record, {stage: policy}, protocol, {stage: snapshots})
+        return reevaluation_problems(record, {stage: policy}, protocol, {stage: snapshots},
+                                     budget)
     except CheckpointError as err:
         return [(f"policy ({stage})", str(err))]
     except Exception as err:

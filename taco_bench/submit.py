@@ -9,7 +9,13 @@ the file, the field and the fix, and then nothing is written: a submission lands
 whole or not at all. Two submits into one results/ at once go one after the other (a
 lock on the folder): the second sees the first's records, and refuses to replace one
 with other numbers unless it is given --replace. Accepted records go to
-``results/<protocol>/<method>/seed-<n>.json``.
+``results/<protocol>/<method>/seed-<n>.json``. A record of another budget (a smoke
+run) is refused in one line that says so.
+
+``--dry-run`` rehearses a submission on runs of any budget (a smoke run's records are
+held against the card's smoke budget, as full ones against the full budget): every
+check above, ``--verify``'s re-evaluation if given and the check against results/,
+and nothing written; it says what it would accept (exit 0) or refuse (exit 1).
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from typing import Any
 from taco_bench.atomic import atomic_write_bytes, folder_lock
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.overrides import Overrides, method_card_for
-from taco_bench.cards.protocols import FULL_BUDGET, load_protocol
+from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard, load_protocol
 from taco_bench.evaluate import one_line
 from taco_bench.evidence import (
     folder_problems,
@@ -64,83 +70,139 @@ def pinned_versions() -> dict[str, str]:
 EXIT_INTERRUPTED = 130  # 128 + SIGINT
 
 
-def check_record(path: Path, record: dict[str, Any], pins: dict[str, str],
-                 verify: bool = False) -> list[str]:
-    """Problems with one (schema-valid) record, each naming the field and the fix: its
-    provenance, the protocol's budget and its own arithmetic, the run folder's files
-    it came from, and (``verify``) its final policies evaluated again."""
+Problem = tuple[str, str]  # (field, reason), as taco_bench.evidence gives them
+
+
+def smoke_refusal(path: Path, budget: str) -> str:
+    """The one line for a record of another budget than full: nothing else about it can
+    make it submittable, so nothing else is said (its method card, shrunk by the
+    budget's method_overrides, would only differ from the full stage's)."""
+    return (f"{path}: budget: is '{budget}', and the leaderboard takes full-budget records "
+            f"only: submit runs made with --budget full (submit --dry-run rehearses a "
+            f"submission on {budget} runs)")
+
+
+def _protocol_problems(record: dict[str, Any]) -> tuple[ProtocolCard | None, list[Problem]]:
+    """The record's protocol card if it is the current one (else None), and why not."""
+    name = record["protocol"]["name"]
+    try:
+        card = load_protocol(name)
+    except UnknownNameError as err:
+        return None, [("protocol.name", f"{err}")]
+    if card.name != name:  # results/ files records by card name
+        return None, [("protocol.name", f"'{name}' is an alias of the protocol card "
+                       f"'{card.name}'; a record names its card (runs write it so): the "
+                       "record was edited, rerun it")]
+    if record["protocol"]["hash"] != card.hash:
+        return None, [("protocol.hash", f"differs from the current {card.name} card "
+                       f"({card.hash[:19]}): the card changed since; rerun under the "
+                       "current card")]
+    return card, []
+
+
+def _method_problems(record: dict[str, Any], card: ProtocolCard | None,
+                     budget: str) -> list[Problem]:
+    """The record's method card against the installed one: its version, and its hash
+    against the card the record's stage runs with (the stage's method_overrides
+    applied; without the protocol card those are unknown, so the hash is not compared)."""
+    try:
+        installed = get_method(record["method"]["name"]).card()
+    except UnknownNameError as err:
+        return [("method.name", f"{err} (install the plugin that provides it)")]
+    ran_card = record["method"].get("card")  # records before card versions: v1
+    ran = ran_card.get("version", 1) if isinstance(ran_card, dict) else 1
+    if isinstance(ran, int) and ran < installed.version:
+        return [("method.card.version", f"the run used {installed.name} card v{ran}; the "
+                 f"installed card is v{installed.version}, which changed "
+                 f"{installed.change_since(ran)}: rerun under the current card")]
+    if isinstance(ran, int) and ran > installed.version:
+        return [("method.card.version", f"the run used {installed.name} card v{ran}, newer "
+                 f"than the installed v{installed.version}: submit with the taco-bench "
+                 "version that has that card")]
+    if card is None:
+        return []
+    current = method_card_for(installed, card.budget(budget).train, Overrides(),
+                              card.stage_origin(budget, "train")).hash
+    if record["method"]["hash"] != current:
+        return [("method.hash", f"differs from the installed method's card as the {budget} "
+                 f"stage runs it ({current[:19]}): rerun with the current card")]
+    return []
+
+
+def _version_problems(record: dict[str, Any], pins: dict[str, str]) -> list[Problem]:
     problems = []
-
-    def problem(field: str, reason: str) -> None:
-        problems.append(f"{path}: {field}: {reason}")
-
-    if record["budget"] != FULL_BUDGET:
-        problem("budget", f"is '{record['budget']}'; only full-budget runs are submitted "
-                "(rerun with --budget full)")
-    if record["overridden"]:
-        changed = ", ".join(f"{key}={value}" for key, value in record["overrides"].items())
-        problem("overridden", f"the run changed card values ({changed or 'by --set'}); rerun "
-                "without --set so that it is comparable")
-    card = None
-    try:
-        card = load_protocol(record["protocol"]["name"])
-        if card.name != record["protocol"]["name"]:  # results/ files records by card name
-            problem("protocol.name", f"'{record['protocol']['name']}' is an alias of the "
-                    f"protocol card '{card.name}'; a record names its card (runs write it "
-                    "so): the record was edited, rerun it")
-            card = None
-        elif record["protocol"]["hash"] != card.hash:
-            problem("protocol.hash", f"differs from the current {card.name} card "
-                    f"({card.hash[:19]}): the card changed since; rerun under the current card")
-            card = None
-    except UnknownNameError as err:
-        problem("protocol.name", f"{err}")
-    try:
-        entry = get_method(record["method"]["name"])
-        installed = entry.card()
-        current = installed.hash
-        if card is not None:  # the card its full stage runs with (method_overrides applied)
-            current = method_card_for(installed, card.full.train, Overrides(),
-                                      card.stage_origin(FULL_BUDGET, "train")).hash
-        ran_card = record["method"].get("card")  # records before card versions: v1
-        ran = ran_card.get("version", 1) if isinstance(ran_card, dict) else 1
-        if isinstance(ran, int) and ran < installed.version:
-            problem("method.card.version", f"the run used {installed.name} card v{ran}; the "
-                    f"installed card is v{installed.version}, which changed "
-                    f"{installed.change_since(ran)}: rerun under the current card")
-        elif isinstance(ran, int) and ran > installed.version:
-            problem("method.card.version", f"the run used {installed.name} card v{ran}, newer "
-                    f"than the installed v{installed.version}: submit with the taco-bench "
-                    "version that has that card")
-        elif record["method"]["hash"] != current:
-            problem("method.hash", f"differs from the installed method's card "
-                    f"({current[:19]}): rerun with the current card")
-    except UnknownNameError as err:
-        problem("method.name", f"{err} (install the plugin that provides it)")
     for package, version in pins.items():
         ran = record["versions"].get(package)
         if ran != version:
             used = "no recorded version" if ran is None else ran
-            problem(f"versions.{package}", f"the run used {used}, the benchmark pins "
-                    f"{version}; rerun with {package}=={version}")
-    if card is None or record["budget"] != FULL_BUDGET:
-        return problems  # the checks below compare against the card's full budget
-    found = record_problems(record, card) + folder_problems(record, path.parent)
-    if verify and not found:
-        print(f"verifying {path}: evaluating its final policies and snapshots again",
-              flush=True)
-        policies, snapshots = run_folder_policies(record, path.parent)
-        found = [problem for stage, policy in policies.items()  # a failure names its file
-                 for problem in stage_reevaluation_problems(record, stage, policy, card,
-                                                            snapshots.get(stage, {}))]
-    for field, reason in found:
-        problem(field, reason)
+            problems.append((f"versions.{package}", f"the run used {used}, the benchmark "
+                             f"pins {version}; rerun with {package}=={version}"))
     return problems
 
 
-def collect(run_dir: Path, verify: bool = False
-            ) -> tuple[dict[tuple[str, str], dict[int, tuple]], list[str]]:
-    groups: dict[tuple[str, str], dict[int, tuple]] = defaultdict(dict)
+def _verify_problems(record: dict[str, Any], path: Path, card: ProtocolCard,
+                     budget: str) -> list[Problem]:
+    print(f"verifying {path}: evaluating its final policies and snapshots again", flush=True)
+    policies, snapshots = run_folder_policies(record, path.parent)
+    return [problem for stage, policy in policies.items()  # a failure names its file
+            for problem in stage_reevaluation_problems(record, stage, policy, card,
+                                                       snapshots.get(stage, {}), budget)]
+
+
+def check_record(path: Path, record: dict[str, Any], pins: dict[str, str],
+                 verify: bool = False, dry_run: bool = False) -> list[str]:
+    """Problems with one (schema-valid) record, each naming the field and the fix: its
+    provenance, the protocol's budget and its own arithmetic, the run folder's files
+    it came from, and (``verify``) its final policies evaluated again. A record of
+    another budget than full is refused in one line, unless ``dry_run`` (a rehearsal):
+    then it is held against its own budget of the card, as a full one is against full."""
+    budget = record["budget"]
+    if budget != FULL_BUDGET and not dry_run:
+        return [smoke_refusal(path, budget)]
+    problems: list[Problem] = []
+    if record["overridden"]:
+        changed = ", ".join(f"{key}={value}" for key, value in record["overrides"].items())
+        problems.append(("overridden", f"the run changed card values ({changed or 'by --set'}); "
+                         "rerun without --set so that it is comparable"))
+    card, found = _protocol_problems(record)
+    problems += found + _method_problems(record, card, budget) + _version_problems(record, pins)
+    if card is not None:  # the checks below compare against the card's budget
+        found = record_problems(record, card, budget) + folder_problems(record, path.parent)
+        if verify and not found:
+            found = _verify_problems(record, path, card, budget)
+        problems += found
+    return [f"{path}: {field}: {reason}" for field, reason in problems]
+
+
+Groups = dict[tuple[str, str], dict[int, tuple]]  # (protocol, method) -> seed -> (path, record)
+
+
+def _seed_problems(run_dir: Path, groups: Groups, dry_run: bool
+                   ) -> tuple[list[str], list[str]]:
+    """(problems, notes): each (protocol, method) needs the protocol's number of seeds.
+    A rehearsal on small runs (no full-budget record in the group) usually has fewer,
+    so there the shortfall is a note, not a refusal."""
+    problems, notes = [], []
+    for (protocol, method), seeds in sorted(groups.items()):
+        try:
+            needed = load_protocol(protocol).seeds
+        except UnknownNameError:
+            continue  # already reported per record
+        if len(seeds) >= needed:
+            continue
+        line = (f"{run_dir}: {protocol}/{method}: {len(seeds)} seed(s) "
+                f"({', '.join(map(str, sorted(seeds)))}), the protocol needs {needed}; run "
+                f"the others with --seeds 0-{needed - 1}")
+        full = any(record["budget"] == FULL_BUDGET for _, record in seeds.values())
+        (notes if dry_run and not full else problems).append(line)
+    return problems, notes
+
+
+def collect(run_dir: Path, verify: bool = False, dry_run: bool = False
+            ) -> tuple[Groups, list[str], list[str]]:
+    """(the records by (protocol, method) and seed, the problems, the notes) of every
+    record under ``run_dir``; ``dry_run``: a rehearsal (check_record's)."""
+    groups: Groups = defaultdict(dict)
     problems: list[str] = []
     paths = sorted(Path(run_dir).rglob(RESULT_FILE))
     if not paths:
@@ -153,27 +215,20 @@ def collect(run_dir: Path, verify: bool = False
         except ResultError as err:
             problems.append(f"{err} (the file is not a valid result record; rerun the run)")
             continue
-        problems += check_record(path, record, pins, verify)
+        problems += check_record(path, record, pins, verify, dry_run)
+        if record["budget"] != FULL_BUDGET and not dry_run:
+            continue  # refused in its one line; not counted among the seeds submitted
         key = (record["protocol"]["name"], record["method"]["name"])
         if record["seed"] in groups[key]:
             problems.append(f"{path}: seed: seed {record['seed']} of {key[1]} on {key[0]} "
                             f"appears twice (also {groups[key][record['seed']][0]})")
         groups[key][record["seed"]] = (path, record)
-    for (protocol, method), seeds in sorted(groups.items()):
-        try:
-            needed = load_protocol(protocol).seeds
-        except UnknownNameError:
-            continue  # already reported per record
-        if len(seeds) < needed:
-            problems.append(f"{run_dir}: {protocol}/{method}: {len(seeds)} seed(s) "
-                            f"({', '.join(map(str, sorted(seeds)))}), the protocol needs "
-                            f"{needed}; run the others "
-                            f"with --seeds 0-{needed - 1}")
-    return groups, problems
+    seed_problems, notes = _seed_problems(run_dir, groups, dry_run)
+    return groups, problems + seed_problems, notes
 
 
-def _write(groups: dict[tuple[str, str], dict[int, tuple]], results: Path, policies: Path,
-           replace: bool, refuse: bool, verified: bool = False) -> list[str]:
+def _write(groups: Groups, results: Path, policies: Path, replace: bool, refuse: bool,
+           verified: bool = False) -> list[str]:
     """Write the accepted records into ``results`` and their policies into ``policies``,
     unless a record would silently replace one with other numbers (without
     ``replace``) or ``refuse``; returns those problems (then nothing is written). Call
@@ -201,6 +256,64 @@ def _write(groups: dict[tuple[str, str], dict[int, tuple]], results: Path, polic
     return []
 
 
+def _say_refused(head: str, problems: list[str]) -> None:
+    print(f"{head}; nothing was written ({len(problems)} problem(s)):", file=sys.stderr)
+    for line in problems:
+        print(f"  - {line}", file=sys.stderr)
+
+
+def _proof_line(verified: bool) -> str:
+    """What an accepted row proves: re-evaluated, or consistency-checked only."""
+    if verified:
+        return ("re-evaluated: their final policies and snapshots gave their curves (their "
+                "rows are marked so); the training budget stays self-reported")
+    return ("self-reported: these records were checked against their protocol, their own "
+            "arithmetic and their run's files, not re-evaluated (their rows are marked "
+            "consistency-checked only); --verify evaluates their policies again")
+
+
+def _plan_lines(groups: Groups, results: Path, policies: Path) -> list[str]:
+    """What a submit would write, a line per (protocol, method)."""
+    lines = []
+    for (protocol, method), seeds in sorted(groups.items()):
+        budgets = sorted({record["budget"] for _, record in seeds.values()})
+        files = sum(source.exists() for path, record in seeds.values()
+                    for source in submission_files(record, path.parent).values())
+        where = f"{protocol}/{folder_name(method)}"
+        lines.append(f"{protocol}/{method}: seed(s) {', '.join(map(str, sorted(seeds)))} "
+                     f"({', '.join(budgets)} budget) -> {results / where}/seed-<n>.json, "
+                     f"{files} policy file(s) -> {policies / where}/seed-<n>/")
+    return lines
+
+
+def _rehearse(args: argparse.Namespace, groups: Groups, problems: list[str],
+              notes: list[str]) -> int:
+    """--dry-run: every check of a submission, the one against results/ included, and
+    nothing written (not even the lock, which would make the results folder)."""
+    results, policies = Path(args.results), Path(args.policies)
+    try:
+        problems += _write(groups, results, policies, args.replace, refuse=True)
+    except OSError as err:
+        print(f"error: {one_line(err)} (--results {results}: a folder this user can read)",
+              file=sys.stderr)
+        return 1
+    for note in notes:
+        print(f"note: {note}")
+    if problems:
+        _say_refused("dry run: submit would refuse this submission", problems)
+        return 1
+    records = sum(len(seeds) for seeds in groups.values())
+    print(f"dry run: submit would accept {records} record(s); nothing was written:")
+    for line in _plan_lines(groups, results, policies):
+        print(f"  {line}")
+    budgets = {record["budget"] for seeds in groups.values() for _, record in seeds.values()}
+    if budgets != {FULL_BUDGET}:
+        print("the leaderboard takes full-budget records only: run with --budget full, "
+              "then submit without --dry-run")
+    print(_proof_line(args.verify))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m taco_bench.submit", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -213,13 +326,19 @@ def main(argv: list[str] | None = None) -> int:
                         "goals) and refuse a record whose success differs")
     parser.add_argument("--policies", default=str(REPO / "policies"),
                         help="where the final policies go (not into git: see SUBMITTING.md)")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="rehearse: every check (with --verify, the re-evaluation too), "
+                        "on runs of any budget (smoke too, each held against its own "
+                        "budget), and write nothing; exit 0 if it would be accepted")
     args = parser.parse_args(argv)
     try:
-        groups, problems = collect(Path(args.run_dir), args.verify)
+        groups, problems, notes = collect(Path(args.run_dir), args.verify, args.dry_run)
     except KeyboardInterrupt:  # --verify evaluates for minutes; nothing is written yet
         print("stopped by Ctrl-C before anything was written: run the same command again",
               file=sys.stderr)
         return EXIT_INTERRUPTED
+    if args.dry_run:
+        return _rehearse(args, groups, problems, notes)
     results, policies = Path(args.results), Path(args.policies)
     try:
         if problems:  # refused already: the records results/ holds only reported
@@ -241,20 +360,13 @@ def main(argv: list[str] | None = None) -> int:
               "command again to write the rest", file=sys.stderr)
         return EXIT_INTERRUPTED
     if problems:
-        print(f"submission refused; nothing was written ({len(problems)} problem(s)):",
-              file=sys.stderr)
-        for line in problems:
-            print(f"  - {line}", file=sys.stderr)
+        _say_refused("submission refused", problems)
         return 1
     records = sum(len(seeds) for seeds in groups.values())
     print(f"accepted {records} record(s) into {args.results}, their policies into "
           f"{args.policies}; now run `python -m taco_bench.leaderboard`, commit results/ and "
           "leaderboard.md, and publish the policies folder (SUBMITTING.md)")
-    print("re-evaluated: their final policies and snapshots gave their curves (their rows "
-          "are marked so); the training budget stays self-reported" if args.verify else
-          "self-reported: these records were checked against their protocol, their own "
-          "arithmetic and their run's files, not re-evaluated (their rows are marked "
-          "consistency-checked only); --verify evaluates their policies again")
+    print(_proof_line(args.verify))
     return 0
 
 

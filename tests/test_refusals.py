@@ -251,8 +251,10 @@ def test_a_record_naming_a_protocol_alias_is_refused_by_submit(smoke_runs):
     smoke_runs.get("random", "mtrl-mt10")
     path = smoke_runs.out / "mtrl-mt10" / "random" / "smoke" / "seed-0" / "result.json"
     record = read_record(path)
-    assert not any("alias" in p for p in check_record(path, record, pinned_versions()))
+    # a rehearsal (a smoke record is otherwise refused for its budget alone)
+    assert not any("alias" in p for p in check_record(path, record, pinned_versions(),
+                                                      dry_run=True))
     record["protocol"]["name"] = "mtrl"
-    problems = check_record(path, record, pinned_versions())
+    problems = check_record(path, record, pinned_versions(), dry_run=True)
     assert any("protocol.name: 'mtrl' is an alias of the protocol card 'mtrl-mt10'" in p
                for p in problems)

@@ -422,3 +422,63 @@ def test_every_reported_row_names_a_method_of_the_suite():
     rows = [row for blocks in reported.values() for block in blocks for row in block["rows"]]
     assert {row["method"] for row in rows} <= set(available_methods())
     assert {"film", "pcgrad", "soft-module", "care", "moore"} <= {row["method"] for row in rows}
+
+
+# -- smoke records at submit, and submit --dry-run (issue 27 item 6) --------------------------
+@pytest.fixture
+def random_smoke(smoke_runs) -> Path:
+    """The folder of a fresh smoke run (random: no training, so it costs seconds)."""
+    smoke_runs.get("random", "mtrl-mt10")
+    return smoke_runs.out / "mtrl-mt10" / "random"
+
+
+def test_a_smoke_record_is_refused_in_one_line_for_its_budget(random_smoke, tmp_path, capsys):
+    """A method that learns: its smoke record's card is the method card shrunk by the smoke
+    budget's method_overrides, and submit said 'method.hash: differs from the installed
+    method's card' (and asked for 9 more seeds): neither is the cause."""
+    from taco_bench.cards.overrides import Overrides, method_card_for
+
+    card = load_protocol("mtrl-mt10")
+    smoke_card = method_card_for(get_method("mtsac").card(), card.smoke.train, Overrides(),
+                                 card.stage_origin("smoke", "train"))
+    runs = tmp_path / "runs"
+    shutil.copytree(random_smoke, runs)
+    path = runs / "smoke" / "seed-0" / "result.json"
+    record = json.loads(path.read_text())
+    record["method"].update(name="mtsac", hash=smoke_card.hash, card=smoke_card.as_dict())
+    path.write_text(json.dumps(record))  # as an mtsac smoke run writes it (its card)
+    assert submit_to(runs, tmp_path) == 1
+    problems = [line for line in capsys.readouterr().err.splitlines() if line.startswith("  - ")]
+    assert problems == [f"  - {path}: budget: is 'smoke', and the leaderboard takes "
+                        "full-budget records only: submit runs made with --budget full "
+                        "(submit --dry-run rehearses a submission on smoke runs)"]
+    assert not (tmp_path / "results").exists()
+
+
+def test_dry_run_rehearses_a_whole_submission_on_a_smoke_run(random_smoke, tmp_path, capsys):
+    assert submit_to(random_smoke, tmp_path, "--dry-run", "--verify") == 0
+    out = capsys.readouterr().out
+    assert "dry run: submit would accept 1 record(s); nothing was written:" in out
+    assert (f"mtrl-mt10/random: seed(s) 0 (smoke budget) -> "
+            f"{tmp_path / 'results' / 'mtrl-mt10' / 'random'}/seed-<n>.json, 1 policy file(s)"
+            in out)
+    assert "note: " in out and "1 seed(s) (0), the protocol needs 10" in out  # not refused
+    assert f"verifying {random_smoke / 'smoke' / 'seed-0' / 'result.json'}" in out
+    assert "re-evaluated:" in out
+    assert not (tmp_path / "results").exists() and not (tmp_path / "policies").exists()
+
+
+def test_dry_run_refuses_what_submit_would_and_writes_nothing(random_smoke, tmp_path, capsys):
+    runs = tmp_path / "runs"
+    shutil.copytree(random_smoke, runs)
+    policy = runs / "smoke" / "seed-0" / "policy.pt"
+    policy.write_bytes(policy.read_bytes() + b"\n")  # an evidence hash that fails
+    held = tmp_path / "results" / "mtrl-mt10" / "random" / "seed-0.json"
+    held.parent.mkdir(parents=True)
+    held.write_text("{}\n")  # results/ holds this seed with other numbers
+    assert submit_to(runs, tmp_path, "--dry-run") == 1
+    err = capsys.readouterr().err
+    assert "dry run: submit would refuse this submission; nothing was written (2 problem(s))" in err
+    assert f"evidence.final.policy: {policy} is not the file the record was made from" in err
+    assert f"results already hold {held}, with other numbers; pass --replace" in err
+    assert held.read_text() == "{}\n" and not (tmp_path / "policies").exists()

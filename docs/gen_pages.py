@@ -400,15 +400,17 @@ def getting_started_page(smoke: Path) -> str:
         "## What command 1 prints", "",
         "Command 1 trains the source MTRL policy of each transfer pair, the SAC-scratch "
         "baseline, and the transfer, all at the smoke budget, and prints one line per stage "
-        "and a summary line per transfer target. This is what the same command printed for "
+        "and, per transfer target, its n and alpha, SAC-scratch's, and the two transfer "
+        "costs. This is what the same command printed for "
         "the `transfer-3to1` card when this site was built (progress bars left out; "
         "`--vector-mode sync` steps the envs in this process, the same numbers, and one torch "
         "thread is all the smoke budget's tiny networks use well):", "",
         "```text", "$ OMP_NUM_THREADS=1 python " + " ".join(SMOKE_COMMAND) + " --out runs",
         _output(smoke / "evaluate.txt"), "```", "",
-        "At the smoke budget nothing reaches the 0.9 success threshold, so the transfer "
-        "costs read `n/a`; the smoke budget checks that every stage runs, not what it "
-        "learns. The smoke budget of a transfer card trains only the first target of each "
+        "At the smoke budget nothing reaches the 0.9 success threshold, so each target "
+        "reads `alpha 0` and `transfer costs undefined`; the smoke budget checks that every "
+        "stage runs, not what it learns. Each run's last line names its `result.json`. "
+        "The smoke budget of a transfer card trains only the first target of each "
         "pair (`max_targets = 1`, see the card's page under Protocols).", "",
         "## What command 2 prints", "",
         "nox prints each session's commands as it runs them (`nox > ...`) and ends with one "

@@ -277,35 +277,66 @@ def validate_record(record: Any, source: str = "<record>") -> None:
             _curve(target.get("curve"), source, f"{prefix}curve")
 
 
-def _scratch_n(scratch: Mapping[str, Any]) -> str:
-    return (f"n = {scratch['n']} env steps" if scratch["reached"]
-            else "did not reach the threshold")
+SCRATCH_LABEL = "SAC-scratch"  # the transfer baseline, as the paper names it
 
 
-def _cost(value: float | None, unset: str) -> str:
-    return f"n/a ({unset})" if value is None else f"{value:.3f}"
+def _reach(reached: bool, n: int | None, cap: int, threshold: float) -> str:
+    """One side's n and alpha on a target. alpha is the fraction of seeds that reached
+    the threshold; a record is one seed, so it is 1 or 0 (the leaderboard averages it)."""
+    if reached:
+        return f"n = {n:,} env steps, alpha 1"
+    return f"did not reach {threshold} in {cap:,} env steps, alpha 0"
 
 
-def summary_lines(record: Mapping[str, Any]) -> list[str]:
-    """What a (valid) record found, as the lines a run prints at its end."""
+def _number(value: float | None) -> str:
+    # None only in a record edited by hand (submit refuses it): said, not a traceback
+    return "undefined" if value is None else f"{value:.3f}"
+
+
+def _cost_lines(target: Mapping[str, Any], method: str, threshold: float) -> list[str]:
+    """The two costs with the numbers they come from, or in one short reason each why
+    they are undefined (metrics.py: a cost needs n, and n needs the threshold reached)."""
+    ran, base = target["reached"], target["scratch"]["reached"]
+    if not ran and not base:
+        return [f"transfer costs undefined: neither reached {threshold}"]
+    if ran and base:  # n / n_scratch, and (n / alpha) / (n_scratch / alpha_scratch)
+        n, n_scratch = target["n"], target["scratch"]["n"]
+        return [f"transfer cost {_number(target['transfer_cost'])} = {n:,} / {n_scratch:,}",
+                f"relative transfer cost {_number(target['relative_transfer_cost'])} = "
+                f"({n:,} / 1) / ({n_scratch:,} / 1)"]
+    missing, other = (method, SCRATCH_LABEL) if not ran else (SCRATCH_LABEL, method)
+    return [f"transfer cost undefined: {missing} did not reach {threshold}",
+            f"relative transfer cost {_number(target['relative_transfer_cost'])}: {missing} did "
+            f"not reach {threshold}, {other} did"]
+
+
+def _target_lines(target: Mapping[str, Any], method: str, threshold: float) -> list[str]:
+    cap = target["step_cap"]
+    width = max(len(method), len(SCRATCH_LABEL)) + 2
+    lines = [f"  {target['source']} -> {target['task']}: final success "
+             f"{target['final_success']:.3f}",
+             f"    {method:<{width}}{_reach(target['reached'], target['n'], cap, threshold)}"]
+    if "scratch" in target:  # not in SAC-scratch's own record
+        scratch = target["scratch"]
+        lines.append(f"    {SCRATCH_LABEL:<{width}}"
+                     f"{_reach(scratch['reached'], scratch['n'], cap, threshold)}")
+        lines += [f"    {line}" for line in _cost_lines(target, method, threshold)]
+    return lines
+
+
+def summary_lines(record: Mapping[str, Any], path: str | Path | None = None) -> list[str]:
+    """What a (valid) record found, as the lines a run prints at its end; with ``path``,
+    a last line naming the record's file."""
     head = f"{record['protocol']['name']} / {record['method']['name']} / seed {record['seed']}"
     if record["kind"] == "mtrl":
         final = record["curve"][-1]
-        return [f"{head}: mean success {record['metrics']['mean_success']:.3f} at "
-                f"{final['env_steps']} env steps",
-                *(f"  {task:<22} {rate:.3f}"
-                  for task, rate in record["metrics"]["success"].items())]
-    threshold = record["success_threshold"]
-    lines = []
-    for target in record["targets"]:
-        line = (f"{head}: {target['source']} -> {target['task']}: "
-                + (f"n = {target['n']} env steps to {threshold}" if target["reached"]
-                   else f"did not reach {threshold} in {target['step_cap']} steps")
-                + f", final success {target['final_success']:.3f}")
-        if "scratch" in target:
-            line += (f"; transfer cost {_cost(target['transfer_cost'], 'needs both to reach it')}"
-                     f", relative transfer cost "
-                     f"{_cost(target['relative_transfer_cost'], 'neither reached it')}"
-                     f" (SAC-scratch: {_scratch_n(target['scratch'])})")
-        lines.append(line)
-    return lines
+        lines = [f"{head}: mean success {record['metrics']['mean_success']:.3f} at "
+                 f"{final['env_steps']} env steps",
+                 *(f"  {task:<22} {rate:.3f}"
+                   for task, rate in record["metrics"]["success"].items())]
+    else:
+        threshold = record["success_threshold"]
+        lines = [f"{head}: success threshold {threshold}"]
+        for target in record["targets"]:
+            lines += _target_lines(target, record["method"]["name"], threshold)
+    return lines + ([] if path is None else [f"result record: {path}"])

@@ -482,3 +482,51 @@ def test_dry_run_refuses_what_submit_would_and_writes_nothing(random_smoke, tmp_
     assert f"evidence.final.policy: {policy} is not the file the record was made from" in err
     assert f"results already hold {held}, with other numbers; pass --replace" in err
     assert held.read_text() == "{}\n" and not (tmp_path / "policies").exists()
+
+
+# -- what a run prints at its end --------------------------------------------------------------
+def _transfer_record(n, n_scratch, method="taco"):
+    from taco_bench.metrics import seed_transfer_costs
+
+    cost, relative = seed_transfer_costs(n, n_scratch)
+    target = {"task": "door-open", "source": "reach-push-peg", "reached": n is not None,
+              "n": n, "step_cap": 6_000_000, "final_success": 0.9,
+              "scratch": {"n": n_scratch, "reached": n_scratch is not None},
+              "transfer_cost": cost, "relative_transfer_cost": relative}
+    return {"protocol": {"name": "transfer-3to1"}, "method": {"name": method}, "seed": 0,
+            "kind": "transfer", "success_threshold": 0.9, "targets": [target]}
+
+
+@pytest.mark.parametrize(("n", "n_scratch", "expected"), [
+    (120_000, 240_000, ["taco         n = 120,000 env steps, alpha 1",
+                        "SAC-scratch  n = 240,000 env steps, alpha 1",
+                        "transfer cost 0.500 = 120,000 / 240,000",
+                        "relative transfer cost 0.500 = (120,000 / 1) / (240,000 / 1)"]),
+    (None, 240_000, ["taco         did not reach 0.9 in 6,000,000 env steps, alpha 0",
+                     "SAC-scratch  n = 240,000 env steps, alpha 1",
+                     "transfer cost undefined: taco did not reach 0.9",
+                     "relative transfer cost inf: taco did not reach 0.9, SAC-scratch did"]),
+    (120_000, None, ["taco         n = 120,000 env steps, alpha 1",
+                     "SAC-scratch  did not reach 0.9 in 6,000,000 env steps, alpha 0",
+                     "transfer cost undefined: SAC-scratch did not reach 0.9",
+                     "relative transfer cost 0.000: SAC-scratch did not reach 0.9, taco did"]),
+    (None, None, ["taco         did not reach 0.9 in 6,000,000 env steps, alpha 0",
+                  "SAC-scratch  did not reach 0.9 in 6,000,000 env steps, alpha 0",
+                  "transfer costs undefined: neither reached 0.9"]),
+])
+def test_a_transfer_summary_gives_n_alpha_and_each_cost(n, n_scratch, expected):
+    """It printed one long line, with 'n/a (needs both to reach it)' and 'n/a (neither
+    reached it)' side by side, and never alpha nor where the record went."""
+    from taco_bench.results import summary_lines
+
+    lines = summary_lines(_transfer_record(n, n_scratch), "runs/x/result.json")
+    assert lines == ["transfer-3to1 / taco / seed 0: success threshold 0.9",
+                     "  reach-push-peg -> door-open: final success 0.900",
+                     *(f"    {line}" for line in expected), "result record: runs/x/result.json"]
+    assert max(map(len, lines)) <= 80
+
+
+def test_a_run_ends_naming_its_result_file(smoke_runs):
+    printed = smoke_runs.get("random", "mtrl-mt10")
+    path = smoke_runs.out / "mtrl-mt10" / "random" / "smoke" / "seed-0" / "result.json"
+    assert printed.splitlines()[-1] == f"result record: {path}"

@@ -279,7 +279,7 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
     for i, (request, again) in enumerate(zip(requests, resumes)):
         finished, again = _claim_run_dir(request, again)
         if finished is not None:
-            _report(finished)
+            _report(finished, run_dir_for(request) / RESULT_FILE)
             records[i] = finished
             continue
         ctxs.append((i, _context(request, card, overrides, device, again, restart,
@@ -304,11 +304,11 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
                 **body,
             }
             write_record(ctx.run_dir / RESULT_FILE, record)
-            _report(record)
+            _report(record, ctx.run_dir / RESULT_FILE)
             records[i] = record
     return records
 
 
-def _report(record: dict[str, Any]) -> None:
-    for line in summary_lines(record):
+def _report(record: dict[str, Any], path: Path) -> None:
+    for line in summary_lines(record, path):
         say(line)

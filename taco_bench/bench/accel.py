@@ -61,8 +61,9 @@ def _learners(method: str, stack: int, device, size: BenchSize = FULL):
     each, and the update to time: the lone update, or the stacked one."""
     from taco_bench.bench.update import _agent_and_batch
 
-    pairs = [_agent_and_batch(method, size.batch_size, size.width, 10, device, seed=seed)
-             for seed in range(stack)]
+    shapes = {} if size.hidden_sizes is None else {"hidden_sizes": size.hidden_sizes}
+    pairs = [_agent_and_batch(method, size.batch_size, size.width, 10, device, seed=seed,
+                              **shapes) for seed in range(stack)]
     agents, batches = [a for a, _ in pairs], [b for _, b in pairs]
     if stack == 1:
         return agents, agents[0], lambda: agents[0].update(batches[0])

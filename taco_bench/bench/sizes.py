@@ -35,6 +35,10 @@ class BenchSize:
     # clock starts (a measurement's); off, each builds the tasks it meets (a check's:
     # a MuJoCo model costs ~0.2 s to build, and the quick benches start ~10 workers)
     prebuild: bool = True
+    # 'accel', 'accel-ratios': the networks' hidden sizes (None: ``width`` at each card's
+    # depth). Quick: the smoke budget's, so that the update it compiles is the graph the
+    # tests compile (tests/test_accelerator.py), found in torch's on-disk cache.
+    hidden_sizes: tuple[int, ...] | None = None
 
     @property
     def exploration_env_steps(self) -> int:
@@ -51,7 +55,7 @@ QUICK = BenchSize(name="quick", batch_size=40, width=32, rounds=1, env_steps=150
                   update_calls=2, vector_steps=10, act_calls=10, collect_steps=20,
                   loop_steps=20, stacks="1,2", real_steps=200, real_stack=1, learn_steps=400,
                   goals=1,
-                  prebuild=False,
+                  prebuild=False, hidden_sizes=(32, 32),
                   settings=("num_envs=2", "batch_size=40", "hidden_sizes=[32, 32]",
                             "exploration_env_steps=40", "episode_length=20",
                             "checkpoint_interval=200", "eval_episodes_per_task=1",

@@ -9,7 +9,7 @@ import pytest
 from taco_bench.cards.files import UnknownNameError, card_names
 from taco_bench.cards.methods import load_method_card
 from taco_bench.cards.protocols import load_protocol, protocol_aliases, protocol_names
-from taco_bench.cards.schema import CardError
+from taco_bench.cards.schema import CardError, to_plain
 from taco_bench.cards.tasksets import all_task_sets, load_task_set
 from taco_bench.methods.registry import available_methods
 
@@ -124,6 +124,24 @@ def test_step_counts_must_fit_the_envs(card_root):
           "checkpoint_interval = 600_001")
     with pytest.raises(CardError, match=re.escape(
             "full.train.checkpoint_interval: must be a multiple of num_envs * episode_length")):
+        load_protocol("mtrl-mt10", card_root)
+
+
+def test_log_interval_is_hashed_only_off_its_old_fixed_value(card_root):
+    """log_interval came after records were made under the cards: at 15_000 (the fixed
+    interval before it) a card, and the stage a record or header holds, are as before."""
+    path = card_root / "protocols" / "mtrl-mt10.toml"
+    stated = load_protocol("mtrl-mt10", card_root)
+    assert stated.full.train.log_interval == 15_000
+    assert "log_interval" not in to_plain(stated.full.train)
+    _edit(path, "log_interval = 15_000\n", "")
+    assert load_protocol("mtrl-mt10", card_root).hash == stated.hash
+    _edit(path, "checkpoint_interval = 600_000", "checkpoint_interval = 600_000\n"
+          "log_interval = 30_000")
+    changed = load_protocol("mtrl-mt10", card_root)
+    assert changed.hash != stated.hash and to_plain(changed.full.train)["log_interval"] == 30_000
+    _edit(path, "log_interval = 30_000", "log_interval = 0")
+    with pytest.raises(CardError, match=re.escape("full.train.log_interval: must be positive")):
         load_protocol("mtrl-mt10", card_root)
 
 

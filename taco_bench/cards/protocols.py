@@ -28,6 +28,9 @@ METAWORLD_MAX_PATH_LENGTH = 500  # Meta-World raises if an episode runs past thi
 # Meta-World's fixed goals per task (taco_bench.envs.goals.NUM_GOALS, not imported here:
 # the envs package pulls in Meta-World): an evaluation runs each episode on its own goal.
 METAWORLD_NUM_GOALS = 50
+# Env steps between "train" metrics lines, at least: the interval every run had before
+# it was a card value (SB3 logs every few episodes, CleanRL every episode)
+LOG_INTERVAL = 15_000
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -52,10 +55,19 @@ class Stage:
         factory=lambda: MappingProxyType({}),
         help="method-card values this stage replaces (smoke budgets shrink networks)",
     )
+    # Added after records were made under the cards: hashed only where a card sets a
+    # value other than the interval every run had before, so older records stay valid.
+    log_interval: int = param(
+        LOG_INTERVAL, unhashed_default=True,
+        help='env steps between "train" metrics lines (losses, training returns and '
+        "success, TensorBoard/W&B train/ scalars), at least: each is written at the first "
+        "episode boundary this many env steps after the last, and one at the stage's end; "
+        'it changes what is logged, never the results',
+    )
 
     def validate(self, source: str) -> None:
         for name in ("total_env_steps", "num_envs", "episode_length", "eval_interval",
-                     "eval_episodes_per_task", "checkpoint_interval"):
+                     "eval_episodes_per_task", "checkpoint_interval", "log_interval"):
             if getattr(self, name) <= 0:
                 raise CardError(source, name, "must be positive")
         if self.exploration_env_steps < 0:

@@ -32,12 +32,21 @@ class CardError(ValueError):
         super().__init__(f"{where}: {reason}")
 
 
-def param(default: Any = MISSING, *, help: str, factory: Any = MISSING) -> Any:
+def param(default: Any = MISSING, *, help: str, factory: Any = MISSING,
+          unhashed_default: bool = False) -> Any:
     """A dataclass field with its help text (shown in docs/FIDELITY.md and in the card
-    errors that name the field)."""
+    errors that name the field).
+
+    ``unhashed_default``: the field is left out of the card's plain form (:func:`to_plain`:
+    its hash, the stage a record and a header hold, a run's fingerprint) while it holds
+    its default. A field added to a card after records were made under it takes this,
+    with the value the code used before as its default: every card that does not set it
+    keeps its hash, so those records stay valid; a card that sets another value hashes
+    it."""
+    metadata = {"help": help, "unhashed_default": unhashed_default}
     if factory is not MISSING:
-        return dataclasses.field(default_factory=factory, metadata={"help": help})
-    return dataclasses.field(default=default, metadata={"help": help})
+        return dataclasses.field(default_factory=factory, metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
 
 
 def field_help(cls: type, name: str) -> str:
@@ -165,10 +174,18 @@ def build(cls: type, data: Mapping[str, Any], source: str | Path, prefix: str = 
     return card
 
 
+def _unhashed(f: dataclasses.Field, value: Any) -> bool:
+    """Whether ``value`` of field ``f`` is left out of the card's plain form (see param)."""
+    return f.metadata.get("unhashed_default", False) and value == f.default
+
+
 def to_plain(obj: Any) -> Any:
-    """A JSON-ready copy of a card (tuples to lists, mappings to dicts)."""
+    """A JSON-ready copy of a card (tuples to lists, mappings to dicts), without the
+    fields that hold their unhashed default (see :func:`param`); :func:`build` gives
+    them back their default."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if not _unhashed(f, getattr(obj, f.name))}
     if isinstance(obj, Mapping):
         return {str(k): to_plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

@@ -48,7 +48,6 @@ from taco_bench.runner.sinks import make_sinks
 from taco_bench.runner.window import TrainWindow
 
 INFO_KEYS = ("success", "task_index")  # all the loop reads from the envs' infos
-LOG_EVERY_ENV_STEPS = 15_000  # a "train" metrics line at most this often
 CHECKPOINT = "checkpoint.pt"
 BEST = "best.pt"
 POLICY = "policy.pt"  # the final policy alone (Method.policy_state), the record's evidence
@@ -247,6 +246,9 @@ class StageLoop:
                        env_steps_per_s=fields["env_steps_per_s"],
                        updates_per_s=fields["updates_per_s"], losses=fields["losses"],
                        temperature=temperatures, train_success=fields["train_success"],
+                       train_return=fields["train_return"],
+                       train_mean_success=fields["train_mean_success"],
+                       train_mean_return=fields["train_mean_return"],
                        seconds=dict(self.timers), **self.agent.diagnostics())
         self.window = TrainWindow(self.run.tasks, self.vstep * self.num_envs)
 
@@ -363,7 +365,11 @@ class StageLoop:
             episodes.build_task_envs(self.envs)
         self.progress = self.make_progress()
         self.asynchronous = hasattr(self.envs, "step_async")
+        # The episodes in progress, per sub-env: not in the checkpoint, which falls where
+        # every sub-env has just ended one (a finished run continued past its end starts
+        # its episodes in progress again, so they start from nothing there too).
         self.episode_success = np.zeros(self.num_envs, dtype=bool)
+        self.episode_return = np.zeros(self.num_envs)
         self.stopped = False  # reached the threshold, and told to stop there
         if resume:
             self.obs, self.task_ids = self.restore()
@@ -415,10 +421,13 @@ class StageLoop:
                 real_next[done] = np.stack(info["final_obs"][done])
                 step_success = np.where(done, info["final_info"]["success"] > 0, step_success)
             self.episode_success |= step_success
+            # Same-step autoreset: the reward of a step that ends an episode is that
+            # episode's last (the observation is the next one's first).
+            self.episode_return += reward
             if self.learns:
                 self.pending = (obs, actions, reward, real_next, terminated, task_ids)
             if done.any():
-                self._finished_episodes(done, task_ids, self.episode_success)
+                self._finished_episodes(done, task_ids)
         self.obs, self.task_ids = next_obs, np.asarray(info["task_index"])
         self.vstep += 1
         env_steps = self.vstep * n
@@ -426,7 +435,7 @@ class StageLoop:
         if self.exploring and self.vstep == self.explore_vector_steps:
             self.agent.end_exploration()
         last = self.vstep == self.total_vector_steps
-        if done.all() and (env_steps - self.window.start_steps >= LOG_EVERY_ENV_STEPS or last):
+        if done.all() and (env_steps - self.window.start_steps >= stage.log_interval or last):
             self.log_train(env_steps)
         if env_steps % stage.eval_interval == 0 or last:
             with self.timed("eval"):
@@ -509,12 +518,12 @@ class StageLoop:
                 raise self._failed(f"its update {raised(err)}") from err
             self.window.add_update(stats)
 
-    def _finished_episodes(self, done: np.ndarray, task_ids: np.ndarray,
-                           episode_success: np.ndarray) -> None:
+    def _finished_episodes(self, done: np.ndarray, task_ids: np.ndarray) -> None:
         names = self.agent.spec.task_names
         self.window.add_episodes([self.run.tasks.index(names[int(i)]) for i in task_ids[done]],
-                                 episode_success[done])
-        episode_success[done] = False
+                                 self.episode_success[done], self.episode_return[done])
+        self.episode_success[done] = False
+        self.episode_return[done] = 0.0
         self.agent.new_episodes(done)
 
     def _store_pending(self) -> None:

@@ -32,6 +32,7 @@ from taco_bench.runner.checkpoint import CheckpointError
 from taco_bench.runner.checks import SeedError, check_requests, check_seed
 from taco_bench.runner.request import COMPILE_MODES, DeviceError, RunDirError, method_fields
 from taco_bench.runner.sinks import SinkError, check_sinks
+from taco_bench.runner.video import VideoError
 
 EXIT_USAGE = 2  # the command line named something that does not exist
 EXIT_RUN = 3  # a run folder or checkpoint is not in a state to continue
@@ -137,8 +138,24 @@ def build_parser() -> argparse.ArgumentParser:
                         "unless WANDB_MODE says otherwise), beside metrics.jsonl; extras: pip "
                         "install 'taco-bench[tensorboard]' / '[wandb]'; a resumed run keeps "
                         "its sinks; default: metrics.jsonl only)")
+    parser.add_argument("--video", metavar="DIR", default=None,
+                        help="record an MP4 of each task's first episode at each stage's "
+                        "final evaluation, in DIR/<the stage's place in --out>/"
+                        "<task>.mp4 (MuJoCo renders offscreen: MUJOCO_GL=egl unless set; "
+                        "extra: pip install 'taco-bench[video]'; default: no video)")
     parser.add_argument("--list", action="store_true", help="list methods and protocols")
     return parser
+
+
+def parse_video(value: str | None) -> Path | None:
+    """``--video DIR`` as an absolute folder (a resume from elsewhere writes to the same
+    place), once its writer and offscreen rendering are known to work here."""
+    if value is None:
+        return None
+    from taco_bench.runner.video import check_video
+
+    check_video()
+    return Path(value).expanduser().resolve()
 
 
 def parse_sinks(values: list[str]) -> tuple[str, ...]:
@@ -220,9 +237,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.restart and args.resume is None:
             parser.error("--restart goes with --resume RUN_DIR")
         sinks = parse_sinks(args.log)
+        video = parse_video(args.video)
         if args.resume is not None:
-            group = [dataclasses.replace(r, log=tuple(dict.fromkeys(r.log + sinks)))
+            group = [dataclasses.replace(r, log=tuple(dict.fromkeys(r.log + sinks)),
+                                         video=video or r.video)
                      for r in stack_requests(request_from_run_dir(Path(args.resume)))]
+            if video is None and group[0].video is not None:  # kept from its first command
+                parse_video(str(group[0].video))
             return _run(lambda: run_protocols(group, resume=True, restart=args.restart),
                         Path(args.resume))
         if args.method is None or args.protocol is None:
@@ -248,7 +269,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                        out=Path(args.out), device=args.device, vector_mode=args.vector_mode,
                        overrides=tuple(args.overrides),
                        source=None if args.source is None else Path(args.source),
-                       compile=args.compile, log=sinks)
+                       compile=args.compile, log=sinks, video=video)
             for seed in seeds
         ]
         stack = args.stack and len(requests) > 1
@@ -283,7 +304,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (RunDirError, CheckpointError) as err:
         print(f"error: {one_line(err)}", file=sys.stderr)
         return EXIT_RUN
-    except (DeviceError, SinkError) as err:
+    except (DeviceError, SinkError, VideoError) as err:
         print(f"error: {one_line(err)}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as err:  # after the errors above, some of which are OSErrors too

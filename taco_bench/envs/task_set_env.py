@@ -25,6 +25,10 @@ from taco_bench.envs.pool import POOL
 REWARD_VERSION = "v2"  # the paper used Meta-World v2 rewards; Meta-World 3 keeps both
 OBS_DIM = 39  # every Meta-World v3 task's observation (without a one-hot id)
 ACTION_DIM = 4  # every Meta-World v3 task's action: end-effector xyz and gripper
+# Rendered frames (render_mode="rgb_array", e.g. evaluate --video): a 1024 shadow map
+# and no multisampling instead of MuJoCo's 4096 and 4x, which cost a software OpenGL
+# (Mesa's llvmpipe under MUJOCO_GL=egl, no GPU) 0.7 s a 480 x 480 frame; 0.15 s so
+SHADOW_SIZE, OFFSCREEN_SAMPLES = 1024, 0
 
 
 def check_task_probs(probs: Sequence[float], num_tasks: int) -> np.ndarray:
@@ -116,6 +120,9 @@ class TaskSetEnv(gym.Env):
 
         cls = ALL_V3_ENVIRONMENTS[self.tasks[slot] + METAWORLD_SUFFIX]
         env = cls(reward_function_version=REWARD_VERSION, render_mode=self.render_mode)
+        if self.render_mode is not None:  # read when its renderer starts, at the first frame
+            env.model.vis.quality.shadowsize = SHADOW_SIZE
+            env.model.vis.quality.offsamples = OFFSCREEN_SAMPLES
         # Meta-World's own RNG is unused once a goal is set; seed it anyway so
         # nothing in it can depend on the process.
         env.seed(self.goal_seed)
@@ -127,12 +134,20 @@ class TaskSetEnv(gym.Env):
         if self._lent is not None and self._lent_key == key:
             return self._lent  # the same task again: keep it
         self._give_back()
-        self._lent, self._lent_key = POOL.borrow(key, functools.partial(self._build, slot)), key
+        build = functools.partial(self._build, slot)
+        # A rendering env is this env's own (see _give_back); the others are the pool's
+        self._lent = build() if self.render_mode is not None else POOL.borrow(key, build)
+        self._lent_key = key
         return self._lent
 
     def _give_back(self) -> None:
         if self._lent is not None:
-            POOL.give_back(self._lent_key, self._lent)
+            if self.render_mode is not None:
+                # Closed, not kept idle in the pool: its GL context goes with it (one
+                # still open at exit fails in EGL's teardown, a traceback per env)
+                self._lent.close()
+            else:
+                POOL.give_back(self._lent_key, self._lent)
             self._lent = self._lent_key = None
 
     def build_task_envs(self) -> None:
@@ -245,6 +260,12 @@ class TaskSetEnv(gym.Env):
     def render(self):
         if self._current is None:
             raise gym.error.ResetNeeded("call reset() before render()")
+        # Its own GL context first: gymnasium makes a viewer's current only where one env
+        # has several, so of several envs rendering in a process (a sync vector env's)
+        # each drew with the context made last, another model's meshes: garbled frames
+        viewer = getattr(getattr(self._lent, "mujoco_renderer", None), "viewer", None)
+        if viewer is not None:
+            viewer.make_context_current()
         return self._lent.render()
 
     def close(self):

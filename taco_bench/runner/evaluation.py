@@ -56,6 +56,11 @@ def evaluation_goals(num_tasks: int, episodes_per_task: int, seed: int) -> np.nd
     return np.stack([rng.permutation(NUM_GOALS)[:episodes_per_task] for _ in range(num_tasks)])
 
 
+# Called after each reset and step of a wave with the sub-envs whose episode is live
+# (a bool mask [num_envs]): what a recorder needs to take their frames.
+StepHook = Callable[[np.ndarray], None]
+
+
 def evaluate(
     policy: Policy,
     envs: gym.vector.VectorEnv,
@@ -72,32 +77,50 @@ def evaluate(
     num_tasks, per_task = goals.shape
     if num_tasks != len(tasks):
         raise ValueError(f"goals has {num_tasks} rows for {len(tasks)} tasks")
-    jobs = [(slot, int(goal)) for slot in range(num_tasks) for goal in goals[slot]]
+    jobs = evaluation_jobs(goals)
     success = np.zeros(len(jobs), dtype=bool)
     returns = np.zeros(len(jobs))
-    width = envs.num_envs
-    for start in range(0, len(jobs), width):
+    for start in range(0, len(jobs), envs.num_envs):
         if before_wave is not None:
             before_wave()
-        wave = jobs[start : start + width]
-        # Idle sub-envs of the last wave replay its last job; their results are dropped.
-        force_episodes(envs, wave + [wave[-1]] * (width - len(wave)))
-        obs, info = envs.reset()
-        wave_success = np.zeros(width, dtype=bool)
-        wave_return = np.zeros(width)
-        done = np.zeros(width, dtype=bool)
-        while not done.all():
-            actions = policy(obs, np.asarray(info["task_index"]))
-            obs, reward, terminated, truncated, info = envs.step(actions)
-            live = ~done
-            wave_success |= live & (np.asarray(info["success"]) > 0)
-            wave_return += np.where(live, reward, 0.0)
-            done |= terminated | truncated
-        success[start : start + len(wave)] = wave_success[: len(wave)]
-        returns[start : start + len(wave)] = wave_return[: len(wave)]
+        wave = jobs[start : start + envs.num_envs]
+        success[start : start + len(wave)], returns[start : start + len(wave)] = run_wave(
+            policy, envs, wave)
     return EvalResult(
         tasks=tuple(tasks),
         success=success.reshape(num_tasks, per_task),
         returns=returns.reshape(num_tasks, per_task),
         goals=goals.copy(),
     )
+
+
+def evaluation_jobs(goals: np.ndarray) -> list[tuple[int, int]]:
+    """The (task slot, goal) of every evaluation episode, in the order the waves run
+    them: task by task, ``goals[t, 0]`` first."""
+    return [(slot, int(goal)) for slot in range(goals.shape[0]) for goal in goals[slot]]
+
+
+def run_wave(policy: Policy, envs: gym.vector.VectorEnv, wave: list[tuple[int, int]],
+             on_step: StepHook | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One wave of at most ``num_envs`` episodes, one per sub-env: (success, return)
+    of each. Idle sub-envs of a short wave replay its last job; their results are
+    dropped. A wave's batches depend on its jobs alone, so a wave run again in other
+    envs of the same width gives the policy the same inputs."""
+    width = envs.num_envs
+    force_episodes(envs, wave + [wave[-1]] * (width - len(wave)))
+    obs, info = envs.reset()
+    wave_success = np.zeros(width, dtype=bool)
+    wave_return = np.zeros(width)
+    done = np.zeros(width, dtype=bool)
+    if on_step is not None:
+        on_step(~done)
+    while not done.all():
+        actions = policy(obs, np.asarray(info["task_index"]))
+        obs, reward, terminated, truncated, info = envs.step(actions)
+        live = ~done
+        wave_success |= live & (np.asarray(info["success"]) > 0)
+        wave_return += np.where(live, reward, 0.0)
+        if on_step is not None:
+            on_step(live)
+        done |= terminated | truncated
+    return wave_success[: len(wave)], wave_return[: len(wave)]

@@ -55,6 +55,7 @@ class RunRequest:
     compile: CompileMode | None = None  # --compile: speed only, never results
     stack: tuple[int, ...] = ()  # --stack: the seeds trained with this one (itself included)
     log: tuple[str, ...] = ()  # --log: sinks fed from metrics.jsonl (runner/sinks.py)
+    video: Path | None = None  # --video: the final evaluation's MP4s under it (runner/video.py)
 
     def as_dict(self) -> dict[str, Any]:
         return {"method": self.method.name, "protocol": self.protocol.name,
@@ -62,7 +63,8 @@ class RunRequest:
                 "device": self.device, "vector_mode": self.vector_mode,
                 "overrides": list(self.overrides),
                 "source": None if self.source is None else str(self.source),
-                "compile": self.compile, "stack": list(self.stack), "log": list(self.log)}
+                "compile": self.compile, "stack": list(self.stack), "log": list(self.log),
+                "video": None if self.video is None else str(self.video)}
 
 
 def run_dir_for(request: RunRequest) -> Path:
@@ -135,7 +137,20 @@ def request_from_run_dir(run_dir: Path) -> RunRequest:
         compile=saved.get("compile"),  # absent in run folders made before --compile
         stack=tuple(saved.get("stack", ())),
         log=tuple(saved.get("log", ())),  # absent in run folders made before --log
+        video=None if saved.get("video") is None else Path(saved["video"]),  # and --video
     )
+
+
+def stage_video_dir(request: RunRequest, stage_dir: Path) -> Path | None:
+    """Where a stage's --video MP4s go: the stage's place under --out, under the
+    request's video folder (None: no --video)."""
+    if request.video is None:
+        return None
+    try:
+        place = Path(stage_dir).resolve().relative_to(Path(request.out).resolve())
+    except ValueError:  # a stage outside --out: under its folder's name
+        place = Path(Path(stage_dir).name)
+    return Path(request.video) / place
 
 
 def stack_requests(request: RunRequest) -> list[RunRequest]:

@@ -29,7 +29,7 @@ from taco_bench.runner.checkpoint import load_checkpoint, save_checkpoint
 from taco_bench.runner.evaluation import EvalResult, evaluate, evaluation_goals
 from taco_bench.runner.metrics_log import MetricsLog, cover_problem
 from taco_bench.runner.policy import agent_policy
-from taco_bench.runner.request import RunDirError, RunRequest
+from taco_bench.runner.request import RunDirError, RunRequest, stage_video_dir
 from taco_bench.runner.seeding import derive_seeds
 from taco_bench.runner.sinks import make_sinks
 from taco_bench.runner.stacked import StackedStages, reconcile_pending
@@ -128,7 +128,7 @@ def train(jobs: Sequence[StageJob], stage: Stage, env_id: str, tasks: tuple[str,
             env_kwargs=env_kwargs, task_probs=env_probs(job.agent, env_kwargs, len(tasks)),
             success_threshold=threshold, stop_when_reached=stop_when_reached,
             label=job.label, env_cores=stack_cores(len(jobs), index),
-            log_sinks=ctx.request.log))
+            log_sinks=ctx.request.log, video_dir=stage_video_dir(ctx.request, job.stage_dir)))
     with contextlib.ExitStack() as held:
         for job in jobs:  # e.g. two transfer protocols sharing one source run
             held.enter_context(stage_lock(job.stage_dir))
@@ -258,7 +258,30 @@ def evaluate_only(ctx: Context, agent: Method, stage: Stage, env_id: str,
     finally:
         log.close()
     save_checkpoint(stage_dir / POLICY, {"policy": policy, "eval": point})
+    video_dir = stage_video_dir(ctx.request, stage_dir)
+    if video_dir is not None:
+        # From the state it evaluated with: a policy that draws (random) acts again
+        # as it did in the evaluation
+        agent.load_policy_state(policy)
+        _record_videos(agent, stage, env_id, tasks, env_kwargs, ctx, failed, video_dir,
+                       result, stage_dir)
     return [point]
+
+
+def _record_videos(agent: Method, stage: Stage, env_id: str, tasks: tuple[str, ...],
+                   env_kwargs: dict, ctx: Context, failed: Callable[[str], MethodFailed],
+                   video_dir: Path, result: EvalResult, stage_dir: Path) -> None:
+    """--video of a stage evaluated without training: its evaluation's first episodes."""
+    from taco_bench.runner.video import record_stage_videos
+
+    seeds = derive_seeds(ctx.request.seed, stage.num_envs)
+    acting = agent_policy(agent, ctx.device, deterministic=True)
+
+    def policy(obs, task_ids):
+        return checked_actions(acting, obs, task_ids, "evaluation", failed)
+    goals = evaluation_goals(len(tasks), stage.eval_episodes_per_task, seeds.eval_goals)
+    record_stage_videos(policy, env_id, stage, env_kwargs, tasks, goals, seeds.goal_seed,
+                        video_dir, result, str(stage_dir))
 
 
 def index_kwargs(tasks: tuple[str, ...], indices: list[int], num_tasks: int) -> dict:

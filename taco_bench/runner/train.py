@@ -101,6 +101,7 @@ class StageRun:
     stop_when_reached: bool = False  # ...and stop there (the transfer cost needs no more)
     label: str = ""
     log_sinks: tuple[str, ...] = ()  # --log: TensorBoard / W&B beside metrics.jsonl
+    video_dir: Path | None = None  # --video: each task's MP4 at the final evaluation
     # Options for the benches (protocol runs leave them as they are):
     prebuild_envs: bool | None = None  # build every task env up front (None: if long)
     # Resumed, a finished run with fewer steps than this stage's trains on (the bench's
@@ -175,6 +176,7 @@ class StageLoop:
                                               self.stage.eval_interval,
                                               self.stage.total_env_steps))
         self.evals: list[dict[str, Any]] = []
+        self.last_eval: EvalResult | None = None  # this session's latest, for --video
         self.reached_at: int | None = None
         self.elapsed = 0.0  # wall time of earlier sessions of this run (resume)
         self.timers: dict[str, float] = {}
@@ -220,6 +222,7 @@ class StageLoop:
     # -- evaluation and logging ---------------------------------------------------------
     def evaluate(self, env_steps: int) -> EvalResult:
         result = evaluate(self.eval_policy, self.eval_envs, self.run.tasks, self.goals)
+        self.last_eval = result
         record = {"env_steps": env_steps, "updates": self.agent.updates,
                   "success": result.per_task(), "mean_success": result.mean_success,
                   "returns": dict(zip(result.tasks, result.returns.mean(axis=1).tolist()))}
@@ -463,12 +466,25 @@ class StageLoop:
                 self.save()
 
     def finish(self) -> None:
-        """The stage's last train line, its final checkpoint and its final policy."""
+        """The stage's last train line, its videos (--video), its final checkpoint and
+        its final policy."""
         if not self.window.is_empty():
             self.log_train(self.vstep * self.num_envs)
+        if self.run.video_dir is not None:
+            self.record_videos()
         save_policy(self.run.run_dir, self.agent, self.evals[-1])
         self.save(finished=True)
         self.finished = True
+
+    def record_videos(self) -> None:
+        """Each task's first episode of the final evaluation (the last one: the loop
+        has ended, and the policy is the one it evaluated), as an MP4."""
+        from taco_bench.runner.video import record_stage_videos
+
+        record_stage_videos(self.eval_policy, self.run.env_id, self.stage, self.run.env_kwargs,
+                            self.run.tasks, self.goals, self.run.seeds.goal_seed,
+                            self.run.video_dir, self.last_eval,
+                            self.run.label or str(self.run.run_dir))
 
     def close(self) -> None:
         """Close what the stage opened (all of it, or what open() got to)."""

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -203,6 +204,10 @@ def test_a_transfer_protocol_stacks(tmp_path, capsys):
     common = ["--method", "paco", "--protocol", "transfer-mt10", "--budget", "smoke",
               "--seeds", "0-1", "--vector-mode", "sync"]
     assert evaluate_main([*common, "--out", str(tmp_path / "lone")]) == 0
+    # the stack starts from the lone runs' finished sources (the MTRL stage, whose
+    # stacking is test_stacked_seeds_reproduce_lone_seeds_and_write_lone_files'), so
+    # what is stacked here is the transfer: its targets and SAC-scratch baselines
+    shutil.copytree(tmp_path / "lone" / "mtrl-mt10", tmp_path / "stacked" / "mtrl-mt10")
     assert evaluate_main([*common, "--stack", "--out", str(tmp_path / "stacked")]) == 0
     for seed in (0, 1):
         for method in ("paco", "sac"):  # the target stages and the SAC-scratch baseline

@@ -57,7 +57,9 @@ def test_taco_transfer_end_to_end_its_source_the_mtrl_run_of_the_same_stage(smok
     first = smoke_runs.get("taco", "transfer-mt10")
     mtrl_run = smoke_runs.out / "mtrl-mt10" / "taco" / "smoke" / "seed-0"
     assert f"source policy: {mtrl_run} " in first
-    assert "transfer cost" in first and "relative transfer cost" in first
+    # the costs against SAC-scratch, each with its numbers or why it has none (at the
+    # smoke budget neither reaches 0.9: "transfer costs undefined: neither reached 0.9")
+    assert "SAC-scratch" in first and "transfer cost" in first
     assert "mt10 -> sweep" in first
     assert not (smoke_runs.out / "sources" / "taco" / "mt10").exists()  # no run of its own
     record = json.loads((smoke_runs.out / "transfer-mt10" / "taco" / "smoke" / "seed-0"

@@ -52,16 +52,22 @@ def card_root(tmp_path, monkeypatch) -> Path:
 # Real full-budget records, made in seconds: a copy of the cards whose mtrl-mt10 full
 # budget is as small as its smoke one and asks for 3 seeds. Submit checks a record
 # against that card as it checks one against the shipped card.
-TINY_FULL = """[full.train]
-total_env_steps = 400
-num_envs = 2
-episode_length = 20
-exploration_env_steps = 80
-eval_interval = 200
-eval_episodes_per_task = 1
-checkpoint_interval = 200
-method_overrides = { batch_size = 40, hidden_sizes = [32, 32], replay_capacity = 2000 }
-"""
+def tiny_stage(budget: str = "full", total_env_steps: int = 400,
+               exploration_env_steps: int = 80, eval_interval: int = 200,
+               eval_episodes_per_task: int = 1, checkpoint_interval: int = 200) -> str:
+    """A ``[<budget>.train]`` section of mtrl-mt10 at the smoke budget's sizes (2 envs,
+    20-step episodes, the smoke method_overrides), with the given schedule."""
+    return (f"[{budget}.train]\n"
+            f"total_env_steps = {total_env_steps}\nnum_envs = 2\nepisode_length = 20\n"
+            f"exploration_env_steps = {exploration_env_steps}\n"
+            f"eval_interval = {eval_interval}\n"
+            f"eval_episodes_per_task = {eval_episodes_per_task}\n"
+            f"checkpoint_interval = {checkpoint_interval}\n"
+            "method_overrides = { batch_size = 40, hidden_sizes = [32, 32], "
+            "replay_capacity = 2000 }\n")
+
+
+TINY_FULL = tiny_stage()
 
 
 @pytest.fixture(scope="session")

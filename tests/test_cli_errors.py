@@ -416,8 +416,8 @@ def forkserver_started():
             try:
                 if b"multiprocessing.forkserver" in open(f"/proc/{pid}/cmdline", "rb").read():
                     return True
-            except OSError:
-                pass
+            except OSError:  # the child ended between the listing and the read
+                continue
     return False
 
 def ctrl_c_once_the_forkserver_starts():

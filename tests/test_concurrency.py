@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import TINY_FULL
+from conftest import TINY_FULL, tiny_stage
 
 from taco_bench.atomic import folder_lock, remove_orphans
 from taco_bench.sweep.__main__ import LOCK, build_parser
@@ -223,16 +223,8 @@ def test_a_sweep_out_that_cannot_be_a_folder_is_one_line(tmp_path, capsys, where
 # -- Ctrl-C on a sweep's driver --------------------------------------------------------------
 # mtrl-mt10's smoke stage, longer in exploration (no updates) so that a stop is cheap to
 # reach: a checkpoint every 40 env steps (one episode of the two envs), updates after 100.
-STOPPABLE = """[smoke.train]
-total_env_steps = 120
-num_envs = 2
-episode_length = 20
-exploration_env_steps = 100
-eval_interval = 120
-eval_episodes_per_task = 1
-checkpoint_interval = 40
-method_overrides = { batch_size = 40, hidden_sizes = [32, 32], replay_capacity = 2000 }
-"""
+STOPPABLE = tiny_stage("smoke", total_env_steps=120, exploration_env_steps=100,
+                       eval_interval=120, checkpoint_interval=40)
 
 
 @pytest.mark.slow

@@ -22,22 +22,15 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import tiny_stage
 
 from taco_bench import leaderboard, submit
 from taco_bench.cards.files import cards_root
 from taco_bench.evidence import ALPHA, fisher_p
 from taco_bench.results import file_sha256, snapshot_file
 
-TINY_FULL = """[full.train]
-total_env_steps = 800
-num_envs = 2
-episode_length = 20
-exploration_env_steps = 80
-eval_interval = 160
-eval_episodes_per_task = 2
-checkpoint_interval = 160
-method_overrides = { batch_size = 40, hidden_sizes = [32, 32], replay_capacity = 2000 }
-"""
+TINY_FULL = tiny_stage(total_env_steps=800, eval_interval=160, eval_episodes_per_task=2,
+                       checkpoint_interval=160)
 SNAPSHOTS = [160, 320, 480, 640]  # 1/5 .. 4/5 of 800; the 5th point is the final policy
 EPISODES = 10 * 2  # MT10's tasks x the evaluation episodes of each
 

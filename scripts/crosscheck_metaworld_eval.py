@@ -48,7 +48,7 @@ from taco_bench.envs.goals import task_goals
 from taco_bench.envs.vector import make_vector_env
 from taco_bench.experts import expert_policy
 from taco_bench.runner.evaluation import evaluate, evaluation_goals
-from taco_bench.runner.seeding import derive_seeds
+from taco_bench.cards.seeding import derive_seeds
 
 RANDOM_POLICY_SEED = 1234
 

@@ -13,7 +13,7 @@ from taco_bench.methods.registry import get_method
 from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.metrics_log import read_metrics
 from taco_bench.runner.scalars import line_scalars
-from taco_bench.runner.seeding import derive_seeds
+from taco_bench.cards.seeding import derive_seeds
 from taco_bench.runner.train import StageLoop, StageRun
 from taco_bench.runner.window import TrainWindow
 

@@ -23,7 +23,7 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
     from taco_bench.envs.registration import single_task_id
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.agents import build_agent, task_spec
-    from taco_bench.runner.seeding import derive_seeds
+    from taco_bench.cards.seeding import derive_seeds
     from taco_bench.runner.train import StageRun, train_stage
 
     shapes = {} if hidden_sizes is None else {"hidden_sizes": hidden_sizes}  # else the card's
@@ -57,7 +57,7 @@ def _mtrl_agent(method: str, task_set: str, seed: int, stage, overrides=None):
     from taco_bench.cards.tasksets import load_task_set
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.agents import build_agent, task_spec
-    from taco_bench.runner.seeding import derive_seeds
+    from taco_bench.cards.seeding import derive_seeds
 
     tasks = load_task_set(task_set)
     card = method_card_for(get_method(method).card(), stage, overrides or Overrides())

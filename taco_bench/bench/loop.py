@@ -35,7 +35,7 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str,
     from taco_bench.cards.tasksets import load_task_set
     from taco_bench.envs.registration import task_set_id
     from taco_bench.methods.registry import get_method
-    from taco_bench.runner.seeding import derive_seeds
+    from taco_bench.cards.seeding import derive_seeds
     from taco_bench.runner.train import StageLoop, StageRun
 
     task_set = load_task_set("mt10")

@@ -3,7 +3,7 @@ source stage.
 
 The MTRL stage of ``mtrl-mt10`` and the source stage of ``transfer-mt10`` train the
 same method card on the same task set with the same values, and a seed's stage draws
-its seeds from the seed alone (``runner/seeding.py``): the two are one computation.
+its seeds from the seed alone (``cards/seeding.py``): the two are one computation.
 So a transfer takes that MTRL run as its source (running it as the MTRL protocol's own
 run when it is missing), and a sweep plans one node for both. Only without ``--set``:
 a command line's overrides are stated for one protocol, not for its twin.

@@ -58,7 +58,7 @@ from taco_bench.runner.request import (
     resolve_device,
     run_dir_for,
 )
-from taco_bench.runner.seeding import derive_seeds
+from taco_bench.cards.seeding import derive_seeds
 from taco_bench.runner.sources import SourcePolicy, source_dir, source_policies
 from taco_bench.runner.stages import Context, StageJob, evaluate_only, say, train
 from taco_bench.runner.train import CHECKPOINT

@@ -28,7 +28,7 @@ from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.checkpoint import load_checkpoint
 from taco_bench.runner.metrics_log import MetricsFileError, read_metrics
 from taco_bench.runner.request import REQUEST_FILE, RunDirError
-from taco_bench.runner.seeding import derive_seeds
+from taco_bench.cards.seeding import derive_seeds
 from taco_bench.runner.stages import Context, StageJob, say, train
 from taco_bench.runner.train import BEST, CHECKPOINT, METRICS
 

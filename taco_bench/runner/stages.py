@@ -30,7 +30,7 @@ from taco_bench.runner.evaluation import EvalResult, evaluate, evaluation_goals
 from taco_bench.runner.metrics_log import MetricsLog, cover_problem
 from taco_bench.runner.policy import agent_policy
 from taco_bench.runner.request import RunDirError, RunRequest, stage_video_dir
-from taco_bench.runner.seeding import derive_seeds
+from taco_bench.cards.seeding import derive_seeds
 from taco_bench.runner.sinks import make_sinks
 from taco_bench.runner.stacked import StackedStages, reconcile_pending
 from taco_bench.runner.stopping import raise_if_requested

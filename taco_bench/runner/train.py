@@ -43,7 +43,7 @@ from taco_bench.runner.policy import UniformExplorer, agent_policy
 from taco_bench.runner.progress import Progress
 from taco_bench.runner.replay import ReplayBuffer
 from taco_bench.runner.request import RunDirError
-from taco_bench.runner.seeding import RunSeeds
+from taco_bench.cards.seeding import RunSeeds
 from taco_bench.runner.sinks import make_sinks
 from taco_bench.runner.window import TrainWindow
 

@@ -22,7 +22,7 @@ from taco_bench.envs.registration import single_task_id
 from taco_bench.methods.base import Method
 from taco_bench.metrics import seed_transfer_costs
 from taco_bench.runner.agents import build_agent, task_spec
-from taco_bench.runner.seeding import derive_seeds
+from taco_bench.cards.seeding import derive_seeds
 from taco_bench.runner.sources import SourcePolicy
 from taco_bench.runner.stages import Context, StageJob, evaluate_only, index_kwargs, say, train
 

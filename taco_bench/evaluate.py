@@ -17,7 +17,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from taco_bench.cards.files import UnknownNameError
-from taco_bench.cards.overrides import parse_overrides
 from taco_bench.cards.protocols import (
     BUDGETS,
     FULL_BUDGET,
@@ -29,8 +28,8 @@ from taco_bench.cards.protocols import (
 from taco_bench.cards.schema import CardError
 from taco_bench.methods.registry import available_methods, get_method
 from taco_bench.runner.checkpoint import CheckpointError
-from taco_bench.runner.checks import SeedError, check_requests, check_seed
-from taco_bench.runner.request import COMPILE_MODES, DeviceError, RunDirError, method_fields
+from taco_bench.runner.checks import SeedError, check_seed
+from taco_bench.runner.request import COMPILE_MODES, DeviceError, RunDirError
 from taco_bench.runner.sinks import SinkError, check_sinks
 from taco_bench.runner.video import VideoError
 
@@ -228,6 +227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         from taco_bench.runner.protocol import (
             RunRequest,
+            checked_plan,
             request_from_run_dir,
             run_dir_for,
             run_protocols,
@@ -280,7 +280,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         if stack:
             stacked = tuple(seeds)
             requests = [dataclasses.replace(r, stack=stacked) for r in requests]
-        overrides = parse_overrides(args.overrides, method_fields(entry.load()))
         if args.source is not None and len({p.source for p in protocol.transfers}) != 1:
             print(f"error: --source names one MTRL run, and {protocol.name} transfers from "
                   f"{len({p.source for p in protocol.transfers})} source sets (or none)",
@@ -288,7 +287,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE
         # Every seed's checks before the first seed runs: a refusal leaves nothing behind
         # (each group is checked again as it starts, by run_protocols).
-        check_requests(requests, entry.card(), overrides)
+        checked_plan(requests)
         groups = [requests] if stack else [[request] for request in requests]
         for group in groups:
             status = _run(lambda group=group: run_protocols(group), run_dir_for(group[0]))

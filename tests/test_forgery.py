@@ -209,7 +209,7 @@ def test_an_untrained_network_with_a_fake_curve_ending_at_its_success_is_refused
     """Forgery 2: an untrained network as the final policy and as every snapshot (the
     forger has no other), and a curve that climbs to the full budget and ends at that
     network's true success, so that the final policy re-evaluates exactly."""
-    from taco_bench.cards.overrides import Overrides, method_card_for
+    from taco_bench.cards.plan import plan_budget
     from taco_bench.cards.protocols import load_protocol
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.agents import build_agent, task_spec
@@ -219,13 +219,11 @@ def test_an_untrained_network_with_a_fake_curve_ending_at_its_success_is_refused
     folder = run_dir(runs)
     record = json.loads((folder / "result.json").read_text())
     protocol = load_protocol("mtrl-mt10")
-    stage = protocol.full.train
-    card = method_card_for(get_method("mtsac").card(), stage, Overrides(),
-                           protocol.stage_origin("full", "train"))
     tasks = tuple(record["env"]["tasks"])
-    untrained = build_agent(card, task_spec(tasks), torch.device("cpu"), 12345)
-    true = evaluate_agent(untrained, stage, record["env"]["id"], tasks, {}, 0, "sync",
-                          torch.device("cpu")).per_task()
+    plan = plan_budget(protocol, "full", get_method("mtsac").card()).train.for_seed(0).on_env(
+        "mtrl", record["env"]["id"], tasks)
+    untrained = build_agent(plan.card, task_spec(tasks), torch.device("cpu"), 12345)
+    true = evaluate_agent(untrained, plan, "sync", torch.device("cpu")).per_task()
     for path in [folder / "policy.pt", *(snapshot_file(folder, s) for s in SNAPSHOTS)]:
         save_checkpoint(path, {"policy": untrained.policy_state(), "eval": {}})
     climb = [0.5, 1.0, 1.0, 1.0]  # whole numbers of its 2 episodes per task

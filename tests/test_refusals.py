@@ -14,7 +14,7 @@ import textwrap
 
 import pytest
 
-from taco_bench.cards.overrides import Overrides, method_card_for
+from taco_bench.cards.plan import plan_budget
 from taco_bench.cards.protocols import load_protocol
 from taco_bench.cards.schema import CardError, to_plain
 from taco_bench.cards.tasksets import load_task_set
@@ -118,9 +118,8 @@ def _finished_source(folder):
     """A source folder that passes every check of its header and checkpoint (what a
     finished smoke source run of taco on MT10 leaves), without training one."""
     protocol = load_protocol("transfer-mt10")
-    stage = protocol.budget("smoke").source
-    card = method_card_for(get_method("taco").card(), stage, Overrides(),
-                           protocol.stage_origin("smoke", "source"))
+    source = plan_budget(protocol, "smoke", get_method("taco").card()).source
+    stage, card = source.stage, source.card
     source_set = load_task_set(protocol.transfers[0].source)
     folder.mkdir(parents=True)
     save_checkpoint(folder / "checkpoint.pt", {"finished": True})

@@ -436,11 +436,10 @@ def test_a_smoke_record_is_refused_in_one_line_for_its_budget(random_smoke, tmp_
     """A method that learns: its smoke record's card is the method card shrunk by the smoke
     budget's method_overrides, and submit said 'method.hash: differs from the installed
     method's card' (and asked for 9 more seeds): neither is the cause."""
-    from taco_bench.cards.overrides import Overrides, method_card_for
+    from taco_bench.cards.plan import plan_budget
 
-    card = load_protocol("mtrl-mt10")
-    smoke_card = method_card_for(get_method("mtsac").card(), card.smoke.train, Overrides(),
-                                 card.stage_origin("smoke", "train"))
+    smoke_card = plan_budget(load_protocol("mtrl-mt10"), "smoke", get_method("mtsac").card()
+                             ).train.card
     runs = tmp_path / "runs"
     shutil.copytree(random_smoke, runs)
     path = runs / "smoke" / "seed-0" / "result.json"

@@ -12,9 +12,9 @@ a command line's overrides are stated for one protocol, not for its twin.
 from __future__ import annotations
 
 from taco_bench.cards.methods import MethodCard
-from taco_bench.cards.overrides import Overrides, method_card_for
+from taco_bench.cards.overrides import Overrides
+from taco_bench.cards.plan import plan_budget
 from taco_bench.cards.protocols import ProtocolCard, load_protocol, protocol_names
-from taco_bench.cards.schema import to_plain
 
 
 def mtrl_twin(transfer: ProtocolCard, source_set: str, budget: str, method_card: MethodCard,
@@ -23,16 +23,11 @@ def mtrl_twin(transfer: ProtocolCard, source_set: str, budget: str, method_card:
     as ``transfer``'s source stage does, or None (none does, or overrides are given)."""
     if overrides or transfer.kind != "transfer":
         return None
-    stage = transfer.budget(budget).source
-    card = method_card_for(method_card, stage, overrides,
-                           transfer.stage_origin(budget, "source"))
+    source = plan_budget(transfer, budget, method_card).source
     for name in protocol_names():
         twin = load_protocol(name)
         if twin.kind != "mtrl" or twin.task_set != source_set:
             continue
-        twin_stage = twin.budget(budget).train
-        twin_card = method_card_for(method_card, twin_stage, overrides,
-                                    twin.stage_origin(budget, "train"))
-        if to_plain(twin_stage) == to_plain(stage) and twin_card.hash == card.hash:
+        if plan_budget(twin, budget, method_card).train.same_computation(source):
             return twin
     return None

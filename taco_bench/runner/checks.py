@@ -15,9 +15,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from taco_bench.cards.files import unknown_name_message
-from taco_bench.cards.methods import MethodCard
-from taco_bench.cards.overrides import SOURCE, Overrides, apply_to_budget, method_card_for
-from taco_bench.cards.protocols import BUDGETS, ProtocolCard, Stage
+from taco_bench.cards.overrides import SOURCE, Overrides
+from taco_bench.cards.plan import BudgetPlan, StagePlan, plan_budget
+from taco_bench.cards.protocols import BUDGETS, ProtocolCard
 from taco_bench.cards.schema import CardError
 from taco_bench.cards.tasksets import TaskSetCard, load_task_set
 from taco_bench.methods.registry import available_methods
@@ -57,9 +57,10 @@ def check_method_overrides(protocol: ProtocolCard) -> None:
                 if key not in known:
                     raise CardError(origin, f"method_overrides.{key}", unknown_name_message(
                         "method hyper-parameter", key, known))
-            for name, entry in entries.items():
-                if set(stage.method_overrides) & fields[name]:
-                    method_card_for(entry.card(), stage, Overrides(), origin)
+        for name, entry in entries.items():  # each method's stage cards validate
+            if any(set(stage.method_overrides) & fields[name]
+                   for stage in (budget.train, budget.source) if stage is not None):
+                plan_budget(protocol, budget_name, entry.card())
 
 
 def _check_out(run_dir: Path) -> None:
@@ -76,10 +77,11 @@ def _check_out(run_dir: Path) -> None:
             return
 
 
-def _check_batch(card: MethodCard, stage: Stage, overrides: Overrides, origin: str,
+def _check_batch(plan: StagePlan, overrides: Overrides,
                  task_sets: Sequence[TaskSetCard]) -> None:
     """A learning method's batch holds a sample of every task the stage trains on
     (the batch layout, runner/layout.py, gives each task a chunk of its own)."""
+    card = plan.card
     batch_size = getattr(card.config, "batch_size", None)
     if not isinstance(batch_size, int) or not task_sets:
         return
@@ -88,8 +90,8 @@ def _check_batch(card: MethodCard, stage: Stage, overrides: Overrides, origin: s
         return
     if "batch_size" in overrides.method:
         where = SOURCE
-    elif "batch_size" in stage.method_overrides:
-        where = origin
+    elif "batch_size" in plan.stage.method_overrides:
+        where = plan.origin
     else:
         where = card.source
     raise CardError(where, "batch_size",
@@ -120,36 +122,27 @@ def _check_source_best(folder: Path, source_set: TaskSetCard) -> None:
                           f"{source_set.name} ({', '.join(source_set.tasks)})")
 
 
-def check_requests(requests: Sequence[RunRequest], card: MethodCard,
-                   overrides: Overrides) -> None:
-    """Refuse, before anything is written, what would fail later."""
+def check_requests(requests: Sequence[RunRequest], plan: BudgetPlan) -> None:
+    """Refuse, before anything is written, what would fail later (``plan``: the
+    requests' budget, resolved; resolving it has checked its stage and method values)."""
     first = requests[0]
     protocol = first.protocol
-    check_method_overrides(protocol)
-    budget = apply_to_budget(protocol.budget(first.budget), overrides)
     learns = first.method.load().learns
-    for which, stage in (("train", budget.train), ("source", budget.source)):
-        if stage is not None:
-            origin = protocol.stage_origin(first.budget, which)
-            stage_card = method_card_for(card, stage, overrides, origin)
-            if not learns:
-                continue
-            if which == "source":  # trained only by methods that transfer from one
+    for stage in (plan.train, plan.source):
+        if stage is not None and learns:
+            if stage.which == "source":  # trained only by methods that transfer from one
                 sets = ([load_task_set(pair.source) for pair in protocol.transfers]
                         if first.method.load().needs_source else [])
             elif protocol.kind == "mtrl":
                 sets = [load_task_set(protocol.task_set)]
             else:
                 sets = []  # a transfer target trains on its one new task
-            _check_batch(stage_card, stage, overrides, origin, sets)
+            _check_batch(stage, plan.overrides, sets)
     for request in requests:
         check_seed(request.seed)
         _check_out(run_dir_for(request).resolve())
-    if first.source is not None and budget.source is not None:
-        source_card = method_card_for(card, budget.source, overrides,
-                                      protocol.stage_origin(first.budget, "source"))
+    if first.source is not None and plan.source is not None:
         for pair in protocol.transfers:
             source_set = load_task_set(pair.source)
-            check_source(Path(first.source), first.method.name, source_card, source_set,
-                         budget.source)
+            check_source(Path(first.source), first.method.name, plan.source, source_set)
             _check_source_best(Path(first.source), source_set)

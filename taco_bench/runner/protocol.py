@@ -20,13 +20,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from taco_bench.atomic import atomic_write_text
-from taco_bench.cards.overrides import (
-    apply_to_budget,
-    method_card_for,
-    parse_overrides,
-    target_stage_items,
-)
+from taco_bench.cards.overrides import parse_overrides, target_stage_items
+from taco_bench.cards.plan import BudgetPlan, plan_budget
 from taco_bench.cards.schema import to_plain
 from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
 from taco_bench.cards.twins import mtrl_twin
@@ -45,7 +43,7 @@ from taco_bench.results import (
     write_record,
 )
 from taco_bench.runner.agents import build_agent, task_spec
-from taco_bench.runner.checks import check_requests
+from taco_bench.runner.checks import check_method_overrides, check_requests
 from taco_bench.runner.request import (
     REQUEST_FILE,
     RunDirError,
@@ -58,13 +56,13 @@ from taco_bench.runner.request import (
     resolve_device,
     run_dir_for,
 )
-from taco_bench.cards.seeding import derive_seeds
 from taco_bench.runner.sources import SourcePolicy, source_dir, source_policies
 from taco_bench.runner.stages import Context, StageJob, evaluate_only, say, train
 from taco_bench.runner.train import CHECKPOINT
 from taco_bench.runner.transfer import run_transfer
 
-__all__ = ["RunRequest", "request_from_run_dir", "run_dir_for", "run_protocol", "run_protocols"]
+__all__ = ["RunRequest", "checked_plan", "request_from_run_dir", "run_dir_for", "run_protocol",
+           "run_protocols"]
 
 # The fields every record shares with its stages' headers, in the record's order.
 _COMMON_FIELDS = ("schema_version", "protocol", "budget", "seed", "overrides", "overridden",
@@ -75,24 +73,18 @@ def _run_mtrl(ctxs: Sequence[Context]) -> list[dict[str, Any]]:
     first = ctxs[0]
     protocol = first.request.protocol
     task_set = load_task_set(protocol.task_set)
-    stage = apply_to_budget(protocol.budget(first.request.budget), first.overrides).train
-    card = method_card_for(first.card, stage, first.overrides,
-                           protocol.stage_origin(first.request.budget, "train"))
+    env_id = task_set_id(task_set)
     spec = task_spec(task_set.tasks)
-    agents = [build_agent(card, spec, ctx.device,
-                          derive_seeds(ctx.request.seed, stage.num_envs).method)
-              for ctx in ctxs]
-    env_id, env_kwargs = task_set_id(task_set), {}
-    if agents[0].learns:
-        jobs = [StageJob(ctx, agent, card, ctx.run_dir,
-                         f"{ctx.request.method.name} {protocol.name} s{ctx.request.seed}")
-                for ctx, agent in zip(ctxs, agents)]
-        outcomes = train(jobs, stage, env_id, task_set.tasks, env_kwargs, "mtrl")
-        runs = [(outcome.evals, outcome.wall_time) for outcome in outcomes]
+    plans = [ctx.plan.train.for_seed(ctx.request.seed).on_env("mtrl", env_id, task_set.tasks)
+             for ctx in ctxs]
+    jobs = [StageJob(ctx, plan, build_agent(plan.card, spec, ctx.device, plan.seeds.method),
+                     ctx.run_dir, f"{ctx.request.method.name} {protocol.name} s{plan.seed}")
+            for ctx, plan in zip(ctxs, plans)]
+    if jobs[0].agent.learns:
+        runs = [(outcome.evals, outcome.wall_time) for outcome in train(jobs)]
     else:
-        runs = [(evaluate_only(ctx, agent, stage, env_id, task_set.tasks, env_kwargs, card,
-                               "mtrl", ctx.run_dir), 0.0)
-                for ctx, agent in zip(ctxs, agents)]
+        runs = [(evaluate_only(job), 0.0) for job in jobs]
+    stage, card = plans[0].stage, plans[0].card
     bodies = []
     for curve, wall in runs:
         final = curve[-1]
@@ -113,24 +105,19 @@ def _source_policies(ctxs: Sequence[Context]) -> list[dict[str, SourcePolicy]]:
     transfer from a source run only; the others start every target from scratch)."""
     if not ctxs[0].request.method.load().needs_source:
         return [{} for _ in ctxs]
-    first = ctxs[0]
-    protocol = first.request.protocol
-    stage = apply_to_budget(protocol.budget(first.request.budget), first.overrides).source
-    card = method_card_for(first.card, stage, first.overrides,
-                           protocol.stage_origin(first.request.budget, "source"))
+    protocol = ctxs[0].request.protocol
     sources: list[dict[str, SourcePolicy]] = [{} for _ in ctxs]
     for pair in protocol.transfers:
         if pair.source in sources[0]:
             continue
         source_set = load_task_set(pair.source)
-        policies = source_policies(ctxs, source_set, stage, card, protocol.transfer_mode,
-                                   _twin_runs(ctxs, source_set, stage, card))
+        policies = source_policies(ctxs, source_set, _twin_runs(ctxs, source_set))
         for mine, policy in zip(sources, policies):
             mine[pair.source] = policy
     return sources
 
 
-def _twin_runs(ctxs: Sequence[Context], source_set, stage, card) -> list[Path | None]:
+def _twin_runs(ctxs: Sequence[Context], source_set) -> list[Path | None]:
     """Each seed's finished run of the MTRL protocol whose stage is this source stage
     (``cards/twins.py``), run first where it is missing: the transfer's source run. None
     for a seed that has a source run of its own already (started before twins were one
@@ -138,7 +125,7 @@ def _twin_runs(ctxs: Sequence[Context], source_set, stage, card) -> list[Path | 
     seed when no MTRL protocol is this stage's twin or --source names the run."""
     first = ctxs[0]
     twin = mtrl_twin(first.request.protocol, source_set.name, first.request.budget,
-                     first.card, first.overrides)
+                     first.plan.method_card, first.plan.overrides)
     if twin is None or first.request.source is not None:
         return [None for _ in ctxs]
     folders: list[Path | None] = []
@@ -146,7 +133,7 @@ def _twin_runs(ctxs: Sequence[Context], source_set, stage, card) -> list[Path | 
     for ctx in ctxs:
         request = dataclasses.replace(ctx.request, protocol=twin, source=None, overrides=())
         folder = run_dir_for(request)
-        own = source_dir(ctx, source_set, stage, card) / CHECKPOINT
+        own = source_dir(ctx, source_set) / CHECKPOINT
         taken = (folder / REQUEST_FILE).exists() and not holds_request(folder, request)
         folders.append(None if own.exists() or taken else folder)
         if folders[-1] is not None and finished_record(request) is None:
@@ -220,20 +207,23 @@ def _claim_run_dir(request: RunRequest, resume: bool) -> tuple[dict[str, Any] | 
     return None, resume
 
 
-def _checked(requests: Sequence[RunRequest]):
-    """(method card, overrides, device) of a group of requests, after every check that
-    must pass before anything is written."""
+def checked_plan(requests: Sequence[RunRequest]) -> tuple[BudgetPlan, torch.device]:
+    """(budget plan, device) of a group of requests, after every check that must pass
+    before anything is written."""
     first = requests[0]
     overrides = parse_overrides(first.overrides, method_fields(first.method.load()))
     card = first.method.card()
     device = resolve_device(first.device)
-    check_requests(requests, card, overrides)
-    return card, overrides, device
+    check_method_overrides(first.protocol)  # the card's own keys, before this method's values
+    plan = plan_budget(first.protocol, first.budget, card, overrides)
+    check_requests(requests, plan)
+    return plan, device
 
 
-def _context(request: RunRequest, card, overrides, device, resuming: bool, restart: bool,
+def _context(request: RunRequest, plan: BudgetPlan, device, resuming: bool, restart: bool,
              stacked: int) -> Context:
-    ctx = Context(request, card, overrides, device, run_dir_for(request),
+    overrides = plan.overrides
+    ctx = Context(request, plan, device, run_dir_for(request),
                   compile=compile_mode(request, device), resuming=resuming, restart=restart)
     ctx.common = {
         "schema_version": SCHEMA_VERSION,
@@ -254,8 +244,8 @@ def train_sources(requests: Sequence[RunRequest], restart: bool = False) -> list
     """Train (or finish) the source runs that transfer ``requests`` (a group of seeds)
     start from, without the transfer itself: what a sweep runs first, once, for every
     protocol that shares them. Returns the source folders."""
-    card, overrides, device = _checked(requests)
-    ctxs = [_context(request, card, overrides, device, True, restart, len(requests))
+    plan, device = checked_plan(requests)
+    ctxs = [_context(request, plan, device, True, restart, len(requests))
             for request in requests]
     sources = _source_policies(ctxs)
     return [policy.info["dir"] for mine in sources for policy in mine.values()]
@@ -273,7 +263,7 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
     folder, files and record are those of a lone run of it, plus ``execution.stacked``."""
     resumes = [resume] * len(requests) if isinstance(resume, bool) else list(resume)
     first = requests[0]
-    card, overrides, device = _checked(requests)
+    plan, device = checked_plan(requests)
     records: list[dict[str, Any] | None] = [None] * len(requests)
     ctxs = []
     for i, (request, again) in enumerate(zip(requests, resumes)):
@@ -282,8 +272,7 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
             _report(finished, run_dir_for(request) / RESULT_FILE)
             records[i] = finished
             continue
-        ctxs.append((i, _context(request, card, overrides, device, again, restart,
-                                 len(requests))))
+        ctxs.append((i, _context(request, plan, device, again, restart, len(requests))))
     if ctxs:
         group = [ctx for _, ctx in ctxs]
         if first.protocol.kind == "mtrl":

@@ -17,8 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from taco_bench.cards.methods import MethodCard
-from taco_bench.cards.protocols import Stage
+from taco_bench.cards.plan import StagePlan
 from taco_bench.cards.schema import content_hash, to_plain
 from taco_bench.cards.tasksets import TaskSetCard
 from taco_bench.envs.registration import task_set_id
@@ -28,7 +27,6 @@ from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.checkpoint import load_checkpoint
 from taco_bench.runner.metrics_log import MetricsFileError, read_metrics
 from taco_bench.runner.request import REQUEST_FILE, RunDirError
-from taco_bench.cards.seeding import derive_seeds
 from taco_bench.runner.stages import Context, StageJob, say, train
 from taco_bench.runner.train import BEST, CHECKPOINT, METRICS
 
@@ -41,14 +39,15 @@ class SourcePolicy:
     info: dict[str, Any]  # dir, task set, tasks, best evaluation: the record's source_run
 
 
-def source_key(card: MethodCard, source_set: TaskSetCard, stage: Stage) -> str:
+def source_key(plan: StagePlan, source_set: TaskSetCard) -> str:
     """What tells source runs apart: the method card, the task set, the stage."""
-    return content_hash({"method": card.hash, "tasks": source_set.hash,
-                         "stage": to_plain(stage)}).split(":")[1][:12]
+    return content_hash({"method": plan.card.hash, "tasks": source_set.hash,
+                         "stage": to_plain(plan.stage)}).split(":")[1][:12]
 
 
-def source_dir(ctx: Context, source_set: TaskSetCard, stage: Stage, card: MethodCard) -> Path:
-    key = source_key(card, source_set, stage)
+def source_dir(ctx: Context, source_set: TaskSetCard) -> Path:
+    """Where a seed's source run on ``source_set`` lives under --out (by its key)."""
+    key = source_key(ctx.plan.source, source_set)
     return (Path(ctx.request.out) / "sources" / folder_name(ctx.request.method.name)
             / source_set.name / ctx.request.budget / f"seed-{ctx.request.seed}-{key}")
 
@@ -58,40 +57,44 @@ def _finished(folder: Path) -> bool:
         "finished", False)
 
 
-def source_policies(ctxs: Sequence[Context], source_set: TaskSetCard, stage: Stage,
-                    card: MethodCard, mode: str,
+def source_policies(ctxs: Sequence[Context], source_set: TaskSetCard,
                     twins: Sequence[Path | None] | None = None) -> list[SourcePolicy]:
-    """Each seed's best policy of the method's MTRL run on ``source_set`` under
-    ``stage``, trained (or finished) first where need be; ``--source`` names the run,
-    and ``twins[i]`` (a finished MTRL protocol run of this very stage) is seed i's."""
+    """Each seed's best policy of the method's MTRL run on ``source_set`` under the
+    protocol's source stage, trained (or finished) first where need be; ``--source``
+    names the run, and ``twins[i]`` (a finished MTRL protocol run of this very stage)
+    is seed i's."""
+    plan = ctxs[0].plan.source
     given = [ctx.request.source for ctx in ctxs]
     if given[0] is not None:
         twins = [Path(folder) for folder in given]
     twins = list(twins) if twins is not None else [None for _ in ctxs]
     method = ctxs[0].request.method.name
-    folders = [source_dir(ctx, source_set, stage, card) if twin is None else twin
+    folders = [source_dir(ctx, source_set) if twin is None else twin
                for ctx, twin in zip(ctxs, twins)]
     jobs = []
     for ctx, folder, twin in zip(ctxs, folders, twins):
         if twin is not None:
-            check_source(folder, method, card, source_set, stage)
+            check_source(folder, method, plan, source_set)
             continue
         if _finished(folder):
             continue
         verb = "resuming" if (folder / CHECKPOINT).exists() else "training it first"
         say(f"no finished source policy of {ctx.request.method.name} on {source_set.name} "
-            f"in {folder}: {verb} (MTRL, {stage.total_env_steps} env steps)")
-        seeds = derive_seeds(ctx.request.seed, stage.num_envs)
-        agent = build_agent(card, task_spec(source_set.tasks), ctx.device, seeds.method)
-        jobs.append(StageJob(ctx, agent, card, folder,
+            f"in {folder}: {verb} (MTRL, {plan.stage.total_env_steps} env steps)")
+        seeded = plan.for_seed(ctx.request.seed).on_env(
+            "source", task_set_id(source_set), source_set.tasks)
+        agent = build_agent(plan.card, task_spec(source_set.tasks), ctx.device,
+                            seeded.seeds.method)
+        jobs.append(StageJob(ctx, seeded, agent, folder,
                              f"source {source_set.name} s{ctx.request.seed}"))
     if jobs:
-        train(jobs, stage, task_set_id(source_set), source_set.tasks, {}, "source")
+        train(jobs)
+    mode = plan.protocol.transfer_mode
     return [_best_of(folder, source_set, mode) for folder in folders]
 
 
-def check_source(folder: Path, method: str, card: MethodCard, source_set: TaskSetCard,
-                 stage: Stage) -> dict[str, Any]:
+def check_source(folder: Path, method: str, plan: StagePlan,
+                 source_set: TaskSetCard) -> dict[str, Any]:
     """``--source RUN_DIR`` is what the transfer needs, checked like a record: a
     finished MTRL run of this method under this very card, on the pair's source set,
     with the protocol's source stage (the budget's, and no --set unless the transfer
@@ -115,9 +118,9 @@ def check_source(folder: Path, method: str, card: MethodCard, source_set: TaskSe
     ran = header.get("method", {})
     wanted = {
         "method": (ran.get("name"), method),
-        "method card": (ran.get("hash"), card.hash),
+        "method card": (ran.get("hash"), plan.card.hash),
         "tasks": (header.get("env", {}).get("id"), task_set_id(source_set)),
-        "stage": (header.get("stage"), to_plain(stage)),
+        "stage": (header.get("stage"), to_plain(plan.stage)),
     }
     for what, (got, need) in wanted.items():
         if got != need:

@@ -18,9 +18,7 @@ import gymnasium as gym
 import torch
 
 from taco_bench.atomic import remove_orphans
-from taco_bench.cards.methods import MethodCard
-from taco_bench.cards.overrides import Overrides
-from taco_bench.cards.protocols import Stage
+from taco_bench.cards.plan import BudgetPlan, StagePlan
 from taco_bench.cards.schema import content_hash, to_plain
 from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import make_vector_env
@@ -30,7 +28,6 @@ from taco_bench.runner.evaluation import EvalResult, evaluate, evaluation_goals
 from taco_bench.runner.metrics_log import MetricsLog, cover_problem
 from taco_bench.runner.policy import agent_policy
 from taco_bench.runner.request import RunDirError, RunRequest, stage_video_dir
-from taco_bench.cards.seeding import derive_seeds
 from taco_bench.runner.sinks import make_sinks
 from taco_bench.runner.stacked import StackedStages, reconcile_pending
 from taco_bench.runner.stopping import raise_if_requested
@@ -51,8 +48,7 @@ class Context:
     """What the stages of one run share."""
 
     request: RunRequest
-    card: MethodCard
-    overrides: Overrides
+    plan: BudgetPlan  # the budget's stages for this method and --set, resolved once
     device: torch.device
     run_dir: Path
     common: dict[str, Any] = field(default_factory=dict)  # fields of every header/record
@@ -61,25 +57,26 @@ class Context:
     resuming: bool = False  # --resume: a started stage must have a checkpoint...
     restart: bool = False  # ...unless --restart says to start it over
 
-    def header(self, stage: Stage, card: MethodCard, env_id: str, env_kwargs: dict,
-               role: str) -> dict[str, Any]:
+    def header(self, plan: StagePlan) -> dict[str, Any]:
+        """A stage's first metrics line: what it is, and what every stage of the run shares."""
+        card = plan.card
         header = {
-            **self.common, "role": role, "stage": to_plain(stage),
+            **self.common, "role": plan.role, "stage": to_plain(plan.stage),
             "method": {"name": card.name, "hash": card.hash, "card": card.as_dict(),
                        "distribution": self.request.method.distribution},
-            "env": {"id": env_id, "kwargs": env_kwargs},
+            "env": {"id": plan.env_id, "kwargs": dict(plan.env_kwargs)},
         }
         header["fingerprint"] = content_hash({k: header[k] for k in (
             "role", "stage", "method", "env", "protocol", "budget", "seed", "overrides")})
         return header
 
 
-def env_probs(agent: Method, env_kwargs: dict, num_env_tasks: int) -> list[float] | None:
+def env_probs(agent: Method, plan: StagePlan) -> list[float] | None:
     """The method's fixed P (over its tasks), restricted to the env's tasks."""
     probs = agent.initial_task_probs()
     if probs is None:
         return None
-    picked = [probs[i] for i in env_kwargs.get("task_indices", range(num_env_tasks))]
+    picked = [probs[i] for i in plan.env_kwargs.get("task_indices", range(len(plan.tasks)))]
     return picked if sum(picked) > 0 else None
 
 
@@ -101,32 +98,31 @@ class CompileWarning(UserWarning):
     """--compile was asked for a method that cannot compile its update."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class StageJob:
-    """One seed's share of a stage: its run, its agent and card, and its folder."""
+    """One seed's share of a stage: its plan (with the seed and the env), its agent,
+    its folder and its progress label."""
 
     ctx: Context
+    plan: StagePlan
     agent: Method
-    card: MethodCard
     stage_dir: Path
     label: str
 
 
-def train(jobs: Sequence[StageJob], stage: Stage, env_id: str, tasks: tuple[str, ...],
-          env_kwargs: dict, role: str, threshold: float | None = None,
-          stop_when_reached: bool = False) -> list[StageOutcome]:
+def train(jobs: Sequence[StageJob]) -> list[StageOutcome]:
     """Train one stage for each job's seed: a lone stage for one job, and for several
     (``--stack``) their stages in lockstep with one stacked update."""
     runs = []
     for index, job in enumerate(jobs):
-        ctx = job.ctx
+        ctx, plan = job.ctx, job.plan
         runs.append(StageRun(
-            agent=job.agent, env_id=env_id, tasks=tasks, stage=stage,
-            seeds=derive_seeds(ctx.request.seed, stage.num_envs), run_dir=job.stage_dir,
+            agent=job.agent, env_id=plan.env_id, tasks=plan.tasks, stage=plan.stage,
+            seeds=plan.seeds, run_dir=job.stage_dir,
             device=ctx.device, vector_mode=ctx.request.vector_mode,
-            header=ctx.header(stage, job.card, env_id, env_kwargs, role),
-            env_kwargs=env_kwargs, task_probs=env_probs(job.agent, env_kwargs, len(tasks)),
-            success_threshold=threshold, stop_when_reached=stop_when_reached,
+            header=ctx.header(plan), env_kwargs=dict(plan.env_kwargs),
+            task_probs=env_probs(job.agent, plan), success_threshold=plan.threshold,
+            stop_when_reached=plan.stop_when_reached,
             label=job.label, env_cores=stack_cores(len(jobs), index),
             log_sinks=ctx.request.log, video_dir=stage_video_dir(ctx.request, job.stage_dir)))
     with contextlib.ExitStack() as held:
@@ -199,41 +195,49 @@ def stage_lock(stage_dir: Path):
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def evaluate_agent(agent: Method, stage: Stage, env_id: str, tasks: tuple[str, ...],
-                   env_kwargs: dict, seed: int, vector_mode: str, device,
+def evaluate_agent(agent: Method, plan: StagePlan, vector_mode: str, device,
                    failed: Callable[[str], MethodFailed] | None = None,
                    before_wave: Callable[[], None] | None = None) -> EvalResult:
-    """One evaluation of ``agent`` as a stage of run seed ``seed`` makes it: the same
-    envs, goals and waves, deterministic actions (what --verify repeats). ``failed``:
-    the method's own failure (it raised, or acted NaN) is said as that error;
-    ``before_wave``: called before each wave of episodes (it may raise to stop)."""
-    seeds = derive_seeds(seed, stage.num_envs)
-    policy = agent_policy(agent, device, deterministic=True)
-    if failed is not None:
-        acting = policy
-
-        def policy(obs, task_ids):
-            return checked_actions(acting, obs, task_ids, "evaluation", failed)
-    envs = make_vector_env(env_id, stage.num_envs, mode=vector_mode,
+    """One evaluation of ``agent`` as the stage of ``plan`` (a seed's, on its env) makes
+    it: the same envs, goals and waves, deterministic actions (what --verify repeats).
+    ``failed``: the method's own failure (it raised, or acted NaN) is said as that
+    error; ``before_wave``: called before each wave of episodes (it may raise to stop)."""
+    stage, seeds = plan.stage, plan.seeds
+    policy = _evaluation_policy(agent, device, failed)
+    envs = make_vector_env(plan.env_id, stage.num_envs, mode=vector_mode,
                            episode_length=stage.episode_length, goal_seed=seeds.goal_seed,
-                           autoreset=gym.vector.AutoresetMode.DISABLED, **env_kwargs)
+                           autoreset=gym.vector.AutoresetMode.DISABLED, **plan.env_kwargs)
     try:
-        goals = evaluation_goals(len(tasks), stage.eval_episodes_per_task, seeds.eval_goals)
-        return evaluate(policy, envs, tasks, goals, before_wave)
+        return evaluate(policy, envs, plan.tasks, _evaluation_goals(plan), before_wave)
     finally:
         envs.close()
+
+
+def _evaluation_policy(agent: Method, device, failed: Callable[[str], MethodFailed] | None):
+    """The agent's deterministic actions, its failures said as ``failed`` (if given)."""
+    acting = agent_policy(agent, device, deterministic=True)
+    if failed is None:
+        return acting
+
+    def policy(obs, task_ids):
+        return checked_actions(acting, obs, task_ids, "evaluation", failed)
+    return policy
+
+
+def _evaluation_goals(plan: StagePlan):
+    return evaluation_goals(len(plan.tasks), plan.stage.eval_episodes_per_task,
+                            plan.seeds.eval_goals)
 
 
 STOPPED_EVALUATING = ("before its evaluation ended (a method that does not learn keeps no "
                       "checkpoint: it is evaluated again)")
 
 
-def evaluate_only(ctx: Context, agent: Method, stage: Stage, env_id: str,
-                  tasks: tuple[str, ...], env_kwargs: dict, card: MethodCard, role: str,
-                  stage_dir: Path) -> list[dict[str, Any]]:
+def evaluate_only(job: StageJob) -> list[dict[str, Any]]:
     """Methods that do not learn are scored once; their curve is flat by definition. The
     stage folder gets what a trained stage's has for the evidence: metrics.jsonl (its
     header and the one evaluation) and policy.pt."""
+    ctx, agent, stage_dir = job.ctx, job.agent, job.stage_dir
     policy = agent.policy_state()  # before the evaluation: what it evaluates with
 
     def failed(what: str) -> MethodFailed:
@@ -241,8 +245,7 @@ def evaluate_only(ctx: Context, agent: Method, stage: Stage, env_id: str,
                             f"{what}")
     # A stop asked (Ctrl-C, SIGTERM) ends the evaluation at its next wave: it keeps
     # nothing (no checkpoint: the stage is evaluated afresh each time it is asked for).
-    result = evaluate_agent(agent, stage, env_id, tasks, env_kwargs, ctx.request.seed,
-                            ctx.request.vector_mode, ctx.device, failed,
+    result = evaluate_agent(agent, job.plan, ctx.request.vector_mode, ctx.device, failed,
                             lambda: raise_if_requested(STOPPED_EVALUATING))
     point = {"env_steps": 0, "updates": 0, "success": result.per_task(),
              "mean_success": result.mean_success,
@@ -253,7 +256,7 @@ def evaluate_only(ctx: Context, agent: Method, stage: Stage, env_id: str,
     log = MetricsLog(stage_dir / METRICS, make_sinks(ctx.request.log, stage_dir))
     try:
         log.truncate(0)
-        log.write("header", **ctx.header(stage, card, env_id, env_kwargs, role))
+        log.write("header", **ctx.header(job.plan))
         log.write("eval", wall_time=0.0, **point)
     finally:
         log.close()
@@ -263,25 +266,20 @@ def evaluate_only(ctx: Context, agent: Method, stage: Stage, env_id: str,
         # From the state it evaluated with: a policy that draws (random) acts again
         # as it did in the evaluation
         agent.load_policy_state(policy)
-        _record_videos(agent, stage, env_id, tasks, env_kwargs, ctx, failed, video_dir,
-                       result, stage_dir)
+        _record_videos(job, failed, video_dir, result)
     return [point]
 
 
-def _record_videos(agent: Method, stage: Stage, env_id: str, tasks: tuple[str, ...],
-                   env_kwargs: dict, ctx: Context, failed: Callable[[str], MethodFailed],
-                   video_dir: Path, result: EvalResult, stage_dir: Path) -> None:
+def _record_videos(job: StageJob, failed: Callable[[str], MethodFailed], video_dir: Path,
+                   result: EvalResult) -> None:
     """--video of a stage evaluated without training: its evaluation's first episodes."""
     from taco_bench.runner.video import record_stage_videos
 
-    seeds = derive_seeds(ctx.request.seed, stage.num_envs)
-    acting = agent_policy(agent, ctx.device, deterministic=True)
-
-    def policy(obs, task_ids):
-        return checked_actions(acting, obs, task_ids, "evaluation", failed)
-    goals = evaluation_goals(len(tasks), stage.eval_episodes_per_task, seeds.eval_goals)
-    record_stage_videos(policy, env_id, stage, env_kwargs, tasks, goals, seeds.goal_seed,
-                        video_dir, result, str(stage_dir))
+    plan = job.plan
+    policy = _evaluation_policy(job.agent, job.ctx.device, failed)
+    record_stage_videos(policy, plan.env_id, plan.stage, dict(plan.env_kwargs), plan.tasks,
+                        _evaluation_goals(plan), plan.seeds.goal_seed, video_dir, result,
+                        str(job.stage_dir))
 
 
 def index_kwargs(tasks: tuple[str, ...], indices: list[int], num_tasks: int) -> dict:

@@ -13,26 +13,38 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from taco_bench.cards.methods import MethodCard
-from taco_bench.cards.overrides import apply_to_budget, method_card_for
-from taco_bench.cards.protocols import Stage
+from taco_bench.cards.plan import StagePlan
 from taco_bench.cards.schema import to_plain
 from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
 from taco_bench.envs.registration import single_task_id
 from taco_bench.methods.base import Method
 from taco_bench.metrics import seed_transfer_costs
 from taco_bench.runner.agents import build_agent, task_spec
-from taco_bench.cards.seeding import derive_seeds
 from taco_bench.runner.sources import SourcePolicy
 from taco_bench.runner.stages import Context, StageJob, evaluate_only, index_kwargs, say, train
 
 
-def _target_agent(ctx: Context, card: MethodCard, task: str, source: SourcePolicy | None,
-                  seed: int) -> Method:
+def _target_agent(ctx: Context, plan: StagePlan, task: str,
+                  source: SourcePolicy | None) -> Method:
     if source is None:
-        return build_agent(card, task_spec((task,)), ctx.device, seed)
+        return build_agent(plan.card, task_spec((task,)), ctx.device, plan.seeds.method)
     spec = source.source.spec.with_task(task, task_descriptions_card().descriptions[task])
-    return build_agent(card, spec, ctx.device, seed, source=source.source)
+    return build_agent(plan.card, spec, ctx.device, plan.seeds.method, source=source.source)
+
+
+def _target_jobs(ctxs: Sequence[Context], pair_sources: Sequence[SourcePolicy | None],
+                 pair_source: str, task: str) -> list[StageJob]:
+    """Each seed's stage on one target: its agent (from its source policy, if any) and
+    the env that reports the target as the agent's task index."""
+    jobs = []
+    for ctx, source in zip(ctxs, pair_sources):
+        plan = ctx.plan.train.for_seed(ctx.request.seed)
+        agent = _target_agent(ctx, plan, task, source)
+        kwargs = index_kwargs((task,), [agent.spec.task_names.index(task)],
+                              agent.spec.num_tasks)
+        jobs.append(StageJob(ctx, plan.on_env("target", single_task_id(task), (task,), kwargs),
+                             agent, ctx.run_dir / task, f"{pair_source}->{task} s{plan.seed}"))
+    return jobs
 
 
 def run_transfer(ctxs: Sequence[Context], sources: Sequence[Mapping[str, SourcePolicy]],
@@ -42,65 +54,49 @@ def run_transfer(ctxs: Sequence[Context], sources: Sequence[Mapping[str, SourceP
     i's source policy by source set (empty for methods that start from scratch);
     ``scratch_targets[i]``: SAC-scratch's targets by task (None for SAC-scratch)."""
     first = ctxs[0]
-    protocol = first.request.protocol
-    budget = apply_to_budget(protocol.budget(first.request.budget), first.overrides)
-    stage = budget.train
-    card = method_card_for(first.card, stage, first.overrides,
-                           protocol.stage_origin(first.request.budget, "train"))
-    finetune = protocol.transfer_mode == "finetune"
+    protocol, plan = first.request.protocol, first.plan
     targets: list[list[dict[str, Any]]] = [[] for _ in ctxs]
     walls = [0.0 for _ in ctxs]
     for pair in protocol.transfers:
         every = load_task_set(pair.targets).tasks
-        if len(every) > len(every[: budget.max_targets]):  # said: the record has fewer
-            say(f"{protocol.name} {first.request.budget} budget: {budget.max_targets} of "
+        if len(every) > len(every[: plan.max_targets]):  # said: the record has fewer
+            say(f"{protocol.name} {first.request.budget} budget: {plan.max_targets} of "
                 f"the {len(every)} targets of {pair.source} -> {pair.targets} "
-                f"(max_targets = {budget.max_targets}; the full budget runs all)")
-        for task in every[: budget.max_targets]:
+                f"(max_targets = {plan.max_targets}; the full budget runs all)")
+        for task in every[: plan.max_targets]:
             pair_sources = [mine.get(pair.source) for mine in sources]
-            agents = [_target_agent(ctx, card, task, source,
-                                    derive_seeds(ctx.request.seed, stage.num_envs).method)
-                      for ctx, source in zip(ctxs, pair_sources)]
-            index = agents[0].spec.task_names.index(task)
-            env_id = single_task_id(task)
-            env_kwargs = index_kwargs((task,), [index], agents[0].spec.num_tasks)
-            if agents[0].learns:
-                jobs = [StageJob(ctx, agent, card, ctx.run_dir / task,
-                                 f"{pair.source}->{task} s{ctx.request.seed}")
-                        for ctx, agent in zip(ctxs, agents)]
-                outcomes = train(jobs, stage, env_id, (task,), env_kwargs, "target",
-                                 threshold=protocol.success_threshold,
-                                 stop_when_reached=finetune)
+            jobs = _target_jobs(ctxs, pair_sources, pair.source, task)
+            if jobs[0].agent.learns:
+                outcomes = train(jobs)
                 curves = [outcome.evals for outcome in outcomes]
                 reached = [outcome.reached_at for outcome in outcomes]
                 walls = [wall + outcome.wall_time for wall, outcome in zip(walls, outcomes)]
             else:
-                curves = [evaluate_only(ctx, agent, stage, env_id, (task,), env_kwargs, card,
-                                        "target", ctx.run_dir / task)
-                          for ctx, agent in zip(ctxs, agents)]
+                curves = [evaluate_only(job) for job in jobs]
                 reached = [0 if curve[-1]["mean_success"] >= protocol.success_threshold
                            else None for curve in curves]
             for i, (curve, reached_at) in enumerate(zip(curves, reached)):
                 targets[i].append(_target_record(
-                    task, pair.source, curve, reached_at, stage, env_id, env_kwargs,
-                    pair_sources[i], scratch_targets[i]))
-    return [{"kind": "transfer", "stage": to_plain(stage), "source_stage": (
-        None if budget.source is None else to_plain(budget.source)),
-        "method_card": card.as_dict(), "method_hash": card.hash,
+                    jobs[i].plan, pair.source, curve, reached_at, pair_sources[i],
+                    scratch_targets[i]))
+    return [{"kind": "transfer", "stage": to_plain(plan.train.stage), "source_stage": (
+        None if plan.source is None else to_plain(plan.source.stage)),
+        "method_card": plan.train.card.as_dict(), "method_hash": plan.train.card.hash,
         "transfer_mode": protocol.transfer_mode,
         "success_threshold": protocol.success_threshold, "targets": seed_targets,
         "wall_time": wall} for seed_targets, wall in zip(targets, walls)]
 
 
-def _target_record(task: str, source_set: str, curve: list[dict[str, Any]],
-                   reached_at: int | None, stage: Stage, env_id: str, env_kwargs: dict,
-                   source: SourcePolicy | None,
+def _target_record(plan: StagePlan, source_set: str, curve: list[dict[str, Any]],
+                   reached_at: int | None, source: SourcePolicy | None,
                    scratch: Mapping[str, dict[str, Any]] | None) -> dict[str, Any]:
+    task, stage = plan.tasks[0], plan.stage
     target = {
         "task": task, "source": source_set, "reached": reached_at is not None,
         "n": reached_at, "step_cap": stage.total_env_steps,
         "final_success": curve[-1]["mean_success"],
-        "env": {"id": env_id, "kwargs": env_kwargs, "episode_length": stage.episode_length},
+        "env": {"id": plan.env_id, "kwargs": dict(plan.env_kwargs),
+                "episode_length": stage.episode_length},
         "curve": [{"env_steps": p["env_steps"], "success": p["success"]} for p in curve],
         "source_run": None if source is None else source.info,
     }

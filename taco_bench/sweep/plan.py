@@ -169,14 +169,12 @@ def build_plan(spec: SweepSpec) -> list[Node]:
 def _source_keys(spec: SweepSpec, entry, protocol: ProtocolCard) -> list[tuple[str, str]]:
     """(source set, key) of each source run a transfer needs: two protocols whose
     source runs have one key share them (the runner's own keying)."""
-    from taco_bench.cards.overrides import method_card_for
+    from taco_bench.cards.plan import plan_budget
     from taco_bench.cards.tasksets import load_task_set
     from taco_bench.runner.sources import source_key
 
-    stage = protocol.budget(spec.budget).source
-    card = method_card_for(entry.card(), stage, Overrides(),
-                           protocol.stage_origin(spec.budget, "source"))
-    return [(name, source_key(card, load_task_set(name), stage))
+    source = plan_budget(protocol, spec.budget, entry.card()).source
+    return [(name, source_key(source, load_task_set(name)))
             for name in sorted({pair.source for pair in protocol.transfers})]
 
 

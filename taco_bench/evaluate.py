@@ -20,71 +20,28 @@ from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.protocols import (
     BUDGETS,
     FULL_BUDGET,
-    ProtocolCard,
     load_protocol,
     protocol_aliases,
     protocol_names,
 )
 from taco_bench.cards.schema import CardError
-from taco_bench.methods.registry import available_methods, get_method
+from taco_bench.cli import (
+    EXIT_INTERRUPTED,
+    EXIT_METHOD,
+    EXIT_OS,
+    EXIT_RUN,
+    EXIT_USAGE,
+    OneLineParser,
+    one_line,
+    parse_seeds,
+    parse_sinks,
+    parse_video,
+)
+from taco_bench.methods.registry import available_methods, check_fit, get_method
 from taco_bench.runner.checkpoint import CheckpointError
-from taco_bench.runner.checks import SeedError, check_seed
 from taco_bench.runner.request import COMPILE_MODES, DeviceError, RunDirError
-from taco_bench.runner.sinks import SinkError, check_sinks
+from taco_bench.runner.sinks import SinkError
 from taco_bench.runner.video import VideoError
-
-EXIT_USAGE = 2  # the command line named something that does not exist
-EXIT_RUN = 3  # a run folder or checkpoint is not in a state to continue
-EXIT_OS = 1  # the operating system refused a read or write (permission, disk full, ...)
-EXIT_METHOD = 4  # the method failed: its update or act raised, or it acted with NaN or Inf
-EXIT_INTERRUPTED = 130  # 128 + SIGINT
-
-
-MAX_SEEDS = 10_000  # seeds one command may name (each is a run): a range is checked
-# against it before it is expanded, so 0-4294967295 is refused, not a MemoryError
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse, with a bad command line refused in one line, ``error: ...`` and exit
-    status 2, instead of the usage and then the error."""
-
-    def error(self, message: str):  # type: ignore[override]
-        self.exit(EXIT_USAGE, f"error: {message} (see {self.prog} --help)\n")
-
-
-def one_line(err: object) -> str:
-    """An error's message on one line (a refusal is one line, whatever raised it)."""
-    return "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
-
-
-def parse_seeds(text: str) -> list[int]:
-    """'0,1,2' or '0-4' (inclusive) -> a list of seeds."""
-    seeds: list[int] = []
-    try:
-        for part in text.split(","):
-            part = part.strip()
-            if "-" in part[1:]:
-                first_text, last_text = part.split("-", 1)
-                first, last = int(first_text), int(last_text)
-            else:
-                first = last = int(part)
-            check_seed(first)
-            check_seed(last)
-            if last < first:
-                raise argparse.ArgumentTypeError(
-                    f"seed range {part} runs downwards: write it {last}-{first}")
-            if len(seeds) + last - first + 1 > MAX_SEEDS:
-                raise argparse.ArgumentTypeError(
-                    f"seeds {text} name more than {MAX_SEEDS} seeds, and each seed is a run: "
-                    f"name at most {MAX_SEEDS} (e.g. 0-{MAX_SEEDS - 1}) in one command")
-            seeds.extend(range(first, last + 1))
-    except SeedError as err:  # a ValueError too: before the next clause
-        raise argparse.ArgumentTypeError(str(err)) from None
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seeds look like 0,1,2 or 0-4, got {text!r}") from None
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f"seeds must be distinct and >= 0, got {text!r}")
-    return seeds
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -146,25 +103,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def parse_video(value: str | None) -> Path | None:
-    """``--video DIR`` as an absolute folder (a resume from elsewhere writes to the same
-    place), once its writer and offscreen rendering are known to work here."""
-    if value is None:
-        return None
-    from taco_bench.runner.video import check_video
-
-    check_video()
-    return Path(value).expanduser().resolve()
-
-
-def parse_sinks(values: list[str]) -> tuple[str, ...]:
-    """``--log tensorboard --log wandb`` or ``--log tensorboard,wandb``: the sinks, each once."""
-    names = [name.strip() for value in values for name in value.split(",") if name.strip()]
-    sinks = tuple(dict.fromkeys(names))
-    check_sinks(sinks)
-    return sinks
-
-
 def print_listing() -> None:
     print("methods:")
     for name, entry in sorted(available_methods().items()):
@@ -180,18 +118,6 @@ def print_listing() -> None:
         card = load_protocol(name)
         also = f" (alias: {', '.join(aliases[name])})" if name in aliases else ""
         print(f"  {name:<18} {card.kind:<9} {card.description}{also}")
-
-
-def check_fit(method_cls: type, protocol: ProtocolCard) -> str | None:
-    """Why the method cannot run this protocol, or None if it can."""
-    if protocol.kind not in method_cls.protocol_kinds:
-        return (f"method '{method_cls.name}' runs {'/'.join(sorted(method_cls.protocol_kinds))} "
-                f"protocols, and '{protocol.name}' is a {protocol.kind} protocol")
-    modes = method_cls.transfer_modes
-    if protocol.kind == "transfer" and protocol.transfer_mode not in modes:
-        return (f"method '{method_cls.name}' has no '{protocol.transfer_mode}' transfer "
-                f"(it supports: {', '.join(sorted(modes))})")
-    return None
 
 
 def _run(job, run_dir: Path) -> int:

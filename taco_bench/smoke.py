@@ -46,9 +46,8 @@ from pathlib import Path
 from taco_bench.cards.protocols import SMOKE_BUDGET, ProtocolCard, load_protocol, protocol_names
 from taco_bench.cards.schema import to_plain
 from taco_bench.envs.cores import usable_core_count
-from taco_bench.evaluate import check_fit
 from taco_bench.evaluate import main as evaluate_main
-from taco_bench.methods.registry import available_methods
+from taco_bench.methods.registry import available_methods, check_fit
 
 REPRESENTATIVES = ("mtsac", "mhsac", "taco")  # the baselines and the paper's method
 DUPLICATE_RUNNER = "taco"

@@ -7,7 +7,8 @@ import sys
 
 import pytest
 
-from taco_bench.evaluate import main, parse_seeds
+from taco_bench.cli import parse_seeds
+from taco_bench.evaluate import main
 
 
 def test_list_shows_methods_and_protocols(capsys):

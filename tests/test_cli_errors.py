@@ -26,7 +26,7 @@ import pytest
 import torch
 
 from taco_bench import leaderboard
-from taco_bench.evaluate import EXIT_METHOD, EXIT_OS
+from taco_bench.cli import EXIT_METHOD, EXIT_OS
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.export import main as export_main
 from taco_bench.plot import main as plot_main

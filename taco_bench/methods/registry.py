@@ -23,6 +23,7 @@ from importlib.metadata import entry_points
 
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.methods import MethodCard, load_method_card, plugin_card
+from taco_bench.cards.protocols import ProtocolCard
 from taco_bench.methods.base import CONTRACT, Method, contract_problems
 
 ENTRY_POINT_GROUP = "taco_bench.methods"
@@ -230,3 +231,15 @@ def get_method(name: str) -> MethodEntry:
     if name not in methods:
         raise UnknownNameError("method", name, sorted(methods))
     return methods[name]
+
+
+def check_fit(method_cls: type, protocol: ProtocolCard) -> str | None:
+    """Why the method cannot run this protocol, or None if it can."""
+    if protocol.kind not in method_cls.protocol_kinds:
+        return (f"method '{method_cls.name}' runs {'/'.join(sorted(method_cls.protocol_kinds))} "
+                f"protocols, and '{protocol.name}' is a {protocol.kind} protocol")
+    modes = method_cls.transfer_modes
+    if protocol.kind == "transfer" and protocol.transfer_mode not in modes:
+        return (f"method '{method_cls.name}' has no '{protocol.transfer_mode}' transfer "
+                f"(it supports: {', '.join(sorted(modes))})")
+    return None

@@ -35,7 +35,7 @@ from taco_bench.atomic import atomic_write_text
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.protocols import BUDGETS, FULL_BUDGET, load_protocol
 from taco_bench.cards.schema import CardError
-from taco_bench.evaluate import (
+from taco_bench.cli import (
     EXIT_INTERRUPTED,
     EXIT_OS,
     EXIT_RUN,

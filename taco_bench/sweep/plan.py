@@ -109,7 +109,7 @@ def _seeds_label(seeds: tuple[int, ...]) -> str:
 def misfits(spec: SweepSpec) -> list[str]:
     """The grid's (method, protocol) cells the method cannot run, said why: a grid of
     methods x protocols usually has some (mtsac has no transfer); they are left out."""
-    from taco_bench.evaluate import check_fit
+    from taco_bench.methods.registry import check_fit
 
     found = []
     for protocol_name in spec.protocols:
@@ -124,7 +124,7 @@ def misfits(spec: SweepSpec) -> list[str]:
 def build_plan(spec: SweepSpec) -> list[Node]:
     """Every node of the grid, each once, in an order where a node follows its needs;
     the cells a method cannot run (:func:`misfits`) are left out."""
-    from taco_bench.evaluate import check_fit
+    from taco_bench.methods.registry import check_fit
 
     nodes: dict[str, Node] = {}
 

@@ -8,13 +8,13 @@ import pytest
 import torch
 
 from taco_bench.cards.protocols import Stage
+from taco_bench.cards.seeding import derive_seeds
 from taco_bench.envs.registration import single_task_id
 from taco_bench.methods.registry import get_method
 from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.metrics_log import read_metrics
 from taco_bench.runner.scalars import line_scalars
-from taco_bench.cards.seeding import derive_seeds
-from taco_bench.runner.train import StageLoop, StageRun
+from taco_bench.runner.train import StageLoop, StageRun, train_loop
 from taco_bench.runner.window import TrainWindow
 
 
@@ -75,7 +75,7 @@ def test_train_lines_hold_the_returns_of_the_episodes_since_the_last(tmp_path):
                                  stage=stage, seeds=seeds, run_dir=tmp_path,
                                  device=torch.device("cpu"), vector_mode="sync",
                                  header={"test": "train lines"}))
-    loop.run_stage(resume=False)
+    train_loop(loop)
     lines = [line for line in read_metrics(tmp_path / "metrics.jsonl") if line["kind"] == "train"]
     assert [line["env_steps"] for line in lines] == [40, 80, 100]  # and the stage's end
     # Each episode's return from the rewards as the envs gave them, by the line it ends in

@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from taco_bench.cards.protocols import Stage
+from taco_bench.cards.seeding import derive_seeds
 from taco_bench.envs.registration import single_task_id
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.methods.random_agent import RandomConfig, RandomMethod
 from taco_bench.runner.agents import task_spec
-from taco_bench.cards.seeding import derive_seeds
 from taco_bench.runner.train import StageRun, train_stage
 from taco_bench.runner.video import (
     VideoError,

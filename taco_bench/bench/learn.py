@@ -20,10 +20,10 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
     import torch
 
     from taco_bench.cards.protocols import Stage
+    from taco_bench.cards.seeding import derive_seeds
     from taco_bench.envs.registration import single_task_id
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.agents import build_agent, task_spec
-    from taco_bench.cards.seeding import derive_seeds
     from taco_bench.runner.train import StageRun, train_stage
 
     shapes = {} if hidden_sizes is None else {"hidden_sizes": hidden_sizes}  # else the card's
@@ -54,10 +54,10 @@ def _mtrl_agent(method: str, task_set: str, seed: int, stage, overrides=None):
     import torch
 
     from taco_bench.cards.overrides import Overrides, method_card_for
+    from taco_bench.cards.seeding import derive_seeds
     from taco_bench.cards.tasksets import load_task_set
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.agents import build_agent, task_spec
-    from taco_bench.cards.seeding import derive_seeds
 
     tasks = load_task_set(task_set)
     card = method_card_for(get_method(method).card(), stage, overrides or Overrides())
@@ -93,7 +93,7 @@ def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_inter
 
     from taco_bench.cards.protocols import load_protocol
     from taco_bench.envs.registration import task_set_id
-    from taco_bench.runner.train import CHECKPOINT, StageRun, train_stage
+    from taco_bench.runner.train import CHECKPOINT, BenchOptions, StageRun, train_stage
 
     template = load_protocol("mtrl-mt10").full.train
     stage = dataclasses.replace(template, total_env_steps=env_steps, eval_interval=eval_interval,
@@ -106,9 +106,10 @@ def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_inter
                    device=torch.device("cpu"), vector_mode="async",
                    header={"bench": "learn-mtrl", "method": method, "seed": seed,
                            "set": list(settings)},
-                   task_probs=probs, label=f"{method} {task_set} s{seed}",
-                   continue_finished=True)  # --steps past a finished run's end: train on
-    outcome = train_stage(run, resume=(run.run_dir / CHECKPOINT).exists())
+                   task_probs=probs, label=f"{method} {task_set} s{seed}")
+    outcome = train_stage(run, resume=(run.run_dir / CHECKPOINT).exists(),
+                          # --steps past a finished run's end: train on
+                          options=BenchOptions(continue_finished=True))
     return {"method": method, "task_set": task_set, "seed": seed,
             "curve": [(e["env_steps"], e["success"]) for e in outcome.evals],
             "wall_time_s": outcome.wall_time}

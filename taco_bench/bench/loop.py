@@ -32,11 +32,11 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str,
     import torch
 
     from taco_bench.cards.protocols import Stage
+    from taco_bench.cards.seeding import derive_seeds
     from taco_bench.cards.tasksets import load_task_set
     from taco_bench.envs.registration import task_set_id
     from taco_bench.methods.registry import get_method
-    from taco_bench.cards.seeding import derive_seeds
-    from taco_bench.runner.train import StageLoop, StageRun
+    from taco_bench.runner.train import BenchOptions, StageRun, train_stage
 
     task_set = load_task_set("mt10")
     tasks = task_set.tasks
@@ -55,14 +55,13 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str,
     run_dir = Path(tempfile.mkdtemp(dir=out))
     run = StageRun(agent=agent, env_id=task_set_id(task_set), tasks=tasks,
                    stage=stage, seeds=seeds, run_dir=run_dir, device=device,
-                   vector_mode="async", header={"bench": "loop"}, label=f"{method} loop",
-                   prebuild_envs=size.prebuild,  # as the raw env it is held against
-                   collect_only=not updates)
-    loop = StageLoop(run)
-    loop.run_stage(resume=False)
-    timers = dict(loop.timers)
+                   vector_mode="async", header={"bench": "loop"}, label=f"{method} loop")
+    options = BenchOptions(prebuild_envs=size.prebuild,  # as the raw env it is held against
+                           collect_only=not updates)
+    outcome = train_stage(run, options=options)
+    timers = dict(outcome.seconds)
     timers["loop"] = sum(v for k, v in timers.items() if k not in ("eval", "checkpoint"))
-    return {"env_steps": total, "updates": loop.agent.updates, **timers}
+    return {"env_steps": total, "updates": outcome.updates, **timers}
 
 
 def _raw_rate(vector_steps: int, prebuild: bool = True) -> float:

@@ -1,9 +1,16 @@
-"""The training loop of one stage: collect, update, evaluate, checkpoint.
+"""The training loop of a stage: collect, update, evaluate, checkpoint.
 
 Per vector step: the policy picks actions (the exploration policy first), the envs
-start stepping, the agent takes its gradient step(s) meanwhile on what the buffer
+start stepping, the learner takes its gradient step(s) meanwhile on what the buffer
 already holds, and the step's transitions are added. Sync and async envs follow
 this same order, so they give the same numbers.
+
+A :class:`StageLoop` is one seed's stage and its state (envs, replay, RNG streams,
+evaluations, metrics, checkpoints); :func:`train_loops` runs the phases of one or
+several loops in lockstep, with one learner for their updates. A lone run is a
+stack of one: its learner is the agent's own update (:class:`AgentLearner`, bit for
+bit what a lone run always did); a stack's is the method's stacked update
+(:mod:`taco_bench.runner.stacked`).
 
 Checkpoints fall on episode boundaries (all sub-envs truncate together), where an
 env is fully described by its next episode's (task, goal) and its RNG: a resumed
@@ -17,21 +24,23 @@ The loop talks to the agent only through the method contract
 from __future__ import annotations
 
 import contextlib
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
 import torch
 
 from taco_bench.cards.protocols import Stage
+from taco_bench.cards.seeding import RunSeeds
 from taco_bench.envs import episodes
 from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import VectorMode, make_vector_env
-from taco_bench.methods.base import Method
+from taco_bench.methods.base import Batch, Method
 from taco_bench.results import snapshot_file, snapshot_steps
 from taco_bench.runner import stopping
 from taco_bench.runner.allocator import keep_freed_memory
@@ -43,7 +52,6 @@ from taco_bench.runner.policy import UniformExplorer, agent_policy
 from taco_bench.runner.progress import Progress
 from taco_bench.runner.replay import ReplayBuffer
 from taco_bench.runner.request import RunDirError
-from taco_bench.cards.seeding import RunSeeds
 from taco_bench.runner.sinks import make_sinks
 from taco_bench.runner.window import TrainWindow
 
@@ -102,16 +110,22 @@ class StageRun:
     label: str = ""
     log_sinks: tuple[str, ...] = ()  # --log: TensorBoard / W&B beside metrics.jsonl
     video_dir: Path | None = None  # --video: each task's MP4 at the final evaluation
-    # Options for the benches (protocol runs leave them as they are):
+    # The cores of the env workers (one each); None: a lone run's share of the machine,
+    # every usable core but the learner's (envs/cores.py)
+    env_cores: Sequence[int] | None = None
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    """Knobs only the benches (:mod:`taco_bench.bench`) turn; protocol runs never pass
+    them, so they train with the defaults."""
+
     prebuild_envs: bool | None = None  # build every task env up front (None: if long)
     # Resumed, a finished run with fewer steps than this stage's trains on (the bench's
     # longer continuations). Off for protocol runs: a transfer stage that stopped at
     # its threshold is finished short of its budget and must stay finished.
     continue_finished: bool = False
     collect_only: bool = False  # act, step and store, never update (the collect bench)
-    # The cores of the env workers (one each); None: a lone run's share of the machine,
-    # every usable core but the learner's (envs/cores.py)
-    env_cores: Sequence[int] | None = None
 
 
 @dataclass
@@ -123,6 +137,7 @@ class StageOutcome:
     env_steps: int
     updates: int
     wall_time: float
+    seconds: dict[str, float] = field(default_factory=dict)  # this session's, per part
 
 
 def save_policy(stage_dir: Path, agent: Method, final_eval: dict[str, Any]) -> None:
@@ -150,11 +165,32 @@ def still_finished(state: dict[str, Any], total_vector_steps: int,
     return bool(state["finished"]) and not (continue_finished and shorter)
 
 
-class StageLoop:
-    """One stage's loop and its state; ``run_stage()`` trains it to the end."""
+class StageProgress(Protocol):
+    """What a loop reports its progress to: its own bar, or its share of a stack's."""
 
-    def __init__(self, run: StageRun):
+    def resume_at(self, env_steps: int) -> None: ...
+    def advance(self, env_steps: int, updates: int) -> None: ...
+    def update_success(self, success: float) -> None: ...
+    def close(self) -> None: ...
+
+
+class StageLoop:
+    """One seed's stage and its state, in phases that :func:`train_loops` runs.
+
+    ``checkpoint_name``: the file its checkpoints are written to (a stack writes each
+    round aside, and :meth:`commit` puts it in place once the round is whole);
+    ``progress``: makes its progress bar, when the loop opens (None: a bar of its own);
+    ``options``: the benches' knobs (protocol runs leave them as they are).
+    """
+
+    def __init__(self, run: StageRun, checkpoint_name: str = CHECKPOINT,
+                 progress: Callable[[], StageProgress] | None = None,
+                 options: BenchOptions = BenchOptions()):
         self.run, self.stage, self.agent = run, run.stage, run.agent
+        self.options = options
+        self.checkpoint_name = checkpoint_name
+        self.new_progress = progress or (lambda: Progress(self.stage.total_env_steps,
+                                                          run.label))
         self.learns = self.agent.learns
         self.num_envs = self.stage.num_envs
         self.total_vector_steps = self.stage.total_env_steps // self.num_envs
@@ -185,7 +221,6 @@ class StageLoop:
         self.eval_policy = lambda obs, ids: self._checked(eval_policy, obs, ids, "evaluation")
         self.pending: tuple | None = None  # the last step's transitions, not yet stored
         self.window = TrainWindow(run.tasks, 0)
-        self.checkpoint_name = CHECKPOINT  # a stack writes its rounds aside first
         self.saved_vstep = -1  # the vector step of the last checkpoint written
         self.at_boundary = False
 
@@ -217,7 +252,12 @@ class StageLoop:
         reported in the train lines: where a run's time goes."""
         start = time.perf_counter()
         yield
-        self.timers[part] = self.timers.get(part, 0.0) + time.perf_counter() - start
+        self.add_time(part, time.perf_counter() - start)
+
+    def add_time(self, part: str, seconds: float) -> None:
+        """``seconds`` more spent in ``part`` (a stack's update: every seed's share is
+        the whole of it, as each seed waits for all of it)."""
+        self.timers[part] = self.timers.get(part, 0.0) + seconds
 
     # -- evaluation and logging ---------------------------------------------------------
     def evaluate(self, env_steps: int) -> EvalResult:
@@ -274,6 +314,15 @@ class StageLoop:
         save_checkpoint(self.run.run_dir / self.checkpoint_name, state)
         self.saved_vstep = self.vstep
 
+    def commit(self) -> None:
+        """A checkpoint written aside (a stack's round, once every seed's is on disk)
+        put in place of the stage's; nothing to do where it writes that directly."""
+        if self.checkpoint_name == CHECKPOINT:
+            return
+        aside = self.run.run_dir / self.checkpoint_name
+        if aside.exists():
+            os.replace(aside, self.run.run_dir / CHECKPOINT)
+
     def restore(self) -> tuple[np.ndarray, np.ndarray]:
         state = load_checkpoint(self.run.run_dir / CHECKPOINT)
         if state.get("fingerprint") != self.run.header.get("fingerprint"):
@@ -287,7 +336,7 @@ class StageLoop:
                 "the stage over by adding --restart to the --resume command (the two files "
                 "are kept, as .abandoned)")
         self.finished = still_finished(state, self.total_vector_steps,
-                                       self.run.continue_finished)
+                                       self.options.continue_finished)
         self.vstep, self.best, self.evals = state["vstep"], state["best"], state["evals"]
         self.reached_at, self.elapsed = state["reached_at"], state["wall_time"]
         self.log.truncate(state["metrics_size"])
@@ -313,27 +362,7 @@ class StageLoop:
         self.window = TrainWindow.from_state(self.run.tasks, state["window"], self.run.device)
         return obs, np.asarray(info["task_index"])
 
-    # -- the loop -------------------------------------------------------------------------
-    def run_stage(self, resume: bool) -> StageOutcome:
-        """Train the stage to its end (or resume it and do so), and close its envs."""
-        self.open(resume)
-        try:
-            while self.running():
-                self.begin_step()
-                with self.timed("update"):
-                    self._learn(self.exploring)
-                self.end_step()
-                if self.stop_asked():
-                    self.checkpoint_now()
-                    raise stopping.Stopped(stopping.requested())
-            if not self.finished:
-                self.finish()
-        finally:
-            self.close()
-        return self.outcome()
-
-    # -- the loop's phases: run_stage runs them for one stage, runner/stacked.py for
-    # several stages in lockstep whose updates are one -----------------------------------
+    # -- the loop's phases, which train_loops runs for one loop or several in lockstep --
     def open(self, resume: bool) -> None:
         """Build the envs and the log, and either start the stage (header, resets, the
         step-0 evaluation) or restore it from its checkpoint."""
@@ -363,10 +392,10 @@ class StageLoop:
         # long enough for each training sub-env to meet every task. (The evaluation
         # envs build theirs in the first evaluation, at step 0.)
         episodes_per_env = self.total_vector_steps // self.stage.episode_length
-        prebuild = self.run.prebuild_envs
+        prebuild = self.options.prebuild_envs
         if prebuild or (prebuild is None and episodes_per_env >= 10 * len(self.run.tasks)):
             episodes.build_task_envs(self.envs)
-        self.progress = self.make_progress()
+        self.progress = self.new_progress()
         self.asynchronous = hasattr(self.envs, "step_async")
         # The episodes in progress, per sub-env: not in the checkpoint, which falls where
         # every sub-env has just ended one (a finished run continued past its end starts
@@ -387,10 +416,6 @@ class StageLoop:
             obs, info = self.envs.reset(seed=list(self.run.seeds.env_seeds))
             self.obs, self.task_ids = obs, np.asarray(info["task_index"])
             self.evaluate(0)
-
-    def make_progress(self):
-        """The stage's progress bar (a stack gives each of its loops a share of one)."""
-        return Progress(self.stage.total_env_steps, self.run.label)
 
     def running(self) -> bool:
         """Whether the stage has vector steps left (and was not stopped or finished)."""
@@ -498,19 +523,30 @@ class StageLoop:
         return StageOutcome(
             evals=self.evals, final=self.evals[-1], best=self.best, reached_at=self.reached_at,
             env_steps=self.vstep * self.num_envs, updates=self.agent.updates,
-            wall_time=self.wall_time(),
+            wall_time=self.wall_time(), seconds=dict(self.timers),
         )
 
+    # -- what the learner's step takes from the loop (train_loops) ----------------------
     def updates_now(self) -> int:
         """Gradient steps this vector step takes (after begin_step)."""
-        return self._updates_now(self.exploring)
-
-    def _updates_now(self, exploring: bool) -> int:
-        if not self.learns or self.run.collect_only or len(self.replay) == 0:
+        if not self.learns or self.options.collect_only or len(self.replay) == 0:
             return 0
-        if exploring and not self.agent.trains_during_exploration:
+        if self.exploring and not self.agent.trains_during_exploration:
             return 0
         return self.agent.config.updates_per_vector_step
+
+    def sample(self) -> Batch:
+        """A batch from this loop's replay, laid out by its P."""
+        return self.replay.sample(self.layout)
+
+    def add_update(self, stats) -> None:
+        """One update's diagnostics, for the train line's losses."""
+        self.window.add_update(stats)
+
+    def failed(self, what: str) -> MethodFailed:
+        """The method's failure ``what``, said with its name, this step and the folder."""
+        return MethodFailed(f"method '{self.agent.name}' failed at env step "
+                            f"{self.vstep * self.num_envs} of {self.run.run_dir}: {what}")
 
     def _actions(self, obs: np.ndarray, task_ids: np.ndarray, exploring: bool) -> np.ndarray:
         if not exploring:
@@ -518,21 +554,8 @@ class StageLoop:
         actions = self._checked(self.agent.explore, obs, task_ids, "exploration")
         return self.explorer(self.num_envs) if actions is None else actions
 
-    def _failed(self, what: str) -> MethodFailed:
-        return MethodFailed(f"method '{self.agent.name}' failed at env step "
-                            f"{self.vstep * self.num_envs} of {self.run.run_dir}: {what}")
-
     def _checked(self, policy, obs: np.ndarray, task_ids: np.ndarray, part: str):
-        return checked_actions(policy, obs, task_ids, part, self._failed)
-
-    def _learn(self, exploring: bool) -> None:
-        for _ in range(self._updates_now(exploring)):
-            batch = self.replay.sample(self.layout)
-            try:
-                stats = self.agent.update(batch)
-            except Exception as err:
-                raise self._failed(f"its update {raised(err)}") from err
-            self.window.add_update(stats)
+        return checked_actions(policy, obs, task_ids, part, self.failed)
 
     def _finished_episodes(self, done: np.ndarray, task_ids: np.ndarray) -> None:
         names = self.agent.spec.task_names
@@ -562,6 +585,98 @@ class StageLoop:
         self.log.write("task_groups", env_steps=self.vstep * self.num_envs, **record)
 
 
-def train_stage(run: StageRun, resume: bool = False) -> StageOutcome:
+class Learner(Protocol):
+    """What takes the gradient steps of the loops that :func:`train_loops` runs."""
+
+    what: str  # its update, as a failure names it: "its update raised ..."
+
+    def update(self, batches: Sequence[Batch], active: Sequence[bool]) -> Sequence[Any]:
+        """One gradient step on each loop's batch; each loop's diagnostics. An inactive
+        loop (its stage has ended) is left as it was."""
+
+
+class AgentLearner:
+    """A lone loop's learner: its agent's own ``update`` on its one batch. Not the
+    stacked update of one seed, whose batched matmuls round otherwise."""
+
+    what = "its update"
+
+    def __init__(self, agent: Method):
+        self.agent = agent
+
+    def update(self, batches: Sequence[Batch], active: Sequence[bool]) -> list[Any]:
+        (batch,) = batches
+        return [self.agent.update(batch)]
+
+
+def train_loops(loops: Sequence[StageLoop], learner: Learner,
+                resumes: Sequence[bool]) -> list[StageOutcome]:
+    """Train the loops' stages to their end (or resume them and do so), in lockstep:
+    per vector step every live loop acts and sets its envs stepping, the learner takes
+    the step's gradient steps for all of them, then every loop finishes its step. Each
+    loop's envs are closed at the end, whichever way it comes.
+
+    A stop asked (Ctrl-C, SIGTERM) is taken at the next episode boundary (in lockstep,
+    every live loop's), where each writes a checkpoint; then :class:`stopping.Stopped`.
+    """
+    opened = []
+    try:
+        for loop, resume in zip(loops, resumes):
+            loop.open(resume)
+            opened.append(loop)
+        while any(loop.running() for loop in loops):
+            live = [loop for loop in loops if loop.running()]
+            for loop in live:
+                loop.begin_step()
+            start = time.perf_counter()
+            _learn(loops, learner, live[0].updates_now())
+            for loop in live:  # each loop waited for the whole of it
+                loop.add_time("update", time.perf_counter() - start)
+            for loop in live:
+                loop.end_step()
+            for loop in live:
+                if not loop.running():
+                    loop.finish()
+            asked = [loop for loop in live if loop.stop_asked()]
+            for loop in asked:
+                loop.checkpoint_now()
+            for loop in loops:  # the round written (a stack's), put in place together
+                loop.commit()
+            if asked:
+                raise stopping.Stopped(stopping.requested())
+        for loop in loops:  # a stage that had no step left to take ends here
+            if not loop.finished:
+                loop.finish()
+                loop.commit()
+    finally:
+        for loop in opened:
+            loop.close()
+    return [loop.outcome() for loop in loops]
+
+
+def _learn(loops: Sequence[StageLoop], learner: Learner, updates: int) -> None:
+    """This vector step's ``updates`` gradient steps, each on a batch of every loop's
+    (an ended loop's too: a stack's update takes one per seed, and leaves it as it was)."""
+    active = [loop.running() for loop in loops]
+    for _ in range(updates):
+        batches = [loop.sample() for loop in loops]
+        try:
+            stats = learner.update(batches, active)
+        except Exception as err:  # one update for every loop: the first live one says it
+            first = next(loop for loop, live in zip(loops, active) if live)
+            raise first.failed(f"{learner.what} {raised(err)}") from err
+        for loop, loop_stats, live in zip(loops, stats, active):
+            if live:
+                loop.add_update(loop_stats)
+
+
+def train_loop(loop: StageLoop, resume: bool = False) -> StageOutcome:
+    """One loop trained on its own: a stack of one, with its agent's own update."""
+    return train_loops([loop], AgentLearner(loop.agent), [resume])[0]
+
+
+def train_stage(run: StageRun, resume: bool = False,
+                options: BenchOptions = BenchOptions()) -> StageOutcome:
+    """A lone run of one stage (``options``: the benches' knobs)."""
     run.run_dir.mkdir(parents=True, exist_ok=True)
-    return StageLoop(run).run_stage(resume)
+    return train_loop(StageLoop(run, options=options), resume)

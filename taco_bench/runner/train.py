@@ -49,7 +49,7 @@ from taco_bench.runner.evaluation import EvalResult, evaluate, evaluation_goals
 from taco_bench.runner.layout import make_layout, probs_over_agent_tasks
 from taco_bench.runner.metrics_log import METRICS, MetricsLog, cover_problem
 from taco_bench.runner.policy import UniformExplorer, agent_policy
-from taco_bench.runner.progress import Progress
+from taco_bench.runner.progress import Progress, SeedProgress
 from taco_bench.runner.replay import ReplayBuffer
 from taco_bench.runner.request import RunDirError
 from taco_bench.runner.sinks import make_sinks
@@ -165,15 +165,6 @@ def still_finished(state: dict[str, Any], total_vector_steps: int,
     return bool(state["finished"]) and not (continue_finished and shorter)
 
 
-class StageProgress(Protocol):
-    """What a loop reports its progress to: its own bar, or its share of a stack's."""
-
-    def resume_at(self, env_steps: int) -> None: ...
-    def advance(self, env_steps: int, updates: int) -> None: ...
-    def update_success(self, success: float) -> None: ...
-    def close(self) -> None: ...
-
-
 class StageLoop:
     """One seed's stage and its state, in phases that :func:`train_loops` runs.
 
@@ -184,13 +175,13 @@ class StageLoop:
     """
 
     def __init__(self, run: StageRun, checkpoint_name: str = CHECKPOINT,
-                 progress: Callable[[], StageProgress] | None = None,
+                 progress: Callable[[], Progress | SeedProgress] | None = None,
                  options: BenchOptions = BenchOptions()):
         self.run, self.stage, self.agent = run, run.stage, run.agent
         self.options = options
         self.checkpoint_name = checkpoint_name
-        self.new_progress = progress or (lambda: Progress(self.stage.total_env_steps,
-                                                          run.label))
+        self.make_progress = progress or (lambda: Progress(self.stage.total_env_steps,
+                                                           run.label))
         self.learns = self.agent.learns
         self.num_envs = self.stage.num_envs
         self.total_vector_steps = self.stage.total_env_steps // self.num_envs
@@ -395,7 +386,7 @@ class StageLoop:
         prebuild = self.options.prebuild_envs
         if prebuild or (prebuild is None and episodes_per_env >= 10 * len(self.run.tasks)):
             episodes.build_task_envs(self.envs)
-        self.progress = self.new_progress()
+        self.progress = self.make_progress()
         self.asynchronous = hasattr(self.envs, "step_async")
         # The episodes in progress, per sub-env: not in the checkpoint, which falls where
         # every sub-env has just ended one (a finished run continued past its end starts

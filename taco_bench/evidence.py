@@ -29,140 +29,54 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard, Stage
+from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard
 from taco_bench.cards.schema import to_plain
-from taco_bench.cards.tasksets import load_task_set
-from taco_bench.metrics import seed_transfer_costs, steps_to_threshold
+from taco_bench.records import STAGE_FILES, Problem, Record, RecordLike, as_record
 from taco_bench.results import (
-    STAGE_FILES,
     file_sha256,
     record_snapshot_steps,
     snapshot_file,
     snapshot_file_name,
-    stage_curves,
     stage_folder,
 )
 
-Problem = tuple[str, str]
-TOLERANCE = 1e-9  # aggregates are means of a few numbers: recomputed, they agree to this
 
-
-def _whole_episodes(success: Mapping[str, float], episodes: int, field: str
-                    ) -> list[Problem]:
-    return [(f"{field}.{task}", f"{rate} is not a whole number of its {episodes} "
-             "evaluation episodes") for task, rate in success.items()
-            if abs(rate * episodes - round(rate * episodes)) > 1e-6]
-
-
-def _learns(record: Mapping[str, Any]) -> bool:
+def _learns(record: Record) -> bool:
     """Whether the record's method trains (one that does not is evaluated once, at 0)."""
     from taco_bench.cards.files import UnknownNameError
     from taco_bench.methods.registry import get_method
 
     try:
-        return get_method(record["method"]["name"]).load().learns
+        return get_method(record.method_name).load().learns
     except UnknownNameError:
         return True  # not installed: submit reports that on its own
 
 
-def _schedule(curve: list[dict[str, Any]], stage: Stage, field: str, end: int,
-              learns: bool = True) -> list[Problem]:
-    steps = [point["env_steps"] for point in curve]
-    if not learns:
-        return [] if steps == [0] else [(field, "a method that does not learn is evaluated "
-                                         "once, at 0 env steps")]
-    problems = []
-    if steps[-1] != end:
-        problems.append((field, f"ends at {steps[-1]} env steps; this stage ends at {end}"))
-    off = [s for s in steps if s % stage.eval_interval and s != end]
-    if off:
-        problems.append((field, f"evaluates at {off[0]} env steps, off the protocol's "
-                         f"schedule (every {stage.eval_interval})"))
-    return problems
-
-
-def record_problems(record: Mapping[str, Any], protocol: ProtocolCard,
+def record_problems(record: RecordLike, protocol: ProtocolCard,
                     budget: str = FULL_BUDGET) -> list[Problem]:
     """The record against its protocol's ``budget`` (a submission's: full), and against
-    itself."""
-    full = protocol.budget(budget)
-    problems: list[Problem] = []
-    if record["stage"] != to_plain(full.train):
-        problems.append(("stage", f"is not {protocol.name}'s {budget} stage (a smoke, an "
-                         "older or an overridden budget)"))
-        return problems  # everything below rests on the stage
-    episodes = full.train.eval_episodes_per_task
-    learns = _learns(record)
-    if record["kind"] == "mtrl":
-        curve, metrics = record["curve"], record["metrics"]
-        problems += _schedule(curve, full.train, "curve", full.train.total_env_steps, learns)
-        tasks = set(load_task_set(protocol.task_set).tasks)
-        if set(metrics["success"]) != tasks:
-            problems.append(("metrics.success", f"names other tasks than {protocol.task_set}'s"))
-        if metrics["success"] != curve[-1]["success"]:
-            problems.append(("metrics.success", "differs from the curve's last evaluation"))
-        rates = list(metrics["success"].values())
-        mean = sum(rates) / len(rates) if rates else float("nan")
-        if not abs(mean - metrics["mean_success"]) <= TOLERANCE:
-            problems.append(("metrics.mean_success", f"is {metrics['mean_success']}, and its "
-                             f"per-task numbers give {mean}"))
-        for i, point in enumerate(curve):
-            problems += _whole_episodes(point["success"], episodes, f"curve[{i}].success")
-        return problems
-    if record.get("source_stage") != (None if full.source is None else to_plain(full.source)):
-        problems.append(("source_stage", f"is not {protocol.name}'s {budget} source stage"))
-    expected = {(pair.source, task) for pair in protocol.transfers
-                for task in load_task_set(pair.targets).tasks[: full.max_targets]}
-    found = {(target["source"], target["task"]) for target in record["targets"]}
-    if found != expected:
-        problems.append(("targets", f"are not {protocol.name}'s {len(expected)} "
-                         "(source, target) pairs"))
-    finetune = record["transfer_mode"] == "finetune"
-    threshold = record["success_threshold"]
-    if threshold != protocol.success_threshold or record["transfer_mode"] != protocol.transfer_mode:
-        problems.append(("success_threshold", "or transfer_mode is not the protocol's"))
-    for i, target in enumerate(record["targets"]):
-        field, curve = f"targets[{i}]", target["curve"]
-        cap = full.train.total_env_steps
-        if target["step_cap"] != cap:
-            problems.append((f"{field}.step_cap", f"is {target['step_cap']}, the cap is {cap}"))
-        means = [sum(p["success"].values()) / len(p["success"]) for p in curve]
-        n = steps_to_threshold([p["env_steps"] for p in curve], means, threshold, cap)
-        n = None if math.isnan(n) else int(n)
-        if target["n"] != n or target["reached"] != (n is not None):
-            problems.append((f"{field}.n", f"is {target['n']}, and its curve gives "
-                             f"{'not reached' if n is None else n}"))
-        end = n if (finetune and n is not None) else cap  # a finetune stops at the threshold
-        problems += _schedule(curve, full.train, f"{field}.curve", end, learns)
-        if not abs(means[-1] - target["final_success"]) <= TOLERANCE:
-            problems.append((f"{field}.final_success", f"is {target['final_success']}, and "
-                             f"its curve's last evaluation gives {means[-1]}"))
-        for j, point in enumerate(curve):
-            problems += _whole_episodes(point["success"], episodes, f"{field}.curve[{j}]")
-        if "scratch" in target:
-            cost, relative = seed_transfer_costs(target["n"], target["scratch"]["n"])
-            for key, value in (("transfer_cost", cost), ("relative_transfer_cost", relative)):
-                if target.get(key) != value:
-                    problems.append((f"{field}.{key}", f"is {target.get(key)}, and n and "
-                                     f"SAC-scratch's n give {value}"))
-    return problems
-
-
-def folder_problems(record: Mapping[str, Any], run_dir: Path) -> list[Problem]:
+    itself (what its kind must satisfy: :meth:`taco_bench.records.Record.protocol_problems`)."""
+    record = as_record(record)
+    if record.stage != to_plain(protocol.budget(budget).train):
+        return [("stage", f"is not {protocol.name}'s {budget} stage (a smoke, an older or "
+                 "an overridden budget)")]  # everything else rests on the stage
+    return record.protocol_problems(protocol, budget, _learns(record))
+def folder_problems(record: RecordLike, run_dir: Path) -> list[Problem]:
     """The record against the run folder it was read from: its evidence hashes, and the
     eval lines of each stage's metrics.jsonl against its curve."""
     from taco_bench.runner.metrics_log import MetricsFileError, read_metrics
 
-    evidence = record.get("evidence")
-    if record["schema_version"] < 2 or evidence is None:
-        return [("evidence", f"missing: a record of schema {record['schema_version']} holds "
+    record = as_record(record)
+    evidence, version = record.evidence, record.schema_version
+    if version < 2 or evidence is None:
+        return [("evidence", f"missing: a record of schema {version} holds "
                  "no hashes of its files; rerun with this taco-bench")]
-    if record["schema_version"] < 3:
-        return [("evidence", f"a record of schema {record['schema_version']} keeps no "
+    if version < 3:
+        return [("evidence", f"a record of schema {version} keeps no "
                  "snapshot policies, so its curve cannot be re-evaluated; rerun with this "
                  "taco-bench")]
     problems: list[Problem] = []
-    curves = stage_curves(record)
+    curves = record.stage_curves()
     problems += _header_problems(record, run_dir, curves)
     if set(evidence) != set(curves):
         problems.append(("evidence", "does not name the record's stages"))
@@ -206,7 +120,7 @@ def _rates(success: Mapping[str, float]) -> str:
     return ", ".join(f"{task} {rate:.2f}" for task, rate in success.items())
 
 
-def _header_problems(record: Mapping[str, Any], run_dir: Path, curves: Mapping[str, Any]
+def _header_problems(record: Record, run_dir: Path, curves: Mapping[str, Any]
                      ) -> list[Problem]:
     """Each stage's metrics header says it ran this protocol card, budget, seed and
     method card: a record copied into another seed's name does not pass."""
@@ -225,9 +139,8 @@ def _header_problems(record: Mapping[str, Any], run_dir: Path, curves: Mapping[s
             problems.append((f"metrics ({stage})", f"{path} has no header line"))
             continue
         header = headers[0]
-        for key, said in (("seed", record["seed"]), ("budget", record["budget"]),
-                          ("protocol", record["protocol"]["hash"]),
-                          ("method", record["method"]["hash"])):
+        for key, said in (("seed", record.seed), ("budget", record.budget),
+                          ("protocol", record.protocol_hash), ("method", record.method_hash)):
             ran = header.get(key)
             ran = ran.get("hash") if isinstance(ran, dict) else ran
             if ran != said:
@@ -236,9 +149,9 @@ def _header_problems(record: Mapping[str, Any], run_dir: Path, curves: Mapping[s
     return problems
 
 
-def final_success(record: Mapping[str, Any]) -> dict[str, dict[str, float]]:
+def final_success(record: RecordLike) -> dict[str, Mapping[str, float]]:
     """Each stage's final per-task success, as the record states it."""
-    return {stage: curve[-1]["success"] for stage, curve in stage_curves(record).items()}
+    return {name: stage.final_success for name, stage in as_record(record).stages().items()}
 
 
 # --verify's test of a snapshot against the curve (SUBMITTING.md: "What a row proves")
@@ -266,24 +179,24 @@ def fisher_p(stated: int, found: int, episodes: int) -> float:
                         if log_p(x) <= observed + 1e-9))
 
 
-def run_folder_policies(record: Mapping[str, Any], run_dir: Path
+def run_folder_policies(record: RecordLike, run_dir: Path
                         ) -> tuple[dict[str, Path], dict[str, dict[int, Path]]]:
     """(each stage's final policy, each stage's snapshots by env steps) in a run folder."""
-    folders = {stage: stage_folder(run_dir, stage) for stage in stage_curves(record)}
+    folders = {stage: stage_folder(run_dir, stage) for stage in as_record(record).stages()}
     return ({stage: folder / STAGE_FILES["policy"] for stage, folder in folders.items()},
             {stage: {step: snapshot_file(folders[stage], step) for step in steps}
              for stage, steps in record_snapshot_steps(record).items()})
 
 
-def published_policies(record: Mapping[str, Any], folder: Path
+def published_policies(record: RecordLike, folder: Path
                        ) -> tuple[dict[str, Path], dict[str, dict[int, Path]]]:
     """The same, in a seed's folder of a submission's policies (submit's layout)."""
-    return ({stage: Path(folder) / f"{stage}.pt" for stage in stage_curves(record)},
+    return ({stage: Path(folder) / f"{stage}.pt" for stage in as_record(record).stages()},
             {stage: {step: Path(folder) / snapshot_file_name(stage, step) for step in steps}
              for stage, steps in record_snapshot_steps(record).items()})
 
 
-def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path],
+def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
                           protocol: ProtocolCard,
                           snapshots: Mapping[str, Mapping[int, Path]] | None = None,
                           budget: str = FULL_BUDGET) -> list[Problem]:
@@ -296,6 +209,9 @@ def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path
     the record ran (a submission's: full; ``submit --dry-run`` rehearses on others)."""
     import torch
 
+    typed = as_record(record)
+    record = typed.data  # the JSON, for the lines below that read it by key
+
     from taco_bench.cards.overrides import Overrides, method_card_for
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.agents import build_agent, task_spec
@@ -307,41 +223,34 @@ def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path
                            protocol.stage_origin(budget, "train"))
     problems: list[Problem] = []
     stated = final_success(record)
-    curves = stage_curves(record)
-    targets = {t["task"]: t for t in record.get("targets", [])}
+    curves = typed.stage_curves()
     snapshots = snapshots or {}
     alpha = ALPHA / max(1, sum(map(len, record_snapshot_steps(record).values())))
 
     def evaluated(name: str, path: Path):
-        if record["kind"] == "mtrl":
-            tasks, env = tuple(record["env"]["tasks"]), record["env"]
-            spec, kwargs = task_spec(tasks), {}
-        else:
-            target = targets[name]
-            env, kwargs, tasks = target["env"], target["env"]["kwargs"], (name,)
-            source = target.get("source_run")
-            spec = (task_spec((name,)) if source is None
-                    else task_spec((*source["tasks"], name)))
+        setup = typed.stage_env(name)  # MTRL's task set, or a target (after its source's)
+        env, tasks, kwargs = setup.env, setup.tasks, setup.kwargs
+        spec = task_spec(setup.agent_tasks)
         agent = build_agent(card, spec, torch.device("cpu"), record["seed"])
         agent.load_policy_state(load_checkpoint(path)["policy"])
         return evaluate_agent(agent, stage, env["id"], tasks, kwargs, record["seed"], "sync",
                               torch.device("cpu"))
 
     for name, path in policies.items():
-        digest = record["evidence"][name]["policy"]
+        digest = typed.evidence[name]["policy"]
         if file_sha256(path) != digest:
             problems.append((f"evidence.{name}.policy", f"{path} is not the policy the record "
                              "was made with (its sha256 differs)"))
             continue
         result = evaluated(name, path)
         if result.per_task() != stated[name]:
-            where = "" if record["device"].startswith("cpu") else (
-                f" (the run was on {record['device']}: float arithmetic there may tip an "
+            where = "" if typed.device.startswith("cpu") else (
+                f" (the run was on {typed.device}: float arithmetic there may tip an "
                 "episode; rerun on the CPU to compare exactly)")
             problems.append((f"success ({name})", f"the policy re-evaluated gives "
                              f"{_rates(result.per_task())}; the record says "
                              f"{_rates(stated[name])}{where}"))
-        named = record["evidence"][name].get("snapshots", {})
+        named = typed.evidence[name].get("snapshots", {})
         points = {point["env_steps"]: point["success"] for point in curves[name]}
         for step, snapshot in sorted(snapshots.get(name, {}).items()):
             field = f"evidence.{name}.snapshots.{step}"
@@ -371,7 +280,7 @@ def reevaluation_problems(record: Mapping[str, Any], policies: Mapping[str, Path
     return problems
 
 
-def stage_reevaluation_problems(record: Mapping[str, Any], stage: str, policy: Path,
+def stage_reevaluation_problems(record: RecordLike, stage: str, policy: Path,
                                 protocol: ProtocolCard, snapshots: Mapping[int, Path],
                                 budget: str = FULL_BUDGET) -> list[Problem]:
     """:func:`reevaluation_problems` for one stage, with a file that cannot be evaluated

@@ -21,7 +21,8 @@ from typing import Any
 
 from taco_bench.atomic import atomic_write_text
 from taco_bench.cards.tasksets import metaworld_task_names
-from taco_bench.results import RESULT_FILE, ResultError, read_record
+from taco_bench.records import ResultError, load_record
+from taco_bench.results import RESULT_FILE
 from taco_bench.runner.metrics_log import METRICS as METRICS_FILE
 from taco_bench.runner.metrics_log import read_metrics
 from taco_bench.runner.scalars import header_of, line_scalars, line_step
@@ -114,15 +115,13 @@ def _target_outcome(path: Path) -> dict[str, Any]:
     if not record_path.exists():
         return {}
     try:
-        record = read_record(record_path)
+        record = load_record(record_path)
     except ResultError as err:
         raise ValueError(str(err)) from None
-    if record["kind"] != "transfer":
+    target = next((t for t in record.targets if t.task == path.parent.name), None)
+    if target is None:  # an MTRL record has no targets
         return {}
-    target = next((t for t in record["targets"] if t["task"] == path.parent.name), None)
-    if target is None:
-        return {}
-    return {field: "" if target.get(field) is None else float(target[field])
+    return {field: "" if target.data.get(field) is None else float(target.data[field])
             for field in TARGET_FIELDS}
 
 

@@ -51,11 +51,8 @@ from taco_bench.metrics import (
     success_normalized_steps,
     transfer_cost,
 )
-from taco_bench.results import (
-    ResultError,
-    folder_name,
-    read_record,
-)
+from taco_bench.records import Record, ResultError, TargetResult, load_record, record_type
+from taco_bench.results import folder_name
 from taco_bench.verification import LEADERBOARD, add_stamps, read_stamps, row_mark
 
 REPO = Path(__file__).resolve().parent.parent
@@ -79,30 +76,33 @@ CHECKED_LEGEND = (
     "again can.",)
 
 
-def load_results(results_dir: Path) -> dict[str, dict[str, list[dict[str, Any]]]]:
+Results = dict[str, dict[str, list[Record]]]  # protocol -> method -> records
+
+
+def load_results(results_dir: Path) -> Results:
     """protocol -> method -> records, from ``results/<protocol>/<method>/seed-<n>.json``."""
-    found: dict[str, dict[str, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
+    found: Results = defaultdict(lambda: defaultdict(list))
     for path in sorted(Path(results_dir).glob("*/*/seed-*.json")):
-        record = read_record(path)
+        record = load_record(path)
         protocol, method = path.parent.parent.name, path.parent.name
-        if record["budget"] != FULL_BUDGET:
+        if record.budget != FULL_BUDGET:
             raise ResultError(path, "budget", "smoke-budget records never enter the "
                               "leaderboard; remove the file")
-        expected = (record["protocol"]["name"], folder_name(record["method"]["name"]),
-                    f"seed-{record['seed']}")
+        expected = (record.protocol_name, folder_name(record.method_name),
+                    f"seed-{record.seed}")
         if (protocol, method, path.stem) != expected:
             raise ResultError(path, "protocol/method/seed", f"the record says {expected}; "
                               f"it belongs in results/{'/'.join(expected)}.json")
-        found[protocol][record["method"]["name"]].append(record)  # its name, not its folder
+        found[protocol][record.method_name].append(record)  # its name, not its folder
     return found
 
 
-def _record_path(results_dir: Path, protocol: str, record: dict[str, Any]) -> Path:
-    return (Path(results_dir) / protocol / folder_name(record["method"]["name"])
-            / f"seed-{record['seed']}.json")
+def _record_path(results_dir: Path, protocol: str, record: Record) -> Path:
+    return (Path(results_dir) / protocol / folder_name(record.method_name)
+            / f"seed-{record.seed}.json")
 
 
-def skipped_records(results_dir: Path, results: dict | None = None) -> list[str]:
+def skipped_records(results_dir: Path, results: Results | None = None) -> list[str]:
     """The records in ``results_dir`` that no section shows, each as ``path: why`` (a
     protocol this taco-bench has no card for; a card changed since the run)."""
     results = load_results(results_dir) if results is None else results
@@ -110,15 +110,15 @@ def skipped_records(results_dir: Path, results: dict | None = None) -> list[str]
     for protocol, by_method in sorted(results.items()):
         card = load_protocol(protocol) if protocol in known else None
         for _, records in sorted(by_method.items()):
-            for record in sorted(records, key=lambda r: r["seed"]):
+            for record in sorted(records, key=lambda r: r.seed):
                 path = _record_path(results_dir, protocol, record)
                 if card is None:
                     skipped.append(f"{path}: protocol '{protocol}' has no card in this "
                                    "taco-bench, so no section shows it (remove the record, or "
                                    "use the taco-bench whose card it names)")
-                elif record["protocol"]["hash"] != card.hash:
+                elif record.protocol_hash != card.hash:
                     skipped.append(f"{path}: made under an earlier {protocol} card "
-                                   f"({record['protocol']['hash'][:19]}; the card is now "
+                                   f"({record.protocol_hash[:19]}; the card is now "
                                    f"{card.hash[:19]}), so not shown: rerun it under the "
                                    "current card")
     return skipped
@@ -134,14 +134,15 @@ def _num(value: float, digits: int = 3) -> str:
     return "inf" if np.isinf(value) else f"{value:.{digits}f}"
 
 
-def _current(card: ProtocolCard, by_method: dict[str, list[dict]]) -> tuple[dict, int]:
+def _current(card: ProtocolCard, by_method: dict[str, list[Record]]
+             ) -> tuple[dict[str, list[Record]], int]:
     """Records made under the card as it is now, and how many older ones were left out."""
     current, stale = {}, 0
     for method, records in sorted(by_method.items()):
-        keep = [r for r in records if r["protocol"]["hash"] == card.hash]
+        keep = [r for r in records if r.protocol_hash == card.hash]
         stale += len(records) - len(keep)
         if keep:
-            current[method] = sorted(keep, key=lambda r: r["seed"])
+            current[method] = sorted(keep, key=lambda r: r.seed)
     return current, stale
 
 
@@ -282,7 +283,7 @@ def _reported(card: ProtocolCard, kinds: tuple[str, ...]) -> tuple[list, list[st
     return rows, notes
 
 
-def _mtrl_section(card: ProtocolCard, records: dict[str, list[dict]],
+def _mtrl_section(card: ProtocolCard, records: dict[str, list[Record]],
                   marks: dict[str, str]) -> list[str]:
     tasks = load_task_set(card.task_set).tasks
     lines = [f"Success rate (%) of the final policy, {card.full.train.eval_episodes_per_task} "
@@ -293,7 +294,7 @@ def _mtrl_section(card: ProtocolCard, records: dict[str, list[dict]],
     header = ["method", "seeds", "checked", "mean ± std", "IQM [95% CI]",
               f"P(>{MTRL_REFERENCE})", *tasks]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    matrices = {method: np.array([[r["metrics"]["success"][t] for t in tasks] for r in rs])
+    matrices = {method: np.array([[r.scores()[t] for t in tasks] for r in rs])
                 for method, rs in records.items()}
     if not records:
         lines.append("| *no full-budget results yet* |" + " |" * (len(header) - 1))
@@ -318,15 +319,15 @@ def _mtrl_section(card: ProtocolCard, records: dict[str, list[dict]],
     return lines + (["", *notes] if notes else [])
 
 
-def _target_runs(records: list[dict]) -> dict[str, list[dict]]:
-    runs: dict[str, list[dict]] = defaultdict(list)
+def _target_runs(records: list[Record]) -> dict[str, list[TargetResult]]:
+    runs: dict[str, list[TargetResult]] = defaultdict(list)
     for record in records:
-        for target in record["targets"]:
-            runs[target["task"]].append(target)
+        for target in record.targets:
+            runs[target.task].append(target)
     return runs
 
 
-def _transfer_section(card: ProtocolCard, records: dict[str, list[dict]],
+def _transfer_section(card: ProtocolCard, records: dict[str, list[Record]],
                       marks: dict[str, str]) -> list[str]:
     scratch = _target_runs(records.get(card.scratch_method, []))
     fixed = card.transfer_mode == "fixed-phi"
@@ -342,12 +343,12 @@ def _transfer_section(card: ProtocolCard, records: dict[str, list[dict]],
     rows = []
     for method, method_records in records.items():
         for task, runs in sorted(_target_runs(method_records).items()):
-            n = [np.nan if r["n"] is None else float(r["n"]) for r in runs]
+            n = [np.nan if r.n is None else float(r.n) for r in runs]
             mean_n, alpha, _ = success_normalized_steps(n)
-            base = [np.nan if r["n"] is None else float(r["n"]) for r in scratch.get(task, [])]
+            base = [np.nan if r.n is None else float(r.n) for r in scratch.get(task, [])]
             cost = transfer_cost(n, base) if base else np.nan
             relative = relative_transfer_cost(n, base) if base else np.nan
-            final_mean, final_std = mean_std([r["final_success"] for r in runs])
+            final_mean, final_std = mean_std([r.final_success for r in runs])
             rows.append((task, method, [
                 task, method, str(len(runs)), marks[method], _num(mean_n / 1e6, 2),
                 f"{alpha:.1f}",
@@ -367,7 +368,7 @@ def _transfer_section(card: ProtocolCard, records: dict[str, list[dict]],
 
 
 def _figure_lines(card: ProtocolCard, result: stats.Aggregates) -> list[str]:
-    score = stats.SCORES["mtrl" if card.kind == "mtrl" else "transfer"]
+    score = record_type(card.kind).SCORE
     return [f"![{card.name}: IQM and mean with 95% CIs, performance profile, probability "
             f"of improvement]({FIGURES}/{card.name}.png)", "",
             f"Figure: rliable's aggregates over this suite's rows above (not the reported "
@@ -401,7 +402,8 @@ def build(results_dir: Path) -> tuple[str, dict[str, stats.Aggregates]]:
             out += [f"({stale} record(s) made under an earlier version of this card are not "
                     "shown.)", ""]
         section = _mtrl_section if card.kind == "mtrl" else _transfer_section
-        marks = {method: row_mark(rs, read_stamps(results_dir / name / folder_name(method)))
+        marks = {method: row_mark([r.to_json() for r in rs],
+                                  read_stamps(results_dir / name / folder_name(method)))
                  for method, rs in records.items()}
         out += [*section(card, records, marks), ""]
         if records:
@@ -459,7 +461,7 @@ def write_figures(folder: Path, figures: dict[str, stats.Aggregates]) -> list[Pa
             for name, result in sorted(figures.items())]
 
 
-def _verify_record(record: dict[str, Any], card: ProtocolCard, folder: Path, name: str
+def _verify_record(record: Record, card: ProtocolCard, folder: Path, name: str
                    ) -> tuple[bool, list[str]]:
     """Whether one record (``name``: protocol/method/seed-n) was evaluated, and its
     problems against its policies in ``folder``, each stage's policy evaluated again."""
@@ -467,14 +469,14 @@ def _verify_record(record: dict[str, Any], card: ProtocolCard, folder: Path, nam
     from taco_bench.evidence import published_policies, stage_reevaluation_problems
     from taco_bench.methods.registry import get_method
 
-    method = record["method"]["name"]
+    method = record.method_name
     try:
         get_method(method)
     except UnknownNameError:
         return False, [f"{name}: method '{method}' is not installed, so its policies cannot "
                        "be evaluated: install the plugin that provides it, then verify again"]
-    if record["schema_version"] < 3:
-        return False, [f"{name}: a record of schema {record['schema_version']} keeps no "
+    if record.schema_version < 3:
+        return False, [f"{name}: a record of schema {record.schema_version} keeps no "
                        "snapshot policies, so its curve cannot be re-evaluated (its row stays "
                        "consistency-checked only): resubmit it from a run of this taco-bench"]
     files, snapshots = published_policies(record, folder)
@@ -498,25 +500,25 @@ def verify(results_dir: Path, policies: Path) -> int:
     results = load_results(results_dir)
     skipped = skipped_records(results_dir, results)
     problems, checked = [], 0
-    passed: dict[Path, list[dict[str, Any]]] = defaultdict(list)
+    passed: dict[Path, list[Record]] = defaultdict(list)
     for protocol, by_method in sorted(results.items()):
         if protocol not in protocol_names():
             continue  # listed as skipped
         card = load_protocol(protocol)
         for method, records in sorted(by_method.items()):
-            for record in sorted(records, key=lambda r: r["seed"]):
-                if record["protocol"]["hash"] != card.hash:
+            for record in sorted(records, key=lambda r: r.seed):
+                if record.protocol_hash != card.hash:
                     continue  # listed as skipped
-                name = f"{protocol}/{method}/seed-{record['seed']}"
+                name = f"{protocol}/{method}/seed-{record.seed}"
                 print(f"verifying {name} ...", flush=True)
-                folder = policies / protocol / folder_name(method) / f"seed-{record['seed']}"
+                folder = policies / protocol / folder_name(method) / f"seed-{record.seed}"
                 evaluated, found = _verify_record(record, card, folder, name)
                 problems += found
                 checked += evaluated
                 if evaluated and not found:
                     passed[results_dir / protocol / folder_name(method)].append(record)
     for row, records in sorted(passed.items()):
-        add_stamps(row, records, LEADERBOARD)
+        add_stamps(row, [record.to_json() for record in records], LEADERBOARD)
     for line in skipped:
         print(f"skipped {line}", file=sys.stderr)
     for line in problems:

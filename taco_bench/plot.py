@@ -21,7 +21,6 @@ import argparse
 import sys
 from collections import defaultdict
 from pathlib import Path
-from typing import Any
 
 import matplotlib
 
@@ -34,22 +33,25 @@ from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.protocols import load_protocol
 from taco_bench.export import EXIT_OS, EXIT_USAGE, os_error_line, output_problem
 from taco_bench.metrics import relative_transfer_cost
-from taco_bench.results import RESULT_FILE, ResultError, read_record
+from taco_bench.records import Record, RecordLike, ResultError, as_record, load_record
+from taco_bench.results import RESULT_FILE
 from taco_bench.runner.checkpoint import load_checkpoint
+
+Records = list[tuple[Path, RecordLike]]  # (the folder it was read from, the record)
 
 FIGSIZE = (12.0, 7.0)
 DPI = 100  # so every figure is 1200 x 700 pixels
 BAND_SEED = 0
 
 
-def find_records(run_dirs: list[Path]) -> list[tuple[Path, dict[str, Any]]]:
+def find_records(run_dirs: list[Path]) -> list[tuple[Path, Record]]:
     """(folder, record) of every run folder's result.json and every submitted
     ``results/`` record (seed-<n>.json) under the given folders."""
     found = []
     for root in run_dirs:
         paths = [*Path(root).rglob(RESULT_FILE), *Path(root).rglob("seed-*.json")]
         for path in sorted(paths):
-            found.append((path.parent, read_record(path)))
+            found.append((path.parent, load_record(path)))
     return found
 
 
@@ -89,29 +91,23 @@ def _panels(count: int):
     return fig, axes.flat
 
 
-def plot_success_curves(records: list[tuple[Path, dict]], out: Path) -> Path | None:
+def plot_success_curves(records: Records, out: Path) -> Path | None:
     panels: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     for _, record in records:
-        method = record["method"]["name"]
+        record = as_record(record)
         # one panel a protocol and budget: a smoke curve never shares a full one's axes
-        protocol = f"{record['protocol']['name']} ({record['budget']} budget)"
-        if record["kind"] == "mtrl":
-            curve = [(p["env_steps"], float(np.mean(list(p["success"].values()))))
-                     for p in record["curve"]]
-            panels[protocol][method].append(curve)
-        else:
-            for target in record["targets"]:
-                curve = [(p["env_steps"], float(np.mean(list(p["success"].values()))))
-                         for p in target["curve"]]
-                panels[f"{protocol}: {target['task']}"][method].append(curve)
+        protocol = f"{record.protocol_name} ({record.budget} budget)"
+        for stage in record.stages().values():  # MTRL's one, or each target
+            title = f"{protocol}: {stage.label}" if stage.label else protocol
+            panels[title][record.method_name].append(stage)
     if not panels:
         return None
     fig, axes = _panels(len(panels))
     rng = np.random.default_rng(BAND_SEED)
     for ax, (title, methods) in zip(axes, sorted(panels.items())):
-        for method, curves in sorted(methods.items()):
-            xs, mean, low, high = mean_band(curves, rng)
-            seeds = f"{len(curves)} seed{'' if len(curves) == 1 else 's'}"
+        for method, stages in sorted(methods.items()):
+            xs, mean, low, high = mean_band([stage.mean_curve for stage in stages], rng)
+            seeds = f"{len(stages)} seed{'' if len(stages) == 1 else 's'}"
             ax.plot(xs, mean, label=f"{method} ({seeds})")
             ax.fill_between(xs, low, high, alpha=0.25)
         ax.set_title(title, fontsize=9)
@@ -122,14 +118,13 @@ def plot_success_curves(records: list[tuple[Path, dict]], out: Path) -> Path | N
     return _save(fig, out / "success_curves.png")
 
 
-def plot_transfer_cost(records: list[tuple[Path, dict]], out: Path) -> Path | None:
+def plot_transfer_cost(records: Records, out: Path) -> Path | None:
     n_by: dict[tuple[str, str], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for _, record in records:
-        if record["kind"] != "transfer":
-            continue
-        for target in record["targets"]:
-            n = np.nan if target["n"] is None else float(target["n"])
-            n_by[(record["protocol"]["name"], target["task"])][record["method"]["name"]].append(n)
+        record = as_record(record)
+        for target in record.targets:  # none in an MTRL record
+            n = np.nan if target.n is None else float(target.n)
+            n_by[(record.protocol_name, target.task)][record.method_name].append(n)
     bars = []
     for (protocol, task), methods in sorted(n_by.items()):
         scratch = methods.get("sac")
@@ -175,22 +170,15 @@ def _w_of(run_dir: Path) -> np.ndarray | None:
     return None
 
 
-def plot_w_pca(records: list[tuple[Path, dict]], out: Path) -> Path | None:
+def plot_w_pca(records: Records, out: Path) -> Path | None:
     runs = []
     for run_dir, record in records:
-        if record["kind"] == "mtrl":
-            w = _w_of(run_dir)
+        record = as_record(record)
+        for run in record.multitask_runs(run_dir):  # the MTRL run, or each target's source
+            w = _w_of(run.folder)
             if w is not None:
-                runs.append((run_dir, f"{record['method']['name']} {record['protocol']['name']} "
-                             f"seed {record['seed']}", w, record["env"]["tasks"]))
-        else:
-            for target in record["targets"]:
-                source = target.get("source_run")
-                w = _w_of(Path(source["dir"])) if source else None
-                if w is not None:
-                    runs.append((Path(source["dir"]), f"{record['method']['name']} source "
-                                 f"{source['task_set']} seed {record['seed']}", w,
-                                 source["tasks"]))
+                runs.append((run.folder, f"{record.method_name} {run.name} seed {record.seed}",
+                             w, run.tasks))
     # one panel a run: a transfer's source may be an MTRL record's own run (cards/twins.py)
     by_run: dict[Path, tuple] = {}
     for folder, title, w, tasks in runs:
@@ -270,14 +258,15 @@ def _pair_panel(ax, result: stats.Aggregates) -> None:
     ax.set_xlabel("probability of improvement (95% CI)")
 
 
-def records_by_protocol(records: list[tuple[Path, dict]]) -> dict[str, list[dict]]:
-    by_protocol: dict[str, list[dict]] = defaultdict(list)
+def records_by_protocol(records: Records) -> dict[str, list[Record]]:
+    by_protocol: dict[str, list[Record]] = defaultdict(list)
     for _, record in records:
-        by_protocol[record["protocol"]["name"]].append(record)
+        record = as_record(record)
+        by_protocol[record.protocol_name].append(record)
     return dict(sorted(by_protocol.items()))
 
 
-def plot_aggregates(records: list[tuple[Path, dict]], out: Path) -> list[Path]:
+def plot_aggregates(records: Records, out: Path) -> list[Path]:
     """One aggregate figure per protocol; a protocol whose records do not make one
     score matrix is named and left out, the others are still drawn."""
     paths = []
@@ -293,7 +282,7 @@ def plot_aggregates(records: list[tuple[Path, dict]], out: Path) -> list[Path]:
         except stats.StatsError as err:
             print(f"aggregates: {err}", file=sys.stderr)
             continue
-        score = stats.SCORES[found[0]["kind"]]
+        score = found[0].SCORE
         paths.append(draw_aggregate(protocol, result, out / f"aggregate_{protocol}.png", score))
     return paths
 

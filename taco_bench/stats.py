@@ -26,7 +26,6 @@ import hashlib
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -36,6 +35,7 @@ from taco_bench.metrics import (
     stratified_bootstrap,
     stratified_resamples,
 )
+from taco_bench.records import RECORD_TYPES, RecordLike, as_record
 
 SEED = 0  # the same records give the same intervals, figure and page
 REPS = 2000
@@ -45,7 +45,7 @@ FIGURE_VERSION = 1  # part of the digest: raise it when the drawing itself chang
 DIGEST_KEY = "taco-bench-data"  # the PNG text chunk of a figure that holds its digest
 
 
-SCORES = {"mtrl": "final success per task", "transfer": "final success per target"}
+SCORES = {kind: record_type.SCORE for kind, record_type in RECORD_TYPES.items()}
 
 
 class StatsError(ValueError):
@@ -53,15 +53,12 @@ class StatsError(ValueError):
 
 
 # -- scores from records ------------------------------------------------------------------
-def run_scores(record: Mapping[str, Any]) -> dict[str, float]:
+def run_scores(record: RecordLike) -> dict[str, float]:
     """One record's score per task (MTRL) or per target (transfer), in [0, 1]."""
-    if record["kind"] == "mtrl":
-        return {task: float(rate) for task, rate in record["metrics"]["success"].items()}
-    return {target["task"]: float(target["final_success"]) for target in record["targets"]}
+    return as_record(record).scores()
 
 
-def score_matrices(records: Sequence[Mapping[str, Any]]
-                   ) -> tuple[list[str], dict[str, np.ndarray]]:
+def score_matrices(records: Sequence[RecordLike]) -> tuple[list[str], dict[str, np.ndarray]]:
     """(tasks, method -> scores ``[runs, tasks]``) of one protocol's records.
 
     Every record must score the same tasks: a matrix with holes would weigh tasks
@@ -70,13 +67,14 @@ def score_matrices(records: Sequence[Mapping[str, Any]]
     if not records:
         raise StatsError("no records")
     rows: dict[str, list[dict[str, float]]] = {}
-    for record in records:
-        rows.setdefault(record["method"]["name"], []).append(run_scores(record))
+    typed = [as_record(record) for record in records]
+    for record in typed:
+        rows.setdefault(record.method_name, []).append(record.scores())
     tasks = sorted(next(iter(rows.values()))[0])
     for method, runs in rows.items():
         for scores in runs:
             if sorted(scores) != tasks:
-                raise StatsError(f"{records[0]['protocol']['name']}: a {method} record scores "
+                raise StatsError(f"{typed[0].protocol_name}: a {method} record scores "
                                  f"{sorted(scores)}, another record {tasks}; plot records of "
                                  "one protocol card version together")
     return tasks, {method: np.array([[s[t] for t in tasks] for s in runs])

@@ -21,7 +21,6 @@ and nothing written; it says what it would accept (exit 0) or refuse (exit 1).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections import defaultdict
 from importlib.metadata import PackageNotFoundError, requires
@@ -40,6 +39,7 @@ from taco_bench.evidence import (
     stage_reevaluation_problems,
 )
 from taco_bench.methods.registry import get_method
+from taco_bench.records import record_text
 from taco_bench.results import (
     RESULT_FILE,
     ResultError,
@@ -237,7 +237,7 @@ def _write(groups: Groups, results: Path, policies: Path, replace: bool, refuse:
     for (protocol, method), seeds in sorted(groups.items()):
         for seed, (path, record) in sorted(seeds.items()):
             target = results / protocol / folder_name(method) / f"seed-{seed}.json"
-            text = json.dumps(record, indent=2, sort_keys=True) + "\n"
+            text = record_text(record)  # as the run wrote it: the same record, the same bytes
             if target.exists() and target.read_text() != text and not replace:
                 problems.append(f"{path}: seed: results already hold {target}, with other "
                                 "numbers; pass --replace to supersede it")

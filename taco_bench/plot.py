@@ -32,10 +32,12 @@ from taco_bench import stats
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.protocols import load_protocol
 from taco_bench.export import EXIT_OS, EXIT_USAGE, os_error_line, output_problem
+from taco_bench.methods.registry import get_method
 from taco_bench.metrics import relative_transfer_cost
 from taco_bench.records import Record, RecordLike, ResultError, as_record, load_record
 from taco_bench.results import RESULT_FILE
 from taco_bench.runner.checkpoint import load_checkpoint
+from taco_bench.runner.train import BEST, CHECKPOINT
 
 Records = list[tuple[Path, RecordLike]]  # (the folder it was read from, the record)
 
@@ -161,12 +163,20 @@ def plot_transfer_cost(records: Records, out: Path) -> Path | None:
     return _save(fig, out / "transfer_cost.png")
 
 
-def _w_of(run_dir: Path) -> np.ndarray | None:
-    """The compositional vectors W [tasks, K] of the run's last checkpoint, if any."""
-    for name in ("checkpoint.pt", "best.pt"):
+def _w_of(method: str, run_dir: Path) -> np.ndarray | None:
+    """The compositional vectors w [tasks, K] in the run's last checkpoint, as the method
+    reads them from its saved state (its ``task_weights``); None for a method that has
+    none, or is not installed, and for a run with no checkpoint."""
+    try:
+        task_weights = getattr(get_method(method).load(), "task_weights", None)
+    except UnknownNameError:
+        return None
+    if task_weights is None:  # no w to read: its checkpoints are not even opened
+        return None
+    for name in (CHECKPOINT, BEST):
         if (run_dir / name).exists():
-            agent = load_checkpoint(run_dir / name)["agent"]
-            return agent["w"].numpy() if "w" in agent else None
+            w = task_weights(load_checkpoint(run_dir / name)["agent"])
+            return None if w is None else np.asarray(w)
     return None
 
 
@@ -175,7 +185,7 @@ def plot_w_pca(records: Records, out: Path) -> Path | None:
     for run_dir, record in records:
         record = as_record(record)
         for run in record.multitask_runs(run_dir):  # the MTRL run, or each target's source
-            w = _w_of(run.folder)
+            w = _w_of(record.method_name, run.folder)
             if w is not None:
                 runs.append((run.folder, f"{record.method_name} {run.name} seed {record.seed}",
                              w, run.tasks))

@@ -262,3 +262,22 @@ def test_taco_online_regroups_with_dbscan_on_theta():
     assert record["groups"] == [["a", "b"], ["c"]]
     np.testing.assert_allclose(probs, [0.25, 0.25, 0.5])
     assert agent.propose_task_probs(150) is None and agent.next_regroup == 200
+
+
+def test_the_method_says_where_its_w_is_and_plot_asks_it(tmp_path):
+    """plot's PCA of w reads a run's checkpoint through its method's task_weights: TaCo
+    inherits PaCo's, and a method without one is never opened (its file here is junk)."""
+    from taco_bench import plot
+    from taco_bench.runner.checkpoint import save_checkpoint
+
+    agent = PaCo(CONFIG, SPEC, torch.device("cpu"), 0)
+    np.testing.assert_array_equal(PaCo.task_weights(agent.state_dict()),
+                                  agent.w.detach().numpy())
+    save_checkpoint(tmp_path / "checkpoint.pt", {"agent": agent.state_dict()})
+    for method in ("paco", "taco", "taco-online"):
+        np.testing.assert_array_equal(plot._w_of(method, tmp_path), agent.w.detach().numpy())
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    assert plot._w_of("mtsac", tmp_path / "junk") is None
+    assert plot._w_of("tests:not-installed", tmp_path) is None
+    assert plot._w_of("paco", tmp_path / "junk" / "no-run") is None

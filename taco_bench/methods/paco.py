@@ -269,6 +269,13 @@ class PaCo(SACAgent):
                      explore_w=None if self.explore_w is None else self.explore_w.cpu())
         return state
 
+    @staticmethod
+    def task_weights(state: dict[str, Any]) -> np.ndarray:
+        """Each task's compositional vector, W ``[tasks, K]``, from a saved
+        :meth:`state_dict`: what ``python -m taco_bench.plot`` draws the PCA of, so that
+        only the method knows where in its state w is."""
+        return state["w"].numpy()
+
     def policy_state(self) -> dict[str, Any]:
         return {**super().policy_state(), "w": self.w.detach().cpu()}
 

@@ -1,7 +1,8 @@
 """``python -m taco_bench.plot RUN_DIRS...``: figures from runs, as PNG files.
 
 * ``success_curves.png``: evaluation success over env steps, mean over seeds with a
-  95% bootstrap band, one panel per protocol (MTRL) or transfer target;
+  95% bootstrap band, one panel per protocol (MTRL) or transfer target; each method's
+  label gives its area under the success curve (records.success_auc), mean over seeds;
 * ``transfer_cost.png``: relative transfer cost per target against SAC-scratch;
 * ``w_pca.png``: the PCA of the learned compositional vectors w_tau (the paper's
   PCA figure), for compositional methods;
@@ -110,7 +111,8 @@ def plot_success_curves(records: Records, out: Path) -> Path | None:
         for method, stages in sorted(methods.items()):
             xs, mean, low, high = mean_band([stage.mean_curve for stage in stages], rng)
             seeds = f"{len(stages)} seed{'' if len(stages) == 1 else 's'}"
-            ax.plot(xs, mean, label=f"{method} ({seeds})")
+            auc = np.mean([stage.success_auc for stage in stages])  # over seeds
+            ax.plot(xs, mean, label=f"{method} ({seeds}; success AUC {auc:.2f})")
             ax.fill_between(xs, low, high, alpha=0.25)
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("env steps")

@@ -9,7 +9,8 @@ again, its scores for the statistics, its transfer targets (an MTRL run has none
 the multi-task runs its policies rest on, its summary, and whether it agrees with its
 protocol card. What differs between the kinds is written here, once: a consumer asks
 the record and never reads its ``kind``. A metric derived from the curves is a
-function here and a method on :class:`StageResult` or :class:`Record`.
+function here and a method on :class:`StageResult` or :class:`Record`
+(:func:`success_auc` is one).
 
 :meth:`Record.from_json` validates: it raises :class:`ResultError` naming the field
 and the reason, and never uses ``assert``, so that it holds under ``python -O`` too.
@@ -61,6 +62,21 @@ def mean_success(point: Mapping[str, Any]) -> float:
     return sum(rates) / len(rates)
 
 
+def success_auc(curve: Curve) -> float:
+    """The area under a curve's mean success over env steps (trapezoid rule) divided by
+    the env steps it spans: the stage's average success, in [0, 1], which rewards
+    learning early where the final success cannot tell. A curve of one evaluation (a
+    method that does not learn) spans nothing: its value is that evaluation's."""
+    steps = [point["env_steps"] for point in curve]
+    means = [mean_success(point) for point in curve]
+    span = steps[-1] - steps[0]
+    if span == 0:
+        return means[-1]
+    area = sum((right - left) * (low + high) / 2
+               for left, right, low, high in zip(steps, steps[1:], means, means[1:]))
+    return area / span
+
+
 @dataclass(frozen=True)
 class StageResult:
     """One stage of a record: an MTRL run's one stage, or one transfer target."""
@@ -78,6 +94,10 @@ class StageResult:
     def mean_curve(self) -> list[tuple[int, float]]:
         """(env steps, success averaged over the stage's tasks) at each evaluation."""
         return [(point["env_steps"], mean_success(point)) for point in self.curve]
+
+    @property
+    def success_auc(self) -> float:
+        return success_auc(self.curve)
 
 
 @dataclass(frozen=True)
@@ -255,6 +275,11 @@ class Record:
     # what follows from those
     def stage_curves(self) -> dict[str, Curve]:
         return {name: stage.curve for name, stage in self.stages().items()}
+
+    def success_auc(self) -> float:
+        """:func:`success_auc` of its stages, averaged (over the targets of a transfer)."""
+        areas = [stage.success_auc for stage in self.stages().values()]
+        return sum(areas) / len(areas)
 
     def summary_lines(self, path: str | Path | None = None) -> list[str]:
         """What it found, as the lines a run prints at its end; with ``path``, a last line

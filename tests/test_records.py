@@ -19,6 +19,7 @@ from taco_bench.records import (
     as_record,
     load_record,
     record_type,
+    success_auc,
     write_record,
 )
 
@@ -124,3 +125,33 @@ def test_a_target_from_scratch_is_evaluated_on_its_task_alone():
     assert record.stage_env(task).agent_tasks == (task,)
     assert len(record.multitask_runs(Path("."))) == len(data["targets"]) - 1
 
+
+# -- a metric derived from the curves: the area under the success curve --------------------
+CURVE = [{"env_steps": 0, "success": {"a": 0.0, "b": 0.0}},
+         {"env_steps": 100, "success": {"a": 1.0, "b": 0.0}},  # mean 0.5
+         {"env_steps": 300, "success": {"a": 1.0, "b": 1.0}}]  # mean 1
+
+
+def test_the_area_under_a_hand_made_success_curve():
+    # trapezoids 100 * (0 + 0.5) / 2 + 200 * (0.5 + 1) / 2 = 175, over the 300 steps spanned
+    assert success_auc(CURVE) == pytest.approx(175 / 300)
+    assert success_auc(CURVE[1:]) == pytest.approx(0.75)  # from 100 to 300 env steps
+    assert success_auc([{"env_steps": 0, "success": {"a": 0.4}}]) == 0.4  # evaluated once
+    mtrl = copy.deepcopy(_json("mtrl-mt10-paco.json"))
+    mtrl["curve"] = CURVE
+    assert as_record(mtrl).success_auc() == pytest.approx(175 / 300)
+
+
+def test_a_transfer_records_area_is_per_target_and_averaged():
+    data = copy.deepcopy(_json("transfer-3to1-paco.json"))
+    first, second = data["targets"]
+    first["curve"] = [{"env_steps": 0, "success": {first["task"]: 0.0}},
+                      {"env_steps": 200, "success": {first["task"]: 1.0}}]
+    # a finetune that stopped at the threshold: its span is its own
+    second["curve"] = [{"env_steps": 0, "success": {second["task"]: 1.0}},
+                       {"env_steps": 100, "success": {second["task"]: 1.0}}]
+    record = as_record(data)
+    stages = record.stages()
+    assert stages[first["task"]].success_auc == pytest.approx(0.5)
+    assert stages[second["task"]].success_auc == pytest.approx(1.0)
+    assert record.success_auc() == pytest.approx(0.75)

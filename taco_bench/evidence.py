@@ -212,15 +212,14 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
     typed = as_record(record)
     record = typed.data  # the JSON, for the lines below that read it by key
 
-    from taco_bench.cards.overrides import Overrides, method_card_for
+    from taco_bench.cards.plan import plan_budget
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.agents import build_agent, task_spec
     from taco_bench.runner.checkpoint import load_checkpoint
     from taco_bench.runner.stages import evaluate_agent
 
-    stage = protocol.budget(budget).train
-    card = method_card_for(get_method(record["method"]["name"]).card(), stage, Overrides(),
-                           protocol.stage_origin(budget, "train"))
+    plan = plan_budget(protocol, budget, get_method(record["method"]["name"]).card()
+                       ).train.for_seed(record["seed"])
     problems: list[Problem] = []
     stated = final_success(record)
     curves = typed.stage_curves()
@@ -231,9 +230,9 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
         setup = typed.stage_env(name)  # MTRL's task set, or a target (after its source's)
         env, tasks, kwargs = setup.env, setup.tasks, setup.kwargs
         spec = task_spec(setup.agent_tasks)
-        agent = build_agent(card, spec, torch.device("cpu"), record["seed"])
+        agent = build_agent(plan.card, spec, torch.device("cpu"), record["seed"])
         agent.load_policy_state(load_checkpoint(path)["policy"])
-        return evaluate_agent(agent, stage, env["id"], tasks, kwargs, record["seed"], "sync",
+        return evaluate_agent(agent, plan.on_env(setup.role, env["id"], tasks, kwargs), "sync",
                               torch.device("cpu"))
 
     for name, path in policies.items():
@@ -268,7 +267,7 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
             result = evaluated(name, snapshot)
             episodes = result.success.size
             found = int(result.success.sum())
-            said = round(sum(points[step].values()) * stage.eval_episodes_per_task)
+            said = round(sum(points[step].values()) * plan.stage.eval_episodes_per_task)
             p = fisher_p(said, found, episodes)
             if p < alpha:
                 problems.append((f"curve ({name}) at {step} env steps", (

@@ -109,6 +109,7 @@ class StageEnv:
     tasks: tuple[str, ...]
     kwargs: Mapping[str, Any]
     agent_tasks: tuple[str, ...]  # a target's agent from a source: its tasks, then the target
+    role: str  # what the stage was in its run: "mtrl", or a transfer's "target"
 
 
 @dataclass(frozen=True)
@@ -301,7 +302,7 @@ class MtrlRecord(Record):
     def stage_env(self, stage: str) -> StageEnv:
         env = self.data["env"]
         tasks = tuple(env["tasks"])
-        return StageEnv(env, tasks, {}, tasks)
+        return StageEnv(env, tasks, {}, tasks, "mtrl")
 
     def scores(self) -> dict[str, float]:
         return {task: float(rate) for task, rate in self.data["metrics"]["success"].items()}
@@ -376,7 +377,7 @@ class TransferRecord(Record):
         source = target.source_run
         env = target.data["env"]
         agent_tasks = (stage,) if source is None else (*source["tasks"], stage)
-        return StageEnv(env, (stage,), env["kwargs"], agent_tasks)
+        return StageEnv(env, (stage,), env["kwargs"], agent_tasks, "target")
 
     def scores(self) -> dict[str, float]:
         return {target.task: float(target.final_success) for target in self.targets}

@@ -29,9 +29,9 @@ from typing import Any
 
 from taco_bench.atomic import atomic_write_bytes, folder_lock
 from taco_bench.cards.files import UnknownNameError
-from taco_bench.cards.overrides import Overrides, method_card_for
+from taco_bench.cards.plan import plan_budget
 from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard, load_protocol
-from taco_bench.evaluate import one_line
+from taco_bench.cli import one_line
 from taco_bench.evidence import (
     folder_problems,
     record_problems,
@@ -121,8 +121,7 @@ def _method_problems(record: dict[str, Any], card: ProtocolCard | None,
                  "version that has that card")]
     if card is None:
         return []
-    current = method_card_for(installed, card.budget(budget).train, Overrides(),
-                              card.stage_origin(budget, "train")).hash
+    current = plan_budget(card, budget, installed).train.card.hash
     if record["method"]["hash"] != current:
         return [("method.hash", f"differs from the installed method's card as the {budget} "
                  f"stage runs it ({current[:19]}): rerun with the current card")]

@@ -378,7 +378,7 @@ def statistics_page(smoke: Path) -> str:
              "At the smoke budget nothing learns (every success is 0): the figures show what "
              "is drawn and how, not results.", "",
              "## How the statistics are computed", "",
-             "::: taco_bench.stats", "    options:", "      members: false",
+             "::: taco_bench.records.stats", "    options:", "      members: false",
              "      show_root_heading: false", "      show_root_toc_entry: false", "",
              "## The figures", ""]
     for figure in figures:

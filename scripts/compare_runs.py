@@ -56,10 +56,19 @@ def first_difference(a: Any, b: Any, where: str = "") -> str | None:
     return None if a == b else f"{where or '.'}: {a!r} != {b!r}"
 
 
+def without_log_hashes(record: Any) -> Any:
+    """A record's evidence hashes each stage's metrics.jsonl, whose lines hold wall times:
+    that hash is the clock's; the policies' hashes are the numbers'."""
+    if isinstance(record, dict) and isinstance(record.get("evidence"), dict):
+        record = dict(record, evidence={stage: {k: v for k, v in files.items() if k != "metrics"}
+                                        for stage, files in record["evidence"].items()})
+    return record
+
+
 def read(path: Path) -> Any:
     if path.suffix == ".jsonl":
         return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return json.loads(path.read_text())
+    return without_log_hashes(json.loads(path.read_text()))
 
 
 def main(argv: list[str]) -> int:

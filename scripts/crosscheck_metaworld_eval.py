@@ -43,12 +43,12 @@ from metaworld.env_dict import MT10_V3
 from metaworld.evaluation import evaluation
 
 from taco_bench.cards.protocols import load_protocol
+from taco_bench.cards.seeding import derive_seeds
 from taco_bench.cards.tasksets import METAWORLD_SUFFIX, load_task_set
 from taco_bench.envs.goals import task_goals
 from taco_bench.envs.vector import make_vector_env
 from taco_bench.experts import expert_policy
-from taco_bench.runner.evaluation import evaluate, evaluation_goals
-from taco_bench.cards.seeding import derive_seeds
+from taco_bench.loop.evaluation import evaluate, evaluation_goals
 
 RANDOM_POLICY_SEED = 1234
 

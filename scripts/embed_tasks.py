@@ -11,9 +11,9 @@ import argparse
 import json
 from pathlib import Path
 
-from taco_bench.atomic import atomic_write_text
 from taco_bench.cards.tasksets import task_descriptions_card
-from taco_bench.methods.metadata import EMBEDDINGS_FILE, embeddings_document
+from taco_bench.methods.care_metadata import EMBEDDINGS_FILE, embeddings_document
+from taco_bench.store.atomic import atomic_write_text
 
 
 def render(document: dict) -> str:

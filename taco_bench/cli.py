@@ -11,8 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from taco_bench.logs.sinks import check_sinks
 from taco_bench.runner.checks import SeedError, check_seed
-from taco_bench.runner.sinks import check_sinks
 
 EXIT_USAGE = 2  # the command line named something that does not exist
 EXIT_RUN = 3  # a run folder or checkpoint is not in a state to continue
@@ -73,7 +73,7 @@ def parse_video(value: str | None) -> Path | None:
     place), once its writer and offscreen rendering are known to work here."""
     if value is None:
         return None
-    from taco_bench.runner.video import check_video
+    from taco_bench.loop.video import check_video
 
     check_video()
     return Path(value).expanduser().resolve()

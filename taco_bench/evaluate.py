@@ -37,11 +37,12 @@ from taco_bench.cli import (
     parse_sinks,
     parse_video,
 )
+from taco_bench.logs.sinks import SinkError
+from taco_bench.loop.video import VideoError
 from taco_bench.methods.registry import available_methods, check_fit, get_method
-from taco_bench.runner.checkpoint import CheckpointError
-from taco_bench.runner.request import COMPILE_MODES, DeviceError, RunDirError
-from taco_bench.runner.sinks import SinkError
-from taco_bench.runner.video import VideoError
+from taco_bench.runner.request import COMPILE_MODES, DeviceError
+from taco_bench.store.checkpoint import CheckpointError
+from taco_bench.store.run_files import RunDirError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -123,8 +124,8 @@ def print_listing() -> None:
 def _run(job, run_dir: Path) -> int:
     """Run ``job`` (one run, or one stack) with a clean stop on SIGINT / SIGTERM: the
     exit status, 0 when it ran to its end."""
-    from taco_bench.runner.stopping import Stopped, stop_on_signals
-    from taco_bench.runner.train import MethodFailed
+    from taco_bench.loop.stage_loop import MethodFailed
+    from taco_bench.loop.stopping import Stopped, stop_on_signals
 
     resume = f"python -m taco_bench.evaluate --resume {Path(run_dir).resolve()}"
     try:

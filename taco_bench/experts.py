@@ -24,7 +24,7 @@ from taco_bench.cards.tasksets import METAWORLD_SUFFIX, load_task_set
 from taco_bench.envs.registration import task_set_id
 from taco_bench.envs.task_set_env import OBS_DIM  # the experts read nothing past it
 from taco_bench.envs.vector import make_vector_env
-from taco_bench.runner.evaluation import EvalResult, Policy, evaluate, evaluation_goals
+from taco_bench.loop.evaluation import EvalResult, Policy, evaluate, evaluation_goals
 
 
 def expert_policy(tasks: Sequence[str]) -> Policy:

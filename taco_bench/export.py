@@ -4,7 +4,7 @@ One row per number of every ``metrics.jsonl`` under the folders given (MTRL runs
 each transfer target, source runs): ``run, method, protocol, seed, env_steps, task,
 metric, value``. A per-task number (``eval/success/reach``) has its task in ``task``
 and ``eval/success`` in ``metric``; a number of the whole run leaves ``task`` empty.
-The names are the sinks' (runner/scalars.py), so the table, TensorBoard and W&B hold
+The names are the sinks' (logs/scalars.py), so the table, TensorBoard and W&B hold
 the same series under the same names. The table is written whole or not at all.
 """
 
@@ -19,13 +19,13 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from taco_bench.atomic import atomic_write_text
 from taco_bench.cards.tasksets import metaworld_task_names
-from taco_bench.records import ResultError, load_record
-from taco_bench.results import RESULT_FILE
-from taco_bench.runner.metrics_log import METRICS as METRICS_FILE
-from taco_bench.runner.metrics_log import read_metrics
-from taco_bench.runner.scalars import header_of, line_scalars, line_step
+from taco_bench.logs.metrics_file import read_metrics
+from taco_bench.logs.scalars import header_of, line_scalars, line_step
+from taco_bench.records.types import ResultError, load_record
+from taco_bench.store.atomic import atomic_write_text
+from taco_bench.store.run_files import METRICS as METRICS_FILE
+from taco_bench.store.run_files import RESULT_FILE
 
 COLUMNS = ("run", "method", "protocol", "budget", "overrides", "seed", "env_steps", "task",
            "metric", "value")

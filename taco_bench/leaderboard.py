@@ -9,7 +9,7 @@ stated, and marked where that protocol is not the card's. Only records
 made under the protocol card as it is now count; smoke-budget records are refused.
 The build, ``--check`` and ``--verify`` list on stderr each record they leave out (an
 older card's, or one of a protocol this taco-bench has no card for), with why.
-Each row says what was checked of its records (:mod:`taco_bench.verification`):
+Each row says what was checked of its records (:mod:`taco_bench.records.verification`):
 re-evaluated (``--verify`` evaluates every record's final policies and snapshots from
 the published policies again and stamps those that pass, by command and version), or
 consistency-checked only.
@@ -17,7 +17,7 @@ The bootstrap uses a fixed seed, so the same results give the same page, byte fo
 byte (``--check`` compares the committed page with what the records give).
 
 Each protocol section with records gets its figure, ``leaderboard/<protocol>.png``
-beside the page: rliable's aggregates across its methods (:mod:`taco_bench.stats`).
+beside the page: rliable's aggregates across its methods (:mod:`taco_bench.records.stats`).
 PNG bytes vary with the matplotlib version, so a figure carries the digest of the
 numbers it draws in a PNG text chunk, the page shows it, and ``--check`` compares
 digests: a figure that is missing, stale, or left from a protocol with no records
@@ -35,13 +35,12 @@ from typing import Any
 
 import numpy as np
 
-from taco_bench import stats
-from taco_bench.atomic import atomic_write_text
 from taco_bench.cards.files import tomllib
 from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard, load_protocol, protocol_names
 from taco_bench.cards.tasksets import load_task_set
 from taco_bench.export import os_error_line, output_problem
-from taco_bench.metrics import (
+from taco_bench.records import stats
+from taco_bench.records.protocol_metrics import (
     iqm,
     mean_std,
     mtrl_success,
@@ -51,9 +50,10 @@ from taco_bench.metrics import (
     success_normalized_steps,
     transfer_cost,
 )
-from taco_bench.records import Record, ResultError, TargetResult, load_record, record_type
-from taco_bench.results import folder_name
-from taco_bench.verification import LEADERBOARD, add_stamps, read_stamps, row_mark
+from taco_bench.records.types import Record, ResultError, TargetResult, load_record, record_type
+from taco_bench.records.verification import LEADERBOARD, add_stamps, read_stamps, row_mark
+from taco_bench.store.atomic import atomic_write_text
+from taco_bench.store.run_files import folder_name
 
 REPO = Path(__file__).resolve().parent.parent
 REPORTED = Path(__file__).resolve().parent / "data" / "reported.toml"
@@ -466,8 +466,8 @@ def _verify_record(record: Record, card: ProtocolCard, folder: Path, name: str
     """Whether one record (``name``: protocol/method/seed-n) was evaluated, and its
     problems against its policies in ``folder``, each stage's policy evaluated again."""
     from taco_bench.cards.files import UnknownNameError
-    from taco_bench.evidence import published_policies, stage_reevaluation_problems
     from taco_bench.methods.registry import get_method
+    from taco_bench.runner.evidence import published_policies, stage_reevaluation_problems
 
     method = record.method_name
     try:
@@ -496,7 +496,7 @@ def verify(results_dir: Path, policies: Path) -> int:
     against its policies in ``policies`` (``<protocol>/<method>/seed-<n>/final.pt`` or
     ``<target>.pt``, and their snapshots ``<stage>@<env_steps>.pt``), evaluated again;
     the records it leaves out are listed, with why. Each record that passes is stamped
-    in its row's verified.json (:mod:`taco_bench.verification`)."""
+    in its row's verified.json (:mod:`taco_bench.records.verification`)."""
     results = load_results(results_dir)
     skipped = skipped_records(results_dir, results)
     problems, checked = [], 0

@@ -9,7 +9,7 @@
 * ``aggregate_<protocol>.png``: per protocol, rliable's aggregates across methods: IQM
   and mean with 95% stratified-bootstrap intervals, the performance profile with its
   band, and the probability of improvement between methods (scores as
-  :mod:`taco_bench.stats` defines them: per-task final success for MTRL, per-target
+  :mod:`taco_bench.records.stats` defines them: per-task final success for MTRL, per-target
   final success for transfer).
 
 Records are a run folder's ``result.json`` or a ``results/<protocol>/<method>/seed-<n>.json``.
@@ -29,16 +29,15 @@ matplotlib.use("Agg")  # files only: no display needed
 import matplotlib.pyplot as plt
 import numpy as np
 
-from taco_bench import stats
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.protocols import load_protocol
 from taco_bench.export import EXIT_OS, EXIT_USAGE, os_error_line, output_problem
 from taco_bench.methods.registry import get_method
-from taco_bench.metrics import relative_transfer_cost
-from taco_bench.records import Record, RecordLike, ResultError, as_record, load_record
-from taco_bench.results import RESULT_FILE
-from taco_bench.runner.checkpoint import load_checkpoint
-from taco_bench.runner.train import BEST, CHECKPOINT
+from taco_bench.records import stats
+from taco_bench.records.protocol_metrics import relative_transfer_cost
+from taco_bench.records.types import Record, RecordLike, ResultError, as_record, load_record
+from taco_bench.store.checkpoint import load_checkpoint
+from taco_bench.store.run_files import BEST, CHECKPOINT, RESULT_FILE
 
 Records = list[tuple[Path, RecordLike]]  # (the folder it was read from, the record)
 
@@ -231,7 +230,7 @@ def _intervals(ax, stats_of: dict[str, stats.MethodStats], which: str, colours: 
 def draw_aggregate(title: str, result: stats.Aggregates, path: Path, score: str = "score"
                    ) -> Path:
     """IQM, mean, performance profile and probability of improvement, in one PNG that
-    carries :func:`taco_bench.stats.digest` of what it draws."""
+    carries :func:`taco_bench.records.stats.digest` of what it draws."""
     fig, axes = plt.subplots(2, 2, figsize=FIGSIZE, dpi=DPI)
     palette = plt.get_cmap("tab10")
     colours = {m: palette(i % 10) for i, m in enumerate(sorted(result.methods))}

@@ -27,27 +27,22 @@ from importlib.metadata import PackageNotFoundError, requires
 from pathlib import Path
 from typing import Any
 
-from taco_bench.atomic import atomic_write_bytes, folder_lock
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.plan import plan_budget
 from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard, load_protocol
 from taco_bench.cli import one_line
-from taco_bench.evidence import (
+from taco_bench.methods.registry import get_method
+from taco_bench.records.evidence_files import submission_files
+from taco_bench.records.types import ResultError, read_record, record_text
+from taco_bench.records.verification import SUBMIT, add_stamps
+from taco_bench.runner.evidence import (
     folder_problems,
     record_problems,
     run_folder_policies,
     stage_reevaluation_problems,
 )
-from taco_bench.methods.registry import get_method
-from taco_bench.records import record_text
-from taco_bench.results import (
-    RESULT_FILE,
-    ResultError,
-    folder_name,
-    read_record,
-    submission_files,
-)
-from taco_bench.verification import SUBMIT, add_stamps
+from taco_bench.store.atomic import atomic_write_bytes, folder_lock
+from taco_bench.store.run_files import RESULT_FILE, folder_name
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -70,7 +65,7 @@ def pinned_versions() -> dict[str, str]:
 EXIT_INTERRUPTED = 130  # 128 + SIGINT
 
 
-Problem = tuple[str, str]  # (field, reason), as taco_bench.evidence gives them
+Problem = tuple[str, str]  # (field, reason), as taco_bench.runner.evidence gives them
 
 
 def smoke_refusal(path: Path, budget: str) -> str:

@@ -9,11 +9,11 @@ import torch
 from conftest import compiles_on_cpu
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from taco_bench.loop.batch_layout import make_layout
+from taco_bench.loop.replay import ReplayBuffer
 from taco_bench.methods.base import TransferSource
 from taco_bench.methods.registry import get_method
 from taco_bench.runner.agents import build_agent, task_spec
-from taco_bench.runner.layout import make_layout
-from taco_bench.runner.replay import ReplayBuffer
 
 MT3 = ("reach", "push", "door-open")
 MT10 = ("reach", "push", "pick-place", "door-open", "drawer-open", "drawer-close",

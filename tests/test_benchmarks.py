@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
+from taco_bench.loop.batch_layout import make_layout
+from taco_bench.loop.replay import ReplayBuffer
 from taco_bench.methods.base import TaskSpec
 from taco_bench.methods.registry import get_method
-from taco_bench.runner.layout import make_layout
-from taco_bench.runner.replay import ReplayBuffer
 
 pytestmark = pytest.mark.benchmark
 SPEC = TaskSpec(39, 4, tuple(f"task{i}" for i in range(10)))

@@ -30,8 +30,8 @@ from taco_bench.cli import EXIT_METHOD, EXIT_OS
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.export import main as export_main
 from taco_bench.plot import main as plot_main
-from taco_bench.results import file_sha256, submission_files
-from taco_bench.runner.checkpoint import load_checkpoint, save_checkpoint
+from taco_bench.records.evidence_files import file_sha256, submission_files
+from taco_bench.store.checkpoint import load_checkpoint, save_checkpoint
 
 
 def one_error_line(text: str) -> str:
@@ -384,7 +384,7 @@ def test_a_method_that_never_learns_and_acts_nan_stops_in_one_line(faulty_plugin
 
 
 def test_a_stacked_update_that_raises_stops_in_one_line(faulty_plugin, tmp_path, capsys):
-    """Seeds stacked into one update (runner/stacked.py): a traceback before."""
+    """Seeds stacked into one update (loop/stack.py): a traceback before."""
     out = tmp_path / "runs"
     status = evaluate_main(["--method", "taco_bench_faulty:losses", "--protocol", "mtrl",
                             "--budget", "smoke", "--vector-mode", "sync", "--out", str(out),
@@ -407,7 +407,7 @@ def test_a_stacked_update_that_raises_stops_in_one_line(faulty_plugin, tmp_path,
 CTRL_C_AS_WORKERS_START = """
 import os, signal, threading, time
 from taco_bench.envs.sharded import ShardedVectorEnv
-from taco_bench.runner.stopping import requested, stop_on_signals
+from taco_bench.loop.stopping import requested, stop_on_signals
 
 def forkserver_started():
     me = os.getpid()
@@ -455,7 +455,7 @@ def test_ctrl_c_while_an_evaluation_starts_exits_130_and_its_resume_runs(tmp_pat
     build = stages.make_vector_env
 
     def ctrl_c_as_the_envs_start(*args, **kwargs):
-        os.kill(os.getpid(), signal.SIGINT)  # handled by the clean stop (runner/stopping.py)
+        os.kill(os.getpid(), signal.SIGINT)  # handled by the clean stop (loop/stopping.py)
         return build(*args, **kwargs)
 
     monkeypatch.setattr(stages, "make_vector_env", ctrl_c_as_the_envs_start)

@@ -268,7 +268,7 @@ def test_the_method_says_where_its_w_is_and_plot_asks_it(tmp_path):
     """plot's PCA of w reads a run's checkpoint through its method's task_weights: TaCo
     inherits PaCo's, and a method without one is never opened (its file here is junk)."""
     from taco_bench import plot
-    from taco_bench.runner.checkpoint import save_checkpoint
+    from taco_bench.store.checkpoint import save_checkpoint
 
     agent = PaCo(CONFIG, SPEC, torch.device("cpu"), 0)
     np.testing.assert_array_equal(PaCo.task_weights(agent.state_dict()),

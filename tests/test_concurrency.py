@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from conftest import TINY_FULL, tiny_stage
 
-from taco_bench.atomic import folder_lock, remove_orphans
+from taco_bench.store.atomic import folder_lock, remove_orphans
 from taco_bench.sweep.__main__ import LOCK, build_parser
 from taco_bench.sweep.__main__ import main as sweep_main
 
@@ -74,7 +74,7 @@ def test_a_second_sweep_on_one_out_is_refused_and_a_killed_one_leaves_no_lock(tm
 WRITER = """
 import sys
 from pathlib import Path
-from taco_bench.atomic import atomic_writer
+from taco_bench.store.atomic import atomic_writer
 with atomic_writer(Path(sys.argv[1])) as handle:
     handle.write(b"the new content")
     print("writing", flush=True)
@@ -230,7 +230,7 @@ STOPPABLE = tiny_stage("smoke", total_env_steps=120, exploration_env_steps=100,
 @pytest.mark.slow
 def test_ctrl_c_stops_a_sweep_cleanly_and_its_command_continues_it(card_root, tmp_path,
                                                                    monkeypatch, capsys):
-    from taco_bench.runner.checkpoint import load_checkpoint
+    from taco_bench.store.checkpoint import load_checkpoint
 
     path = card_root / "protocols" / "mtrl-mt10.toml"
     text = path.read_text()

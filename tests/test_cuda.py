@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 import torch
 
+from taco_bench.logs.metrics_file import read_metrics
+from taco_bench.loop.batch_layout import make_layout
+from taco_bench.loop.replay import ReplayBuffer
 from taco_bench.methods.registry import get_method
 from taco_bench.runner.agents import build_agent, task_spec
-from taco_bench.runner.checkpoint import load_checkpoint
-from taco_bench.runner.layout import make_layout
-from taco_bench.runner.metrics_log import read_metrics
-from taco_bench.runner.replay import ReplayBuffer
+from taco_bench.store.checkpoint import load_checkpoint
 
 pytestmark = [pytest.mark.cuda, pytest.mark.skipif(not torch.cuda.is_available(),
                                                    reason="needs a CUDA device")]

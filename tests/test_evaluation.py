@@ -10,7 +10,7 @@ import pytest
 from taco_bench.cards.tasksets import load_task_set
 from taco_bench.envs.vector import make_vector_env
 from taco_bench.experts import evaluate_experts
-from taco_bench.runner.evaluation import evaluate, evaluation_goals
+from taco_bench.loop.evaluation import evaluate, evaluation_goals
 
 EXPERTS = {
     "reach": experts.SawyerReachV3Policy,

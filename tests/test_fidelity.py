@@ -10,10 +10,10 @@ import pytest
 import torch
 from test_accelerator import MT3, filled_replay
 
+from taco_bench.loop.batch_layout import make_layout
 from taco_bench.methods.registry import available_methods, get_method
 from taco_bench.methods.sac import SACAgent, bounded_log_std
 from taco_bench.runner.agents import build_agent, task_spec
-from taco_bench.runner.layout import make_layout
 
 # Each reference card's log-std as its code has it: (transform, min, max).
 LOG_STD = {

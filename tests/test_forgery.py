@@ -26,8 +26,9 @@ from conftest import tiny_stage
 
 from taco_bench import leaderboard, submit
 from taco_bench.cards.files import cards_root
-from taco_bench.evidence import ALPHA, fisher_p
-from taco_bench.results import file_sha256, snapshot_file
+from taco_bench.records.evidence_files import file_sha256
+from taco_bench.runner.evidence import ALPHA, fisher_p
+from taco_bench.store.run_files import snapshot_file
 
 TINY_FULL = tiny_stage(total_env_steps=800, eval_interval=160, eval_episodes_per_task=2,
                        checkpoint_interval=160)
@@ -213,8 +214,8 @@ def test_an_untrained_network_with_a_fake_curve_ending_at_its_success_is_refused
     from taco_bench.cards.protocols import load_protocol
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.agents import build_agent, task_spec
-    from taco_bench.runner.checkpoint import save_checkpoint
     from taco_bench.runner.stages import evaluate_agent
+    from taco_bench.store.checkpoint import save_checkpoint
 
     folder = run_dir(runs)
     record = json.loads((folder / "result.json").read_text())

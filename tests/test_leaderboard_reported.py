@@ -12,7 +12,7 @@ import pytest
 
 from taco_bench import leaderboard
 from taco_bench.cards.protocols import load_protocol
-from taco_bench.results import ResultError
+from taco_bench.records.types import ResultError
 
 
 def _page(tmp_path: Path) -> str:

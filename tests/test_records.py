@@ -10,8 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from taco_bench.records import (
-    MTRL_STAGE,
+from taco_bench.records.types import (
     MtrlRecord,
     Record,
     ResultError,
@@ -22,6 +21,7 @@ from taco_bench.records import (
     success_auc,
     write_record,
 )
+from taco_bench.store.run_files import MTRL_STAGE
 
 REPO = Path(__file__).resolve().parent.parent
 # Two real smoke records (paco on mtrl-mt10 and on transfer-3to1, as a run wrote them),

@@ -23,7 +23,7 @@ from taco_bench.envs.goals import NUM_GOALS
 from taco_bench.envs.registration import task_set_id
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.methods.registry import get_method
-from taco_bench.runner.checkpoint import save_checkpoint
+from taco_bench.store.checkpoint import save_checkpoint
 from taco_bench.sweep.__main__ import main as sweep_main
 
 SMOKE = ["--protocol", "mtrl-mt10", "--budget", "smoke", "--vector-mode", "sync",
@@ -244,7 +244,7 @@ def test_a_finite_value_that_is_not_an_integer_stays_refused(tmp_path, capsys):
 def test_a_record_naming_a_protocol_alias_is_refused_by_submit(smoke_runs):
     """results/ files records by the card's name: a record that says 'mtrl' (an edit; runs
     write the card's name) would be filed apart from its protocol's."""
-    from taco_bench.results import read_record
+    from taco_bench.records.types import read_record
     from taco_bench.submit import check_record, pinned_versions
 
     smoke_runs.get("random", "mtrl-mt10")

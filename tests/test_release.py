@@ -91,12 +91,12 @@ def test_breaking_changes_come_first_in_each_entry():
 
 
 def test_the_changelog_names_the_record_schema_the_code_writes():
-    """A schema bump is a breaking change: the version results.py writes is named."""
-    schema = re.search(r"^SCHEMA_VERSION = (\d+)", (REPO / "taco_bench" / "results.py")
+    """A schema bump is a breaking change: the version records/types.py writes is named."""
+    schema = re.search(r"^SCHEMA_VERSION = (\d+)", (REPO / "taco_bench" / "records" / "types.py")
                        .read_text(), re.MULTILINE)
-    assert schema, "results.py defines no SCHEMA_VERSION"
+    assert schema, "records/types.py defines no SCHEMA_VERSION"
     assert f"schema {schema[1]}" in CHANGELOG.read_text().lower(), (
-        f"results.py writes record schema {schema[1]}; CHANGELOG.md never names it")
+        f"records/evidence_files.py writes record schema {schema[1]}; CHANGELOG.md never names it")
 
 
 def test_the_duck_typed_contract_is_refused_from_the_version_that_said_so():

@@ -8,9 +8,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from taco_bench.runner.checkpoint import load_checkpoint, save_checkpoint
-from taco_bench.runner.layout import make_layout
-from taco_bench.runner.replay import FIELDS, ReplayBuffer
+from taco_bench.loop.batch_layout import make_layout
+from taco_bench.loop.replay import FIELDS, ReplayBuffer
+from taco_bench.store.checkpoint import load_checkpoint, save_checkpoint
 
 
 def fill(buffer, tasks, start=0):

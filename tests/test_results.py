@@ -13,7 +13,7 @@ import pytest
 from taco_bench import leaderboard, submit
 from taco_bench.cards.protocols import load_protocol
 from taco_bench.methods.registry import get_method
-from taco_bench.results import ResultError, read_record, validate_record
+from taco_bench.records.types import ResultError, read_record, validate_record
 from taco_bench.runner.protocol import RunRequest, run_protocol
 
 
@@ -136,8 +136,8 @@ def test_leaderboard_check_mode(tmp_path, smoke_records):
 
 def test_each_section_with_records_has_its_figure_and_check_holds_it(tmp_path, smoke_records,
                                                                       capsys):
-    from taco_bench import stats
     from taco_bench.plot import draw_aggregate
+    from taco_bench.records import stats
 
     root = results_tree(tmp_path / "results", smoke_records)
     page = tmp_path / "leaderboard.md"
@@ -319,7 +319,7 @@ def test_verify_refuses_a_success_forged_with_every_file_made_to_match(tiny_runs
                                                                      capsys):
     """A forger who edits the record, its metrics.jsonl and the hash in step passes every
     check of the files; the policy evaluated again does not say what they say."""
-    from taco_bench.results import file_sha256
+    from taco_bench.records.evidence_files import file_sha256
 
     run_dir = seed_dir(tiny_runs, 0)
     lines = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
@@ -401,7 +401,7 @@ def _cost(record):
 def test_a_transfer_records_arithmetic_is_recomputed(smoke_records, edit, field):
     """The transfer branch of the checks, on a real (smoke) transfer record held
     against its own budget: as made it passes; each edit is named."""
-    from taco_bench.evidence import record_problems
+    from taco_bench.runner.evidence import record_problems
 
     card = load_protocol("transfer-3to1")
     record = copy.deepcopy(smoke_records["transfer-3to1"])
@@ -485,7 +485,7 @@ def test_dry_run_refuses_what_submit_would_and_writes_nothing(random_smoke, tmp_
 
 # -- what a run prints at its end --------------------------------------------------------------
 def _transfer_record(n, n_scratch, method="taco"):
-    from taco_bench.metrics import seed_transfer_costs
+    from taco_bench.records.protocol_metrics import seed_transfer_costs
 
     cost, relative = seed_transfer_costs(n, n_scratch)
     target = {"task": "door-open", "source": "reach-push-peg", "reached": n is not None,
@@ -516,7 +516,7 @@ def _transfer_record(n, n_scratch, method="taco"):
 def test_a_transfer_summary_gives_n_alpha_and_each_cost(n, n_scratch, expected):
     """It printed one long line, with 'n/a (needs both to reach it)' and 'n/a (neither
     reached it)' side by side, and never alpha nor where the record went."""
-    from taco_bench.results import summary_lines
+    from taco_bench.records.evidence_files import summary_lines
 
     lines = summary_lines(_transfer_record(n, n_scratch), "runs/x/result.json")
     assert lines == ["transfer-3to1 / taco / seed 0: success threshold 0.9",

@@ -20,12 +20,12 @@ from taco_bench.cards.overrides import parse_overrides
 from taco_bench.cards.protocols import load_protocol
 from taco_bench.cards.schema import CardError
 from taco_bench.evaluate import main as evaluate_main
+from taco_bench.logs.metrics_file import read_metrics
+from taco_bench.loop.stage_loop import checkpoint_due, still_finished
 from taco_bench.methods.registry import get_method
-from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from taco_bench.runner.metrics_log import read_metrics
 from taco_bench.runner.protocol import RunRequest, run_dir_for, run_protocol
-from taco_bench.runner.request import RunDirError
-from taco_bench.runner.train import checkpoint_due, still_finished
+from taco_bench.store.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from taco_bench.store.run_files import RunDirError
 
 pytestmark = pytest.mark.slow
 CLOCK_FIELDS = {"wall_time", "env_steps_per_s", "updates_per_s", "seconds"}

@@ -14,11 +14,11 @@ from pathlib import Path
 import pytest
 
 from taco_bench.export import main as export_main
-from taco_bench.runner.checkpoint import load_checkpoint
-from taco_bench.runner.metrics_log import MetricsFileError, MetricsLog, cover_problem, read_metrics
-from taco_bench.runner.scalars import line_scalars, line_step
-from taco_bench.runner.sinks import SinkError, TensorBoardSink, check_sinks
-from taco_bench.runner.wandb_log import history_rows, run_logs
+from taco_bench.logs.metrics_file import MetricsFileError, MetricsLog, cover_problem, read_metrics
+from taco_bench.logs.scalars import line_scalars, line_step
+from taco_bench.logs.sinks import SinkError, TensorBoardSink, check_sinks
+from taco_bench.logs.wandb_log import history_rows, run_logs
+from taco_bench.store.checkpoint import load_checkpoint
 
 # A smoke MTRL run long enough to be killed between two checkpoints with lines written
 # after the first: checkpoints at 320, 640, 960 env steps, evaluations at 400 and 800.

@@ -27,12 +27,13 @@ import torch
 from test_accelerator import filled_replay, small_card
 
 from taco_bench.evaluate import main as evaluate_main
+from taco_bench.logs.metrics_file import read_metrics
+from taco_bench.loop.batch_layout import make_layout
+from taco_bench.loop.stack import reconcile_pending
 from taco_bench.methods.base import TransferSource
 from taco_bench.runner.agents import build_agent, task_spec
-from taco_bench.runner.checkpoint import load_checkpoint, save_checkpoint
-from taco_bench.runner.layout import make_layout
-from taco_bench.runner.metrics_log import read_metrics
-from taco_bench.runner.stacked import PENDING, reconcile_pending
+from taco_bench.store.checkpoint import load_checkpoint, save_checkpoint
+from taco_bench.store.run_files import PENDING
 
 MT3 = ("reach", "push", "door-open")
 RTOL = 1e-5

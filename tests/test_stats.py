@@ -9,8 +9,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from taco_bench import stats
-from taco_bench.metrics import iqm, probability_of_improvement, stratified_bootstrap
+from taco_bench.records import stats
+from taco_bench.records.protocol_metrics import (
+    iqm,
+    probability_of_improvement,
+    stratified_bootstrap,
+)
 
 # Fixed score matrices [runs, tasks] on a 0.05 grid, so that ties occur (as they do
 # with success rates over a few episodes) and the percentile intervals are not too

@@ -22,8 +22,9 @@ from hypothesis import strategies as st
 from test_accelerator import filled_replay, small_card
 
 from taco_bench.cards.tasksets import task_descriptions_card
+from taco_bench.loop.batch_layout import make_layout
 from taco_bench.methods.base import TaskSpec
-from taco_bench.methods.metadata import (
+from taco_bench.methods.care_metadata import (
     MetadataError,
     metadata_embeddings,
     read_embeddings,
@@ -36,7 +37,6 @@ from taco_bench.nn.mlp import PLAIN, TaskMLP
 from taco_bench.nn.moore import combine, gram_schmidt
 from taco_bench.nn.soft_module import SoftModularNet
 from taco_bench.runner.agents import build_agent, task_spec
-from taco_bench.runner.layout import make_layout
 
 NEW = ("film", "pcgrad", "soft-module", "care", "moore")
 MT3 = ("reach", "push", "door-open")

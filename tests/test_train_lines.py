@@ -6,16 +6,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from taco_bench.loop.drive import train_loop
 
 from taco_bench.cards.protocols import Stage
 from taco_bench.cards.seeding import derive_seeds
 from taco_bench.envs.registration import single_task_id
+from taco_bench.logs.metrics_file import read_metrics
+from taco_bench.logs.scalars import line_scalars
+from taco_bench.loop.stage_loop import StageLoop, StageRun
+from taco_bench.loop.window import TrainWindow
 from taco_bench.methods.registry import get_method
 from taco_bench.runner.agents import build_agent, task_spec
-from taco_bench.runner.metrics_log import read_metrics
-from taco_bench.runner.scalars import line_scalars
-from taco_bench.runner.train import StageLoop, StageRun, train_loop
-from taco_bench.runner.window import TrainWindow
 
 
 def test_the_window_means_returns_and_success_per_task_and_over_its_episodes():

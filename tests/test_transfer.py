@@ -10,7 +10,7 @@ import torch
 from taco_bench.methods.anil import ANIL
 from taco_bench.methods.base import Batch, TaskSpec, TransferSource
 from taco_bench.methods.sac import SACConfig
-from taco_bench.runner.checkpoint import load_checkpoint
+from taco_bench.store.checkpoint import load_checkpoint
 
 CONFIG = SACConfig(batch_size=24, hidden_sizes=(16, 16), replay_capacity=100)
 SPEC = TaskSpec(39, 4, ("a", "b", "c"))

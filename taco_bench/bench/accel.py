@@ -125,7 +125,7 @@ def bench_vector_step(stack: int, steps: int = 300, prebuild: bool = True) -> di
     from taco_bench.envs.cores import stack_cores
     from taco_bench.envs.episodes import build_task_envs
     from taco_bench.envs.vector import make_vector_env
-    from taco_bench.runner.train import INFO_KEYS
+    from taco_bench.loop.stage_loop import INFO_KEYS
 
     envs = [make_vector_env("TaCoBench/MT10-v0", 10, mode="async", episode_length=150,
                             goal_seed=seed, autoreset=gym.vector.AutoresetMode.SAME_STEP,
@@ -159,8 +159,8 @@ def bench_act_and_store(method: str, device, size: BenchSize = FULL) -> dict[str
 
     from taco_bench.bench.update import _agent_and_batch
     from taco_bench.envs.task_set_env import ACTION_DIM, OBS_DIM
-    from taco_bench.runner.policy import agent_policy
-    from taco_bench.runner.replay import ReplayBuffer
+    from taco_bench.loop.policy import agent_policy
+    from taco_bench.loop.replay import ReplayBuffer
 
     agent, _ = _agent_and_batch(method, size.batch_size, size.width, 10, device)
     policy = agent_policy(agent, device, deterministic=False)
@@ -215,9 +215,10 @@ def real_run(method: str, stack: int, env_steps: int, device_name: str, out: str
     from pathlib import Path
 
     from taco_bench.cards.protocols import load_protocol
+    from taco_bench.logs.metrics_file import read_metrics
     from taco_bench.methods.registry import get_method
-    from taco_bench.runner.metrics_log import read_metrics
     from taco_bench.runner.protocol import RunRequest, run_dir_for, run_protocols
+    from taco_bench.store.run_files import METRICS
 
     interval = env_steps  # one evaluation at the end, as the full budget's 200K have
     requests = [RunRequest(method=get_method(method), protocol=load_protocol("mtrl-mt10"),
@@ -230,7 +231,7 @@ def real_run(method: str, stack: int, env_steps: int, device_name: str, out: str
     start = time.perf_counter()
     run_protocols(requests)
     wall = time.perf_counter() - start
-    lines = read_metrics(run_dir_for(requests[0]) / "metrics.jsonl", "train")
+    lines = read_metrics(run_dir_for(requests[0]) / METRICS, "train")
     steady = [line["env_steps_per_s"] for line in lines[1:]] or [lines[-1]["env_steps_per_s"]]
     return {"method": method, "stack": stack, "env_steps_per_seed": env_steps,
             "wall_s": wall, "steady_env_steps_per_s": stack * statistics.median(steady),
@@ -286,7 +287,7 @@ def bench_accel(device_name: str, methods: list[str], stacks: list[int], modes: 
             real_stack, real_steps)["env_steps_per_s"]
         figures["real_run"] = real
         if size == FULL:
-            from taco_bench.atomic import atomic_write_text
+            from taco_bench.store.atomic import atomic_write_text
 
             atomic_write_text(_speed_path(), json.dumps({
                 "env_steps_per_s": real["steady_env_steps_per_s"], "device": device_name,

@@ -22,9 +22,10 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
     from taco_bench.cards.protocols import Stage
     from taco_bench.cards.seeding import derive_seeds
     from taco_bench.envs.registration import single_task_id
+    from taco_bench.loop.drive import train_stage
+    from taco_bench.loop.stage_loop import StageRun
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.agents import build_agent, task_spec
-    from taco_bench.runner.train import StageRun, train_stage
 
     shapes = {} if hidden_sizes is None else {"hidden_sizes": hidden_sizes}  # else the card's
     card = get_method("sac").card().with_config({"batch_size": batch_size, **shapes}, "bench")
@@ -93,7 +94,9 @@ def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_inter
 
     from taco_bench.cards.protocols import load_protocol
     from taco_bench.envs.registration import task_set_id
-    from taco_bench.runner.train import CHECKPOINT, BenchOptions, StageRun, train_stage
+    from taco_bench.loop.drive import train_stage
+    from taco_bench.loop.stage_loop import BenchOptions, StageRun
+    from taco_bench.store.run_files import CHECKPOINT
 
     template = load_protocol("mtrl-mt10").full.train
     stage = dataclasses.replace(template, total_env_steps=env_steps, eval_interval=eval_interval,
@@ -130,10 +133,11 @@ def evaluate_learned(method: str, task_set: str, seed: int, out: str,
     from taco_bench.cards.protocols import load_protocol
     from taco_bench.envs.registration import task_set_id
     from taco_bench.envs.vector import make_vector_env
-    from taco_bench.runner.checkpoint import load_checkpoint
-    from taco_bench.runner.evaluation import evaluate, evaluation_goals
-    from taco_bench.runner.policy import agent_policy
-    from taco_bench.runner.train import CHECKPOINT, INFO_KEYS
+    from taco_bench.loop.evaluation import evaluate, evaluation_goals
+    from taco_bench.loop.policy import agent_policy
+    from taco_bench.loop.stage_loop import INFO_KEYS
+    from taco_bench.store.checkpoint import load_checkpoint
+    from taco_bench.store.run_files import CHECKPOINT
 
     stage, overrides = _with_settings(method, load_protocol("mtrl-mt10").full.train, settings)
     agent, tasks, seeds = _mtrl_agent(method, task_set, seed, stage, overrides)

@@ -35,8 +35,9 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str,
     from taco_bench.cards.seeding import derive_seeds
     from taco_bench.cards.tasksets import load_task_set
     from taco_bench.envs.registration import task_set_id
+    from taco_bench.loop.drive import train_stage
+    from taco_bench.loop.stage_loop import BenchOptions, StageRun
     from taco_bench.methods.registry import get_method
-    from taco_bench.runner.train import BenchOptions, StageRun, train_stage
 
     task_set = load_task_set("mt10")
     tasks = task_set.tasks
@@ -71,7 +72,7 @@ def _raw_rate(vector_steps: int, prebuild: bool = True) -> float:
     import taco_bench  # noqa: F401
     from taco_bench.envs.episodes import build_task_envs
     from taco_bench.envs.vector import make_vector_env
-    from taco_bench.runner.train import INFO_KEYS
+    from taco_bench.loop.stage_loop import INFO_KEYS
 
     envs = make_vector_env("TaCoBench/MT10-v0", 10, mode="async", episode_length=EPISODE,
                            goal_seed=0, autoreset=gym.vector.AutoresetMode.SAME_STEP,
@@ -96,7 +97,7 @@ def act_call_ms(method: str, calls: int = 300) -> dict:
     import torch
 
     from taco_bench.envs.task_set_env import OBS_DIM
-    from taco_bench.runner.policy import agent_policy
+    from taco_bench.loop.policy import agent_policy
 
     agent = _mt10_agent(method, None, 0)
     policy = agent_policy(agent, torch.device("cpu"), deterministic=False)

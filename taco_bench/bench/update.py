@@ -70,11 +70,11 @@ def _agent_and_batch(method: str, batch_size: int, width: int, num_tasks: int,
                      device, seed: int = 0, **config: object):
     """``method``'s agent at the given shapes, and one MT-style batch for it."""
     from taco_bench.envs.task_set_env import ACTION_DIM, OBS_DIM
+    from taco_bench.loop.allocator import keep_freed_memory
+    from taco_bench.loop.batch_layout import make_layout
+    from taco_bench.loop.replay import ReplayBuffer
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.agents import build_agent
-    from taco_bench.runner.allocator import keep_freed_memory
-    from taco_bench.runner.layout import make_layout
-    from taco_bench.runner.replay import ReplayBuffer
 
     keep_freed_memory()  # as the runner does
     card = get_method(method).card()

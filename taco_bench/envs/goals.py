@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from taco_bench.atomic import atomic_write_bytes
 from taco_bench.cards.tasksets import METAWORLD_SUFFIX
+from taco_bench.store.atomic import atomic_write_bytes
 
 NUM_GOALS = 50  # Meta-World's fixed number of goals per task
 

@@ -53,7 +53,7 @@ def signals_held():
     SIGINT) and a worker not yet in serve_shard (which ignores both) die of it with a
     traceback of their own, and the parent's start fails with a second one. This
     process's handlers stay as they are: its other threads take the signal meanwhile,
-    or it waits for the unblock, so the clean stop (runner/stopping.py) still hears it."""
+    or it waits for the unblock, so the clean stop (loop/stopping.py) still hears it."""
     # The resource tracker first: starting it unblocks both signals in this thread
     # (multiprocessing blocks them around its start, then unblocks rather than
     # restores), which would start the forkserver after it unmasked.

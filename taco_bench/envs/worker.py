@@ -23,7 +23,7 @@ def serve_shard(conn, env_id: str, env_kwargs: dict, count: int, autoreset_mode:
     """Serve one shard, physical envs ``first`` to ``first + count - 1``: build the
     envs and answer the parent's commands; a step's arrays go through ``buffers``."""
     # Ctrl-C in a terminal (and a scheduler's SIGTERM) reaches every process of the
-    # group: the parent decides how the run stops (runner/stopping.py) and closes its
+    # group: the parent decides how the run stops (loop/stopping.py) and closes its
     # workers; a worker that took the signal itself would die mid-step, with a
     # traceback of its own, and break the parent's pipe. (A worker whose parent is
     # gone ends at the closed pipe.)

@@ -5,7 +5,7 @@ Built as CARE's official code builds it (facebookresearch/mtrl; ``nn/care.py`` c
 each part): one task encoder for the agent, trained by the critic loss alone; one
 mixture of experts under both critics, its target following at ``encoder_tau``; the
 actor's experts tied to the critics' and detached in the actor loss. The embeddings
-come from ``taco_bench/data/task-embeddings.json`` (``methods/metadata.py``).
+come from ``taco_bench/data/task-embeddings.json`` (``methods/care_metadata.py``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from torch import nn
 
 from taco_bench.cards.schema import CardError, param
 from taco_bench.methods.base import TaskSpec
-from taco_bench.methods.metadata import metadata_embeddings
+from taco_bench.methods.care_metadata import metadata_embeddings
 from taco_bench.methods.sac import SACAgent, SACConfig, network
 from taco_bench.nn.care import (
     CAREActor,

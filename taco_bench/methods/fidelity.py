@@ -15,10 +15,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from taco_bench.atomic import atomic_write_text
 from taco_bench.cards.methods import MethodCard
 from taco_bench.cards.schema import field_help, to_plain
 from taco_bench.methods.registry import REFERENCE_METHODS, get_method
+from taco_bench.store.atomic import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[2]
 PAGE = REPO / "docs" / "FIDELITY.md"

@@ -21,10 +21,10 @@ from taco_bench.cards.protocols import BUDGETS, ProtocolCard
 from taco_bench.cards.schema import CardError
 from taco_bench.cards.tasksets import TaskSetCard, load_task_set
 from taco_bench.methods.registry import available_methods
-from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint
-from taco_bench.runner.request import RunDirError, RunRequest, run_dir_for
+from taco_bench.runner.request import RunRequest, run_dir_for
 from taco_bench.runner.sources import check_source
-from taco_bench.runner.train import BEST
+from taco_bench.store.checkpoint import CheckpointError, load_checkpoint
+from taco_bench.store.run_files import BEST, RunDirError
 
 MAX_SEED = 2**32 - 1  # Meta-World seeds numpy's legacy global RNG with the run seed
 
@@ -80,7 +80,7 @@ def _check_out(run_dir: Path) -> None:
 def _check_batch(plan: StagePlan, overrides: Overrides,
                  task_sets: Sequence[TaskSetCard]) -> None:
     """A learning method's batch holds a sample of every task the stage trains on
-    (the batch layout, runner/layout.py, gives each task a chunk of its own)."""
+    (the batch layout, loop/batch_layout.py, gives each task a chunk of its own)."""
     card = plan.card
     batch_size = getattr(card.config, "batch_size", None)
     if not isinstance(batch_size, int) or not task_sets:

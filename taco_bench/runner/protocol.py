@@ -22,7 +22,6 @@ from typing import Any
 
 import torch
 
-from taco_bench.atomic import atomic_write_text
 from taco_bench.cards.overrides import parse_overrides, target_stage_items
 from taco_bench.cards.plan import BudgetPlan, plan_budget
 from taco_bench.cards.schema import to_plain
@@ -30,23 +29,18 @@ from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
 from taco_bench.cards.twins import mtrl_twin
 from taco_bench.envs.registration import task_set_id
 from taco_bench.methods.registry import get_method
-from taco_bench.provenance import device_description, git_state, package_versions
-from taco_bench.results import (
-    RESULT_FILE,
-    SCHEMA_VERSION,
+from taco_bench.records.evidence_files import (
     now_iso,
     record_snapshot_steps,
     stage_curves,
     stage_evidence,
-    stage_folder,
     summary_lines,
-    write_record,
 )
+from taco_bench.records.provenance import device_description, git_state, package_versions
+from taco_bench.records.types import SCHEMA_VERSION, write_record
 from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.checks import check_method_overrides, check_requests
 from taco_bench.runner.request import (
-    REQUEST_FILE,
-    RunDirError,
     RunRequest,
     compile_mode,
     finished_record,
@@ -57,9 +51,16 @@ from taco_bench.runner.request import (
     run_dir_for,
 )
 from taco_bench.runner.sources import SourcePolicy, source_dir, source_policies
-from taco_bench.runner.stages import Context, StageJob, evaluate_only, say, train
-from taco_bench.runner.train import CHECKPOINT
+from taco_bench.runner.stages import Context, StageJob, evaluate_only, say, train_jobs
 from taco_bench.runner.transfer import run_transfer
+from taco_bench.store.atomic import atomic_write_text
+from taco_bench.store.run_files import (
+    CHECKPOINT,
+    REQUEST_FILE,
+    RESULT_FILE,
+    RunDirError,
+    stage_folder,
+)
 
 __all__ = ["RunRequest", "checked_plan", "request_from_run_dir", "run_dir_for", "run_protocol",
            "run_protocols"]
@@ -81,7 +82,7 @@ def _run_mtrl(ctxs: Sequence[Context]) -> list[dict[str, Any]]:
                      ctx.run_dir, f"{ctx.request.method.name} {protocol.name} s{plan.seed}")
             for ctx, plan in zip(ctxs, plans)]
     if jobs[0].agent.learns:
-        runs = [(outcome.evals, outcome.wall_time) for outcome in train(jobs)]
+        runs = [(outcome.evals, outcome.wall_time) for outcome in train_jobs(jobs)]
     else:
         runs = [(evaluate_only(job), 0.0) for job in jobs]
     stage, card = plans[0].stage, plans[0].card

@@ -25,16 +25,12 @@ import torch
 from taco_bench.cards.protocols import ProtocolCard, load_protocol
 from taco_bench.envs.vector import VectorMode
 from taco_bench.methods.registry import MethodEntry, get_method
-from taco_bench.results import RESULT_FILE, folder_name, read_record
+from taco_bench.records.types import read_record
+from taco_bench.store.run_files import REQUEST_FILE, RESULT_FILE, RunDirError, folder_name
 
-REQUEST_FILE = "run.json"
 # torch.compile's modes; "auto" is reduce-overhead (CUDA graphs) on CUDA, else default
 CompileMode = Literal["auto", "default", "reduce-overhead", "max-autotune"]
 COMPILE_MODES: tuple[str, ...] = get_args(CompileMode)
-
-
-class RunDirError(RuntimeError):
-    """A run directory is not in the state the command expects."""
 
 
 class DeviceError(RuntimeError):
@@ -54,8 +50,8 @@ class RunRequest:
     source: Path | None = None  # transfer: an existing MTRL run to transfer from
     compile: CompileMode | None = None  # --compile: speed only, never results
     stack: tuple[int, ...] = ()  # --stack: the seeds trained with this one (itself included)
-    log: tuple[str, ...] = ()  # --log: sinks fed from metrics.jsonl (runner/sinks.py)
-    video: Path | None = None  # --video: the final evaluation's MP4s under it (runner/video.py)
+    log: tuple[str, ...] = ()  # --log: sinks fed from metrics.jsonl (logs/sinks.py)
+    video: Path | None = None  # --video: the final evaluation's MP4s under it (loop/video.py)
 
     def as_dict(self) -> dict[str, Any]:
         return {"method": self.method.name, "protocol": self.protocol.name,

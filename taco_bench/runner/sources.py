@@ -21,14 +21,19 @@ from taco_bench.cards.plan import StagePlan
 from taco_bench.cards.schema import content_hash, to_plain
 from taco_bench.cards.tasksets import TaskSetCard
 from taco_bench.envs.registration import task_set_id
+from taco_bench.logs.metrics_file import MetricsFileError, read_metrics
 from taco_bench.methods.base import TransferSource
-from taco_bench.results import folder_name
 from taco_bench.runner.agents import build_agent, task_spec
-from taco_bench.runner.checkpoint import load_checkpoint
-from taco_bench.runner.metrics_log import MetricsFileError, read_metrics
-from taco_bench.runner.request import REQUEST_FILE, RunDirError
-from taco_bench.runner.stages import Context, StageJob, say, train
-from taco_bench.runner.train import BEST, CHECKPOINT, METRICS
+from taco_bench.runner.stages import Context, StageJob, say, train_jobs
+from taco_bench.store.checkpoint import load_checkpoint
+from taco_bench.store.run_files import (
+    BEST,
+    CHECKPOINT,
+    METRICS,
+    REQUEST_FILE,
+    RunDirError,
+    folder_name,
+)
 
 
 @dataclass(frozen=True)
@@ -88,7 +93,7 @@ def source_policies(ctxs: Sequence[Context], source_set: TaskSetCard,
         jobs.append(StageJob(ctx, seeded, agent, folder,
                              f"source {source_set.name} s{ctx.request.seed}"))
     if jobs:
-        train(jobs)
+        train_jobs(jobs)
     mode = plan.protocol.transfer_mode
     return [_best_of(folder, source_set, mode) for folder in folders]
 

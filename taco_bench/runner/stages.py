@@ -17,29 +17,29 @@ from typing import Any
 import gymnasium as gym
 import torch
 
-from taco_bench.atomic import remove_orphans
 from taco_bench.cards.plan import BudgetPlan, StagePlan
 from taco_bench.cards.schema import content_hash, to_plain
 from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import make_vector_env
+from taco_bench.logs.metrics_file import MetricsLog, cover_problem
+from taco_bench.logs.sinks import make_sinks
+from taco_bench.loop.drive import train_stage
+from taco_bench.loop.evaluation import EvalResult, evaluate, evaluation_goals
+from taco_bench.loop.policy import agent_policy
+from taco_bench.loop.stack import StackedStages, reconcile_pending
+from taco_bench.loop.stage_loop import MethodFailed, StageOutcome, StageRun, checked_actions
+from taco_bench.loop.stopping import raise_if_requested
 from taco_bench.methods.base import Method
-from taco_bench.runner.checkpoint import load_checkpoint, save_checkpoint
-from taco_bench.runner.evaluation import EvalResult, evaluate, evaluation_goals
-from taco_bench.runner.metrics_log import MetricsLog, cover_problem
-from taco_bench.runner.policy import agent_policy
-from taco_bench.runner.request import RunDirError, RunRequest, stage_video_dir
-from taco_bench.runner.sinks import make_sinks
-from taco_bench.runner.stacked import StackedStages, reconcile_pending
-from taco_bench.runner.stopping import raise_if_requested
-from taco_bench.runner.train import (
+from taco_bench.runner.request import RunRequest, stage_video_dir
+from taco_bench.store.atomic import remove_orphans
+from taco_bench.store.checkpoint import load_checkpoint, save_checkpoint
+from taco_bench.store.run_files import (
+    ABANDONED,
     CHECKPOINT,
     METRICS,
     POLICY,
-    MethodFailed,
-    StageOutcome,
-    StageRun,
-    checked_actions,
-    train_stage,
+    STAGE_LOCK,
+    RunDirError,
 )
 
 
@@ -110,7 +110,7 @@ class StageJob:
     label: str
 
 
-def train(jobs: Sequence[StageJob]) -> list[StageOutcome]:
+def train_jobs(jobs: Sequence[StageJob]) -> list[StageOutcome]:
     """Train one stage for each job's seed: a lone stage for one job, and for several
     (``--stack``) their stages in lockstep with one stacked update."""
     runs = []
@@ -147,7 +147,7 @@ def _resumable(job: StageJob) -> bool:
         if job.ctx.restart and _lines_lost(stage_dir):
             for name in (CHECKPOINT, METRICS):
                 if (stage_dir / name).exists():
-                    (stage_dir / name).replace(stage_dir / f"{name}.abandoned")
+                    (stage_dir / name).replace(stage_dir / f"{name}{ABANDONED}")
             say(f"{stage_dir}: its {METRICS} no longer holds the lines of its {CHECKPOINT}; "
                 "restarting the stage (both kept as .abandoned)")
             return False
@@ -160,7 +160,7 @@ def _resumable(job: StageJob) -> bool:
                 f"{stage_dir} was started but holds no {CHECKPOINT} (it holds {held}): "
                 "there is nothing to resume it from. Start it over with: python -m "
                 f"taco_bench.evaluate --resume {job.ctx.run_dir} --restart")
-        stale = stage_dir / f"{METRICS}.abandoned"
+        stale = stage_dir / f"{METRICS}{ABANDONED}"
         (stage_dir / METRICS).replace(stale)
         say(f"{stage_dir}: no checkpoint was written before the stop; restarting the "
             f"stage (its partial metrics are kept as {stale.name})")
@@ -183,7 +183,7 @@ def stage_lock(stage_dir: Path):
     except ImportError:  # no advisory locks (Windows): run unguarded
         yield
         return
-    with open(stage_dir / ".lock", "w") as handle:
+    with open(stage_dir / STAGE_LOCK, "w") as handle:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -273,7 +273,7 @@ def evaluate_only(job: StageJob) -> list[dict[str, Any]]:
 def _record_videos(job: StageJob, failed: Callable[[str], MethodFailed], video_dir: Path,
                    result: EvalResult) -> None:
     """--video of a stage evaluated without training: its evaluation's first episodes."""
-    from taco_bench.runner.video import record_stage_videos
+    from taco_bench.loop.video import record_stage_videos
 
     plan = job.plan
     policy = _evaluation_policy(job.agent, job.ctx.device, failed)

@@ -31,7 +31,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-from taco_bench.atomic import atomic_write_text
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.protocols import BUDGETS, FULL_BUDGET, load_protocol
 from taco_bench.cards.schema import CardError
@@ -45,11 +44,13 @@ from taco_bench.cli import (
     parse_seeds,
     parse_sinks,
 )
-from taco_bench.results import ResultError
-from taco_bench.runner import stopping
-from taco_bench.runner.checkpoint import CheckpointError
-from taco_bench.runner.request import COMPILE_MODES, RunDirError
-from taco_bench.runner.sinks import SinkError
+from taco_bench.logs.sinks import SinkError
+from taco_bench.loop import stopping
+from taco_bench.records.types import ResultError
+from taco_bench.runner.request import COMPILE_MODES
+from taco_bench.store.atomic import atomic_write_text
+from taco_bench.store.checkpoint import CheckpointError
+from taco_bench.store.run_files import RunDirError
 from taco_bench.sweep.engines import ENGINES, EngineMissing, engine_module
 from taco_bench.sweep.execute import FINISHED, node_state
 from taco_bench.sweep.plan import SweepSpec, build_plan, describe, env_steps, misfits

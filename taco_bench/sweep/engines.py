@@ -8,7 +8,7 @@ retried by Ray when its worker dies (``max_retries``): the retry resumes the nod
 runs from their checkpoints. Slurm: one job per node, submitted once its needs have
 finished (awaited here, in the driver); partition, time and GPUs pass through.
 
-A stop (SIGINT or SIGTERM on the driver, :mod:`taco_bench.runner.stopping`) starts no
+A stop (SIGINT or SIGTERM on the driver, :mod:`taco_bench.loop.stopping`) starts no
 further node and asks the nodes in flight to stop at their next checkpoint (local: the
 same process; Ray: the task is cancelled, which interrupts its worker's main thread
 into its own clean stop; Slurm: the job is cancelled, a SIGTERM); their outcome is
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from taco_bench.runner import stopping
+from taco_bench.loop import stopping
 from taco_bench.sweep.execute import execute
 
 Outcome = dict[str, Any]

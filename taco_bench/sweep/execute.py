@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from taco_bench.envs.cores import CPUS_GRANTED
+from taco_bench.store.run_files import CHECKPOINT, RESULT_FILE
 
 LOG_DIR = "sweep-logs"  # under the sweep's --out: one log per node
 
@@ -37,7 +38,8 @@ def node_state(node: dict[str, Any], spec: dict[str, Any]) -> str:
     """'finished', 'started' (a folder with a checkpoint or a run.json) or 'new'; raises
     (RunDirError, ResultError, CheckpointError) where a folder's run.json, result.json
     or checkpoint cannot be read."""
-    from taco_bench.runner.request import REQUEST_FILE, finished_record, run_dir_for
+    from taco_bench.runner.request import finished_record, run_dir_for
+    from taco_bench.store.run_files import REQUEST_FILE
 
     requests = _requests(node, spec)
     if node["kind"] == "run":
@@ -47,11 +49,11 @@ def node_state(node: dict[str, Any], spec: dict[str, Any]) -> str:
         if all(finished_record(r) is not None for r in requests):
             return "finished"
         return "started" if started else "new"
-    from taco_bench.runner.checkpoint import load_checkpoint
+    from taco_bench.store.checkpoint import load_checkpoint
 
     folders = _source_folders(node, spec)
-    states = [load_checkpoint(f / "checkpoint.pt").get("finished", False)
-              if (f / "checkpoint.pt").exists() else None for f in folders]
+    states = [load_checkpoint(f / CHECKPOINT).get("finished", False)
+              if (f / CHECKPOINT).exists() else None for f in folders]
     if all(states):
         return "finished"
     return "started" if any(s is not None for s in states) else "new"
@@ -59,7 +61,7 @@ def node_state(node: dict[str, Any], spec: dict[str, Any]) -> str:
 
 def _check_request_file(path: Path) -> None:
     """RunDirError unless ``path`` (a run folder's run.json) holds a JSON object."""
-    from taco_bench.runner.request import RunDirError
+    from taco_bench.store.run_files import RunDirError
 
     try:
         saved = json.loads(path.read_text())
@@ -74,7 +76,7 @@ def _check_request_file(path: Path) -> None:
 
 
 def _source_folders(node: dict[str, Any], spec: dict[str, Any]) -> list[Path]:
-    from taco_bench.results import folder_name
+    from taco_bench.store.run_files import folder_name
 
     root = (Path(spec["out"]) / "sources" / folder_name(node["method"]) / node["source_set"]
             / spec["budget"])
@@ -85,7 +87,7 @@ def _finished_records(node: dict[str, Any], spec: dict[str, Any]) -> list[str]:
     from taco_bench.runner.request import run_dir_for
 
     if node["kind"] == "run":
-        return [str(run_dir_for(r) / "result.json") for r in _requests(node, spec)]
+        return [str(run_dir_for(r) / RESULT_FILE) for r in _requests(node, spec)]
     return [str(folder) for folder in _source_folders(node, spec)]
 
 
@@ -100,7 +102,7 @@ def execute(node: dict[str, Any], spec: dict[str, Any], *needed: dict[str, Any],
     on a second signal (KeyboardInterrupt). SIGINT and SIGTERM stop its runs at their
     next checkpoint (state ``stopped``): ``own_signals`` installs that here (a Ray
     worker's or a Slurm job's main thread); the local engine's driver holds them."""
-    from taco_bench.runner import stopping
+    from taco_bench.loop import stopping
 
     held = stopping.stop_on_signals() if (
         own_signals and threading.current_thread() is threading.main_thread()) \
@@ -111,7 +113,7 @@ def execute(node: dict[str, Any], spec: dict[str, Any], *needed: dict[str, Any],
 
 def _execute(node: dict[str, Any], spec: dict[str, Any], needed: tuple[dict[str, Any], ...]
              ) -> dict[str, Any]:
-    from taco_bench.runner.stopping import Stopped
+    from taco_bench.loop.stopping import Stopped
 
     start = time.perf_counter()
     outcome: dict[str, Any] = {"name": node["name"], "pid": os.getpid(), "records": []}
@@ -132,14 +134,15 @@ def _execute(node: dict[str, Any], spec: dict[str, Any], needed: tuple[dict[str,
                 outcome["records"] = _finished_records(node, spec)
             elif node["kind"] == "run":
                 from taco_bench.runner.protocol import run_protocols
-                from taco_bench.runner.request import REQUEST_FILE, run_dir_for
+                from taco_bench.runner.request import run_dir_for
+                from taco_bench.store.run_files import REQUEST_FILE
 
                 requests = _requests(node, spec)
                 resumes = [(run_dir_for(r) / REQUEST_FILE).exists() for r in requests]
                 # restart: a retried run has no one to ask whether to redo a stage that
                 # was stopped before its first checkpoint
                 run_protocols(requests, resumes, restart=True)
-                outcome["records"] = [str(run_dir_for(r) / "result.json") for r in requests]
+                outcome["records"] = [str(run_dir_for(r) / RESULT_FILE) for r in requests]
             else:
                 from taco_bench.runner.protocol import train_sources
 

@@ -63,7 +63,7 @@ class SweepSpec:
     device: str = "auto"
     vector_mode: str = "async"
     compile: str | None = None
-    log: tuple[str, ...] = ()  # --log sinks of every run (runner/sinks.py)
+    log: tuple[str, ...] = ()  # --log sinks of every run (logs/sinks.py)
     cpus_per_run: float | None = None  # None: the stage's envs + 1 (the learner)
     gpus_per_run: float | None = None  # None: 1 a stack, 0.25 a lone seed on CUDA, else 0
 
@@ -96,7 +96,7 @@ def _resources(spec: SweepSpec, protocol: ProtocolCard, seeds: tuple[int, ...]
 
 def _run_folders(spec: SweepSpec, method: str, protocol: str, seeds: Sequence[int]
                  ) -> tuple[str, ...]:
-    from taco_bench.results import folder_name
+    from taco_bench.store.run_files import folder_name
 
     return tuple(str(Path(spec.out) / protocol / folder_name(method) / spec.budget /
                      f"seed-{seed}") for seed in seeds)

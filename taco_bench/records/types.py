@@ -28,8 +28,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
-from taco_bench.atomic import atomic_write_bytes
 from taco_bench.cards.protocols import BUDGETS
+from taco_bench.store.atomic import atomic_write_bytes
+from taco_bench.store.run_files import METRICS, MTRL_STAGE, POLICY
 
 if TYPE_CHECKING:
     from taco_bench.cards.protocols import ProtocolCard, Stage
@@ -38,9 +39,8 @@ if TYPE_CHECKING:
 # policies of a few evenly spaced evaluation points of each stage (snapshots)
 SCHEMA_VERSION = 3
 READABLE_VERSIONS = (1, 2, 3)  # 1 and 2 read on (the board marks them); submit needs 3
-STAGE_FILES = {"metrics": "metrics.jsonl", "policy": "policy.pt"}  # what evidence hashes
-MTRL_STAGE = "final"  # an MTRL run's one stage, in evidence and in a policies folder
 SCRATCH_LABEL = "SAC-scratch"  # the transfer baseline, as the paper names it
+STAGE_FILES = {"metrics": METRICS, "policy": POLICY}  # what a record's evidence hashes
 TOLERANCE = 1e-9  # aggregates are means of a few numbers: recomputed, they agree to this
 
 Curve = list[dict[str, Any]]  # [{"env_steps": int, "success": {task: rate}}], as stored
@@ -391,7 +391,7 @@ class TransferRecord(Record):
                           ) -> list[Problem]:
         from taco_bench.cards.schema import to_plain
         from taco_bench.cards.tasksets import load_task_set
-        from taco_bench.metrics import seed_transfer_costs, steps_to_threshold
+        from taco_bench.records.protocol_metrics import seed_transfer_costs, steps_to_threshold
 
         full = protocol.budget(budget)
         problems: list[Problem] = []
@@ -656,7 +656,8 @@ def _number(value: float | None) -> str:
 def _cost_lines(target: TargetResult, scratch: Mapping[str, Any], method: str,
                 threshold: float) -> list[str]:
     """The two costs with the numbers they come from, or in one short reason each why
-    they are undefined (metrics.py: a cost needs n, and n needs the threshold reached)."""
+    they are undefined (records/protocol_metrics.py: a cost needs n, and n needs the
+    threshold reached)."""
     ran, base = target.reached, scratch["reached"]
     if not ran and not base:
         return [f"transfer costs undefined: neither reached {threshold}"]

@@ -11,7 +11,7 @@ resume without a step twice:
   step are written again. Events are flushed per line, so a killed run loses none.
 * W&B (``<stage>/wandb/``, offline unless ``WANDB_MODE`` says otherwise): the same
   run id (``wandb-state.json``), resumed. Line n of the file is history row n, and a
-  resumed run reads W&B's own log of the run (runner/wandb_log.py) to skip the rows
+  resumed run reads W&B's own log of the run (logs/wandb_log.py) to skip the rows
   it holds: the lines a resumed run writes again (the same numbers: a resumed run
   repeats itself) are not logged twice, and a row W&B lost to a kill comes again.
 
@@ -33,18 +33,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from taco_bench.atomic import atomic_write_text
-from taco_bench.runner.scalars import (
+from taco_bench.logs.scalars import (
     HEADER_KIND,
     STEP_KEY,
     header_of,
     line_scalars,
     line_step,
 )
+from taco_bench.store.atomic import atomic_write_text
+from taco_bench.store.run_files import TENSORBOARD_DIR, WANDB_DIR, WANDB_STATE
 
-TENSORBOARD_DIR = "tensorboard"
-WANDB_DIR = "wandb"
-WANDB_STATE = "wandb-state.json"
 WANDB_PROJECT = "taco-bench"  # unless WANDB_PROJECT names another
 
 
@@ -168,7 +166,7 @@ class WandbSink:
     def start(self, kept: list[dict[str, Any]]) -> None:
         import wandb
 
-        from taco_bench.runner.wandb_log import logged_steps
+        from taco_bench.logs.wandb_log import logged_steps
 
         self.run_id = self._load_id()
         # What W&B wrote down before a stop, row by row (not what it was handed: a

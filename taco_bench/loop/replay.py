@@ -20,8 +20,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from taco_bench.loop.batch_layout import BatchLayout
 from taco_bench.methods.base import Batch
-from taco_bench.runner.layout import BatchLayout
 
 # The per-transition stores, in the order ``ReplayBuffer.add`` takes them.
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")

@@ -31,14 +31,9 @@ from typing import Any
 
 from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard
 from taco_bench.cards.schema import to_plain
-from taco_bench.records import STAGE_FILES, Problem, Record, RecordLike, as_record
-from taco_bench.results import (
-    file_sha256,
-    record_snapshot_steps,
-    snapshot_file,
-    snapshot_file_name,
-    stage_folder,
-)
+from taco_bench.records.evidence_files import file_sha256, record_snapshot_steps
+from taco_bench.records.types import STAGE_FILES, Problem, Record, RecordLike, as_record
+from taco_bench.store.run_files import snapshot_file, snapshot_file_name, stage_folder
 
 
 def _learns(record: Record) -> bool:
@@ -55,7 +50,8 @@ def _learns(record: Record) -> bool:
 def record_problems(record: RecordLike, protocol: ProtocolCard,
                     budget: str = FULL_BUDGET) -> list[Problem]:
     """The record against its protocol's ``budget`` (a submission's: full), and against
-    itself (what its kind must satisfy: :meth:`taco_bench.records.Record.protocol_problems`)."""
+    itself (what its kind must satisfy:
+    :meth:`taco_bench.records.types.Record.protocol_problems`)."""
     record = as_record(record)
     if record.stage != to_plain(protocol.budget(budget).train):
         return [("stage", f"is not {protocol.name}'s {budget} stage (a smoke, an older or "
@@ -64,7 +60,7 @@ def record_problems(record: RecordLike, protocol: ProtocolCard,
 def folder_problems(record: RecordLike, run_dir: Path) -> list[Problem]:
     """The record against the run folder it was read from: its evidence hashes, and the
     eval lines of each stage's metrics.jsonl against its curve."""
-    from taco_bench.runner.metrics_log import MetricsFileError, read_metrics
+    from taco_bench.logs.metrics_file import MetricsFileError, read_metrics
 
     record = as_record(record)
     evidence, version = record.evidence, record.schema_version
@@ -124,7 +120,7 @@ def _header_problems(record: Record, run_dir: Path, curves: Mapping[str, Any]
                      ) -> list[Problem]:
     """Each stage's metrics header says it ran this protocol card, budget, seed and
     method card: a record copied into another seed's name does not pass."""
-    from taco_bench.runner.metrics_log import MetricsFileError, read_metrics
+    from taco_bench.logs.metrics_file import MetricsFileError, read_metrics
 
     problems: list[Problem] = []
     for stage in curves:
@@ -215,8 +211,8 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
     from taco_bench.cards.plan import plan_budget
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.agents import build_agent, task_spec
-    from taco_bench.runner.checkpoint import load_checkpoint
     from taco_bench.runner.stages import evaluate_agent
+    from taco_bench.store.checkpoint import load_checkpoint
 
     plan = plan_budget(protocol, budget, get_method(record["method"]["name"]).card()
                        ).train.for_seed(record["seed"])
@@ -285,8 +281,8 @@ def stage_reevaluation_problems(record: RecordLike, stage: str, policy: Path,
     """:func:`reevaluation_problems` for one stage, with a file that cannot be evaluated
     said as a problem naming it (a corrupt file; one that does not fit the method's
     network, by tensor; an act that fails), so that the other stages and records go on."""
-    from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint
-    from taco_bench.runner.policy import policy_error
+    from taco_bench.loop.policy import policy_error
+    from taco_bench.store.checkpoint import CheckpointError, load_checkpoint
 
     try:
         return reevaluation_problems(record, {stage: policy}, protocol, {stage: snapshots},

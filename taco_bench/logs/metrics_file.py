@@ -3,7 +3,7 @@
 Lines carry a ``kind`` ("header", "train", "eval", or a method's own, e.g.
 "task_groups"). A checkpoint remembers the file's size, and a resumed run cuts the
 file back to it, so the lines after a resume are exactly those an uninterrupted
-run writes. Sinks (runner/sinks.py: TensorBoard, W&B) see each line after it is in
+run writes. Sinks (logs/sinks.py: TensorBoard, W&B) see each line after it is in
 the file, and start, at the first line written or at close, from the lines the file
 holds then: after the cut of a resume, never before it.
 """
@@ -16,8 +16,6 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
-
-METRICS = "metrics.jsonl"  # a stage's metrics file, in its folder
 
 
 def _plain(value: Any) -> Any:

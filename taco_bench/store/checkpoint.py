@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from taco_bench.atomic import atomic_write_bytes
+from taco_bench.store.atomic import atomic_write_bytes
 
 MAGIC = b"taco-bench-checkpoint"
 FORMAT_VERSION = 1

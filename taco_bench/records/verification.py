@@ -6,7 +6,7 @@ curve in its metrics.jsonl). That is all a record alone can show: it is self-rep
 
 A re-evaluation goes further: ``submit --verify`` (from the run's own files) and
 ``leaderboard --verify POLICIES`` (from the published policies) evaluate each stage's
-final policy and its snapshots again (:func:`taco_bench.evidence.reevaluation_problems`).
+final policy and its snapshots again (:func:`taco_bench.runner.evidence.reevaluation_problems`).
 Each record that passes gets an entry in its row's stamp file,
 ``results/<protocol>/<method>/verified.json``: the sha256 of the record, the command,
 and the taco-bench version and commit that ran it. A row is marked re-evaluated when
@@ -26,8 +26,9 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from taco_bench.atomic import atomic_write_text
-from taco_bench.results import ResultError, now_iso
+from taco_bench.records.evidence_files import now_iso
+from taco_bench.records.types import ResultError
+from taco_bench.store.atomic import atomic_write_text
 
 STAMP_FILE = "verified.json"
 SUBMIT = "submit --verify"  # from the run folders, by the submitter
@@ -66,7 +67,7 @@ def read_stamps(folder: Path) -> dict[str, dict[str, Any]]:
 
 def add_stamps(folder: Path, records: Iterable[Mapping[str, Any]], command: str) -> None:
     """Stamp ``records`` (all of one row, each re-evaluated and passed) in ``folder``."""
-    from taco_bench.provenance import git_state, package_versions
+    from taco_bench.records.provenance import git_state, package_versions
 
     stamps = read_stamps(folder)
     version, commit = package_versions()["taco-bench"], git_state()["commit"]

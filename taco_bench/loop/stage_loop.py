@@ -6,11 +6,8 @@ already holds, and the step's transitions are added. Sync and async envs follow
 this same order, so they give the same numbers.
 
 A :class:`StageLoop` is one seed's stage and its state (envs, replay, RNG streams,
-evaluations, metrics, checkpoints); :func:`train_loops` runs the phases of one or
-several loops in lockstep, with one learner for their updates. A lone run is a
-stack of one: its learner is the agent's own update (:class:`AgentLearner`, bit for
-bit what a lone run always did); a stack's is the method's stacked update
-(:mod:`taco_bench.runner.stacked`).
+evaluations, metrics, checkpoints), and its phases; :mod:`taco_bench.loop.drive` runs
+the phases of one loop or of a stack's in lockstep.
 
 Checkpoints fall on episode boundaries (all sub-envs truncate together), where an
 env is fully described by its next episode's (task, goal) and its RNG: a resumed
@@ -29,7 +26,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -40,25 +37,22 @@ from taco_bench.cards.seeding import RunSeeds
 from taco_bench.envs import episodes
 from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import VectorMode, make_vector_env
+from taco_bench.logs.metrics_file import MetricsLog, cover_problem
+from taco_bench.logs.sinks import make_sinks
+from taco_bench.loop import stopping
+from taco_bench.loop.allocator import keep_freed_memory
+from taco_bench.loop.batch_layout import make_layout, probs_over_agent_tasks
+from taco_bench.loop.evaluation import EvalResult, evaluate, evaluation_goals
+from taco_bench.loop.policy import UniformExplorer, agent_policy
+from taco_bench.loop.progress import Progress, SeedProgress
+from taco_bench.loop.replay import ReplayBuffer
+from taco_bench.loop.window import TrainWindow
 from taco_bench.methods.base import Batch, Method
-from taco_bench.results import snapshot_file, snapshot_steps
-from taco_bench.runner import stopping
-from taco_bench.runner.allocator import keep_freed_memory
-from taco_bench.runner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from taco_bench.runner.evaluation import EvalResult, evaluate, evaluation_goals
-from taco_bench.runner.layout import make_layout, probs_over_agent_tasks
-from taco_bench.runner.metrics_log import METRICS, MetricsLog, cover_problem
-from taco_bench.runner.policy import UniformExplorer, agent_policy
-from taco_bench.runner.progress import Progress, SeedProgress
-from taco_bench.runner.replay import ReplayBuffer
-from taco_bench.runner.request import RunDirError
-from taco_bench.runner.sinks import make_sinks
-from taco_bench.runner.window import TrainWindow
+from taco_bench.records.evidence_files import snapshot_steps
+from taco_bench.store.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from taco_bench.store.run_files import BEST, CHECKPOINT, METRICS, POLICY, RunDirError, snapshot_file
 
 INFO_KEYS = ("success", "task_index")  # all the loop reads from the envs' infos
-CHECKPOINT = "checkpoint.pt"
-BEST = "best.pt"
-POLICY = "policy.pt"  # the final policy alone (Method.policy_state), the record's evidence
 
 
 class MethodFailed(RuntimeError):
@@ -495,7 +489,7 @@ class StageLoop:
     def record_videos(self) -> None:
         """Each task's first episode of the final evaluation (the last one: the loop
         has ended, and the policy is the one it evaluated), as an MP4."""
-        from taco_bench.runner.video import record_stage_videos
+        from taco_bench.loop.video import record_stage_videos
 
         record_stage_videos(self.eval_policy, self.run.env_id, self.stage, self.run.env_kwargs,
                             self.run.tasks, self.goals, self.run.seeds.goal_seed,
@@ -574,100 +568,3 @@ class StageLoop:
         self.set_probs(env_probs)
         episodes.set_task_probs(self.envs, env_probs)
         self.log.write("task_groups", env_steps=self.vstep * self.num_envs, **record)
-
-
-class Learner(Protocol):
-    """What takes the gradient steps of the loops that :func:`train_loops` runs."""
-
-    what: str  # its update, as a failure names it: "its update raised ..."
-
-    def update(self, batches: Sequence[Batch], active: Sequence[bool]) -> Sequence[Any]:
-        """One gradient step on each loop's batch; each loop's diagnostics. An inactive
-        loop (its stage has ended) is left as it was."""
-
-
-class AgentLearner:
-    """A lone loop's learner: its agent's own ``update`` on its one batch. Not the
-    stacked update of one seed, whose batched matmuls round otherwise."""
-
-    what = "its update"
-
-    def __init__(self, agent: Method):
-        self.agent = agent
-
-    def update(self, batches: Sequence[Batch], active: Sequence[bool]) -> list[Any]:
-        (batch,) = batches
-        return [self.agent.update(batch)]
-
-
-def train_loops(loops: Sequence[StageLoop], learner: Learner,
-                resumes: Sequence[bool]) -> list[StageOutcome]:
-    """Train the loops' stages to their end (or resume them and do so), in lockstep:
-    per vector step every live loop acts and sets its envs stepping, the learner takes
-    the step's gradient steps for all of them, then every loop finishes its step. Each
-    loop's envs are closed at the end, whichever way it comes.
-
-    A stop asked (Ctrl-C, SIGTERM) is taken at the next episode boundary (in lockstep,
-    every live loop's), where each writes a checkpoint; then :class:`stopping.Stopped`.
-    """
-    opened = []
-    try:
-        for loop, resume in zip(loops, resumes):
-            loop.open(resume)
-            opened.append(loop)
-        while any(loop.running() for loop in loops):
-            live = [loop for loop in loops if loop.running()]
-            for loop in live:
-                loop.begin_step()
-            start = time.perf_counter()
-            _learn(loops, learner, live[0].updates_now())
-            for loop in live:  # each loop waited for the whole of it
-                loop.add_time("update", time.perf_counter() - start)
-            for loop in live:
-                loop.end_step()
-            for loop in live:
-                if not loop.running():
-                    loop.finish()
-            asked = [loop for loop in live if loop.stop_asked()]
-            for loop in asked:
-                loop.checkpoint_now()
-            for loop in loops:  # the round written (a stack's), put in place together
-                loop.commit()
-            if asked:
-                raise stopping.Stopped(stopping.requested())
-        for loop in loops:  # a stage that had no step left to take ends here
-            if not loop.finished:
-                loop.finish()
-                loop.commit()
-    finally:
-        for loop in opened:
-            loop.close()
-    return [loop.outcome() for loop in loops]
-
-
-def _learn(loops: Sequence[StageLoop], learner: Learner, updates: int) -> None:
-    """This vector step's ``updates`` gradient steps, each on a batch of every loop's
-    (an ended loop's too: a stack's update takes one per seed, and leaves it as it was)."""
-    active = [loop.running() for loop in loops]
-    for _ in range(updates):
-        batches = [loop.sample() for loop in loops]
-        try:
-            stats = learner.update(batches, active)
-        except Exception as err:  # one update for every loop: the first live one says it
-            first = next(loop for loop, live in zip(loops, active) if live)
-            raise first.failed(f"{learner.what} {raised(err)}") from err
-        for loop, loop_stats, live in zip(loops, stats, active):
-            if live:
-                loop.add_update(loop_stats)
-
-
-def train_loop(loop: StageLoop, resume: bool = False) -> StageOutcome:
-    """One loop trained on its own: a stack of one, with its agent's own update."""
-    return train_loops([loop], AgentLearner(loop.agent), [resume])[0]
-
-
-def train_stage(run: StageRun, resume: bool = False,
-                options: BenchOptions = BenchOptions()) -> StageOutcome:
-    """A lone run of one stage (``options``: the benches' knobs)."""
-    run.run_dir.mkdir(parents=True, exist_ok=True)
-    return train_loop(StageLoop(run, options=options), resume)

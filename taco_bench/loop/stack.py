@@ -1,8 +1,8 @@
 """Several seeds' stages in lockstep, with one stacked update between their steps.
 
-Each seed keeps its own :class:`~taco_bench.runner.train.StageLoop`: its envs, replay,
+Each seed keeps its own :class:`~taco_bench.loop.stage_loop.StageLoop`: its envs, replay,
 RNG streams, evaluations, metrics and checkpoints, in the folder a lone run of it
-would use. :func:`~taco_bench.runner.train.train_loops` runs them as it runs a lone
+would use. :func:`~taco_bench.loop.stage_loop.train_loops` runs them as it runs a lone
 one, with the method's stacked update (``Method.stack``) as their learner: one
 gradient step for all of them, each on its own batch.
 
@@ -21,12 +21,12 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+from taco_bench.loop.drive import train_loops
+from taco_bench.loop.progress import Progress, SeedProgress
+from taco_bench.loop.stage_loop import StageLoop, StageOutcome, StageRun
 from taco_bench.methods.base import Batch, Method
-from taco_bench.runner.checkpoint import load_checkpoint
-from taco_bench.runner.progress import Progress, SeedProgress
-from taco_bench.runner.train import CHECKPOINT, StageLoop, StageOutcome, StageRun, train_loops
-
-PENDING = CHECKPOINT + ".pending"
+from taco_bench.store.checkpoint import load_checkpoint
+from taco_bench.store.run_files import CHECKPOINT, PENDING
 
 
 def reconcile_pending(stage_dirs: Sequence[Path]) -> None:
@@ -78,7 +78,7 @@ class StackLearner:
 class StackedStages:
     """Runs ``runs`` (one per seed, of one stage) with ``agents[0].stack(agents)``: each
     seed's loop writes its checkpoints aside (:data:`PENDING`) and has its share of
-    one progress bar; :func:`~taco_bench.runner.train.train_loops` runs them."""
+    one progress bar; :func:`~taco_bench.loop.stage_loop.train_loops` runs them."""
 
     def __init__(self, runs: Sequence[StageRun], compile_mode: str | None = None):
         self.learner = StackLearner([run.agent for run in runs])

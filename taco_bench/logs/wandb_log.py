@@ -7,7 +7,7 @@ version 0) and then LevelDB's log format, 32 KiB blocks of records each with a
 ``Record``. A killed process leaves a log cut anywhere: the reader stops at the
 first record that is not whole.
 
-The W&B sink (runner/sinks.py) reads these at a resume to learn which metrics lines
+The W&B sink (logs/sinks.py) reads these at a resume to learn which metrics lines
 W&B really got (a row is written once the next one is logged), and the tests read
 them to check the history is exactly the metrics file.
 """

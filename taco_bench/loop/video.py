@@ -30,7 +30,7 @@ if TYPE_CHECKING:  # the envs and Meta-World load when a video is made, not with
     import gymnasium as gym
 
     from taco_bench.cards.protocols import Stage
-    from taco_bench.runner.evaluation import EvalResult, Policy
+    from taco_bench.loop.evaluation import EvalResult, Policy
 
 VIDEO_EXTRA = "video"
 FPS = 80  # TaskSetEnv's render_fps: Meta-World's real time (5 MuJoCo steps of 2.5 ms)
@@ -136,7 +136,7 @@ def record_videos(policy: Policy, envs: gym.vector.VectorEnv, tasks: Sequence[st
     Every wave up to the last that holds a first episode runs, the others unfilmed:
     a policy that keeps state between waves (an RNG: the random method) then acts
     as it did in the evaluation, given the state it had before it."""
-    from taco_bench.runner.evaluation import evaluation_jobs, run_wave
+    from taco_bench.loop.evaluation import evaluation_jobs, run_wave
 
     jobs = evaluation_jobs(goals)
     filmed = first_episodes(goals, envs.num_envs)

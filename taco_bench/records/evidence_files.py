@@ -1,11 +1,11 @@
-"""Where a result record's run keeps its files, and what of them a record binds.
+"""What of a run's files a result record binds: its evidence, and a submission's files.
 
-A record (:mod:`taco_bench.records`: its types, JSON, validation and what each kind
+A record (:mod:`taco_bench.records.types`: its types, JSON, validation and what each kind
 answers) is a run folder's ``result.json``. Its stages keep their files in the run
-folder (MTRL) or in a folder per transfer target: each stage's metrics.jsonl, its
-final policy and the policies of a few evaluation points (snapshots), whose sha256 the
-record's evidence holds and a submission publishes. The record's names are imported
-here too, for the code that reads them from this module.
+folder (MTRL) or in a folder per transfer target (:mod:`taco_bench.store.run_files`
+names them): each stage's metrics.jsonl, its final policy and the policies of a few
+evaluation points (snapshots), whose sha256 the record's evidence holds and a
+submission publishes.
 """
 
 from __future__ import annotations
@@ -16,45 +16,20 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-# SCHEMA_VERSION, ResultError and the record's reading and writing are imported from here
-# too (by the runner, the sweep and the tests), as before records.py held them
-from taco_bench.records import (  # noqa: F401
-    MTRL_STAGE,
-    SCHEMA_VERSION,
-    STAGE_FILES,
-    Curve,
-    RecordLike,
-    ResultError,
-    as_record,
-    read_record,
-    validate_record,
-    write_record,
+from taco_bench.records.types import STAGE_FILES, Curve, RecordLike, as_record
+from taco_bench.store.run_files import (
+    policy_file_name,
+    snapshot_file,
+    snapshot_file_name,
+    stage_folder,
 )
 
-RESULT_FILE = "result.json"
 SNAPSHOTS = 5  # evaluation points per stage whose policy is kept: k/5 of it, k = 1..5
-SNAPSHOT_DIR = "snapshots"  # in a stage's folder: <env_steps>.pt; the 5th is policy.pt
-
-
-def folder_name(method: str) -> str:
-    """A method's name as a folder name, in run folders and results/ (a plugin's name
-    carries a ':')."""
-    return method.replace(":", "__")
 
 
 def stage_curves(record: RecordLike) -> dict[str, Curve]:
     """Each stage's curve, by its name: 'final' (MTRL) or a transfer target's task."""
     return as_record(record).stage_curves()
-
-
-def stage_folder(run_dir: Path, stage: str) -> Path:
-    """Where a stage's files are: the run folder itself (MTRL), or its target's folder."""
-    return Path(run_dir) if stage == MTRL_STAGE else Path(run_dir) / stage
-
-
-def policy_file_name(stage: str) -> str:
-    """A stage's policy in a submission's policies folder: final.pt (MTRL), <task>.pt."""
-    return f"{stage}.pt"
 
 
 def snapshot_steps(total_env_steps: int, eval_interval: int, end: int) -> list[int]:
@@ -74,16 +49,6 @@ def record_snapshot_steps(record: RecordLike) -> dict[str, list[int]]:
     return {name: snapshot_steps(stage["total_env_steps"], stage["eval_interval"],
                                  curve[-1]["env_steps"])
             for name, curve in record.stage_curves().items()}
-
-
-def snapshot_file(stage_dir: Path, env_steps: int) -> Path:
-    """A stage's policy at evaluation point ``env_steps`` (written by the training loop)."""
-    return Path(stage_dir) / SNAPSHOT_DIR / f"{env_steps}.pt"
-
-
-def snapshot_file_name(stage: str, env_steps: int) -> str:
-    """A snapshot in a submission's policies folder, beside its stage's final policy."""
-    return f"{stage}@{env_steps}.pt"
 
 
 def submission_files(record: RecordLike, run_dir: Path) -> dict[str, Path]:

@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from taco_bench.loop.evaluation import Policy
 from taco_bench.methods.base import Method
-from taco_bench.runner.evaluation import Policy
 
 
 @contextlib.contextmanager

@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from taco_bench.loop.drive import train_loop
 
 from taco_bench.cards.protocols import Stage
 from taco_bench.cards.seeding import derive_seeds
 from taco_bench.envs.registration import single_task_id
 from taco_bench.logs.metrics_file import read_metrics
 from taco_bench.logs.scalars import line_scalars
+from taco_bench.loop.drive import train_loop
 from taco_bench.loop.stage_loop import StageLoop, StageRun
 from taco_bench.loop.window import TrainWindow
 from taco_bench.methods.registry import get_method

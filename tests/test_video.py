@@ -9,12 +9,12 @@ import sys
 import numpy as np
 import pytest
 import torch
-from taco_bench.loop.drive import train_stage
 
 from taco_bench.cards.protocols import Stage
 from taco_bench.cards.seeding import derive_seeds
 from taco_bench.envs.registration import single_task_id
 from taco_bench.evaluate import main as evaluate_main
+from taco_bench.loop.drive import train_stage
 from taco_bench.loop.stage_loop import StageRun
 from taco_bench.loop.video import (
     VideoError,

@@ -204,21 +204,36 @@ def test_records_it_cannot_check_are_refused_or_skipped_with_why_and_listed_by_t
     assert why in capsys.readouterr().err
 
 
+def ctrl_c_after_first_line(command: list[str], cwd: Path, attempts: int = 3):
+    """Run ``command`` and send it SIGINT once it prints its first line (it evaluates
+    from then on): (that line, the exit status, stderr, the tree of ``cwd`` before).
+
+    On a loaded machine this process may wake only after the command has finished its
+    evaluation: it exits as if never interrupted, and the attempt tested nothing, so
+    it is made again (the tree is taken again too: a finished --verify stamps rows)."""
+    for _ in range(attempts):
+        before = tree(cwd)
+        process = subprocess.Popen([sys.executable, "-m", *command], stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True, cwd=cwd)
+        try:
+            first = process.stdout.readline()  # evaluating a policy now
+            process.send_signal(signal.SIGINT)
+            _, err = process.communicate(timeout=60)
+        finally:
+            process.kill()
+        if process.returncode in (0, 1) and "Ctrl-C" not in err:
+            continue  # it ended before the signal came
+        return first, process.returncode, err, before
+    pytest.fail(f"the SIGINT came after the command's end in all {attempts} attempts")
+
+
 def test_ctrl_c_during_verify_exits_130_in_one_line(submitted, tiny_cards, tmp_path):
     results, policies = submitted
-    before = tree(tmp_path)
-    process = subprocess.Popen(
-        [sys.executable, "-m", "taco_bench.leaderboard", "--results", str(results),
-         "--verify", str(policies)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True, cwd=tmp_path)
-    try:
-        first = process.stdout.readline()  # evaluating the first record's policy now
-        process.send_signal(signal.SIGINT)
-        _, err = process.communicate(timeout=60)
-    finally:
-        process.kill()
+    first, returncode, err, before = ctrl_c_after_first_line(
+        ["taco_bench.leaderboard", "--results", str(results), "--verify", str(policies)],
+        tmp_path)
     assert first.startswith("verifying mtrl-mt10/mtsac/seed-0")
-    assert process.returncode == 130, err
+    assert returncode == 130, err
     assert err.strip().splitlines() == [
         "stopped by Ctrl-C before anything was written: run the same command again"]
     assert tree(tmp_path) == before
@@ -267,19 +282,11 @@ def test_submit_verify_names_the_file_and_tensor_of_a_policy_of_the_wrong_shape(
 def test_ctrl_c_during_submit_verify_exits_130_in_one_line(tiny_cards, tmp_path,
                                                           monkeypatch):
     runs = verifiable_run(tiny_cards, tmp_path, monkeypatch)
-    before = tree(tmp_path)
-    process = subprocess.Popen(
-        [sys.executable, "-m", "taco_bench.submit", str(runs), "--verify", "--results",
-         str(tmp_path / "results"), "--policies", str(tmp_path / "policies")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-    try:
-        first = process.stdout.readline()  # evaluating the record's policy now
-        process.send_signal(signal.SIGINT)
-        _, err = process.communicate(timeout=60)
-    finally:
-        process.kill()
+    first, returncode, err, before = ctrl_c_after_first_line(
+        ["taco_bench.submit", str(runs), "--verify", "--results", str(tmp_path / "results"),
+         "--policies", str(tmp_path / "policies")], tmp_path)
     assert first.startswith("verifying ") and "result.json" in first
-    assert process.returncode == 130, err
+    assert returncode == 130, err
     assert err.strip().splitlines() == [
         "stopped by Ctrl-C before anything was written: run the same command again"]
     assert tree(tmp_path) == before

@@ -204,27 +204,31 @@ def test_records_it_cannot_check_are_refused_or_skipped_with_why_and_listed_by_t
     assert why in capsys.readouterr().err
 
 
-def ctrl_c_after_first_line(command: list[str], cwd: Path, attempts: int = 3):
-    """Run ``command`` and send it SIGINT once it prints its first line (it evaluates
-    from then on): (that line, the exit status, stderr, the tree of ``cwd`` before).
+def as_from_a_terminal() -> None:
+    """In the child, before it runs: SIGINT handled by default and not blocked, as a
+    command typed in a terminal starts. A test run started in the background of a
+    shell without job control (`nox ... &` in a script) inherits SIGINT ignored, and
+    an ignored signal survives exec: Python then never raises KeyboardInterrupt, and
+    the test would check nothing (seen: exit 0 after a fresh-clone CI run started so)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
-    On a loaded machine this process may wake only after the command has finished its
-    evaluation: it exits as if never interrupted, and the attempt tested nothing, so
-    it is made again (the tree is taken again too: a finished --verify stamps rows)."""
-    for _ in range(attempts):
-        before = tree(cwd)
-        process = subprocess.Popen([sys.executable, "-m", *command], stdout=subprocess.PIPE,
-                                   stderr=subprocess.PIPE, text=True, cwd=cwd)
-        try:
-            first = process.stdout.readline()  # evaluating a policy now
-            process.send_signal(signal.SIGINT)
-            _, err = process.communicate(timeout=60)
-        finally:
-            process.kill()
-        if process.returncode in (0, 1) and "Ctrl-C" not in err:
-            continue  # it ended before the signal came
-        return first, process.returncode, err, before
-    pytest.fail(f"the SIGINT came after the command's end in all {attempts} attempts")
+
+def ctrl_c_after_first_line(command: list[str], cwd: Path):
+    """Run ``command`` as from a terminal and send it SIGINT once it prints its first
+    line (it evaluates from then on): (that line, the exit status, stderr, the tree of
+    ``cwd`` before)."""
+    before = tree(cwd)
+    process = subprocess.Popen([sys.executable, "-m", *command], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, cwd=cwd,
+                               preexec_fn=as_from_a_terminal)
+    try:
+        first = process.stdout.readline()  # evaluating a policy now
+        process.send_signal(signal.SIGINT)
+        _, err = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    return first, process.returncode, err, before
 
 
 def test_ctrl_c_during_verify_exits_130_in_one_line(submitted, tiny_cards, tmp_path):

@@ -11,8 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from taco_bench.cards.seeding import SeedError, check_seed
 from taco_bench.logs.sinks import check_sinks
-from taco_bench.runner.checks import SeedError, check_seed
 
 EXIT_USAGE = 2  # the command line named something that does not exist
 EXIT_RUN = 3  # a run folder or checkpoint is not in a state to continue

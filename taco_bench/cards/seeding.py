@@ -6,6 +6,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+MAX_SEED = 2**32 - 1  # Meta-World seeds numpy's legacy global RNG with the run seed
+
+
+class SeedError(ValueError):
+    """A seed outside what every component of a run can be seeded with."""
+
+
+def check_seed(seed: int) -> None:
+    if not 0 <= seed <= MAX_SEED:
+        raise SeedError(f"seed {seed} is out of range: seeds are integers from 0 to {MAX_SEED} "
+                        "(Meta-World's goals are drawn from numpy's 32-bit seeded RNG)")
+
 
 @dataclass(frozen=True)
 class RunSeeds:

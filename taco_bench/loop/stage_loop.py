@@ -207,6 +207,7 @@ class StageLoop:
         self.pending: tuple | None = None  # the last step's transitions, not yet stored
         self.window = TrainWindow(run.tasks, 0)
         self.saved_vstep = -1  # the vector step of the last checkpoint written
+        self.written_aside = False  # a checkpoint under checkpoint_name awaits commit()
         self.at_boundary = False
 
     # -- helpers ------------------------------------------------------------------------
@@ -298,15 +299,14 @@ class StageLoop:
         }
         save_checkpoint(self.run.run_dir / self.checkpoint_name, state)
         self.saved_vstep = self.vstep
+        self.written_aside = self.checkpoint_name != CHECKPOINT
 
     def commit(self) -> None:
         """A checkpoint written aside (a stack's round, once every seed's is on disk)
         put in place of the stage's; nothing to do where it writes that directly."""
-        if self.checkpoint_name == CHECKPOINT:
-            return
-        aside = self.run.run_dir / self.checkpoint_name
-        if aside.exists():
-            os.replace(aside, self.run.run_dir / CHECKPOINT)
+        if self.written_aside:  # no file system call on the steps that wrote none
+            os.replace(self.run.run_dir / self.checkpoint_name, self.run.run_dir / CHECKPOINT)
+            self.written_aside = False
 
     def restore(self) -> tuple[np.ndarray, np.ndarray]:
         state = load_checkpoint(self.run.run_dir / CHECKPOINT)

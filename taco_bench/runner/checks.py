@@ -19,24 +19,13 @@ from taco_bench.cards.overrides import SOURCE, Overrides
 from taco_bench.cards.plan import BudgetPlan, StagePlan, plan_budget
 from taco_bench.cards.protocols import BUDGETS, ProtocolCard
 from taco_bench.cards.schema import CardError
+from taco_bench.cards.seeding import check_seed
 from taco_bench.cards.tasksets import TaskSetCard, load_task_set
 from taco_bench.methods.registry import available_methods
 from taco_bench.runner.request import RunRequest, run_dir_for
 from taco_bench.runner.sources import check_source
 from taco_bench.store.checkpoint import CheckpointError, load_checkpoint
 from taco_bench.store.run_files import BEST, RunDirError
-
-MAX_SEED = 2**32 - 1  # Meta-World seeds numpy's legacy global RNG with the run seed
-
-
-class SeedError(ValueError):
-    """A seed outside what every component of a run can be seeded with."""
-
-
-def check_seed(seed: int) -> None:
-    if not 0 <= seed <= MAX_SEED:
-        raise SeedError(f"seed {seed} is out of range: seeds are integers from 0 to {MAX_SEED} "
-                        "(Meta-World's goals are drawn from numpy's 32-bit seeded RNG)")
 
 
 def check_method_overrides(protocol: ProtocolCard) -> None:

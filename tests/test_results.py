@@ -269,7 +269,7 @@ def _mean_only(record):
     (_success_one, "metrics.success: differs from the curve's last evaluation"),
     (_mean_only, "metrics.mean_success: is 0.95, and its per-task numbers give"),
     (lambda r: r["curve"].pop(), "curve: ends at 200 env steps; this stage ends at 400"),
-    (lambda r: r.update(seed=2, created="copied"), "seed: the record says 2"),
+    (lambda r: r.update(seed=2, created="2026-12-20T00:00:00+00:00"), "seed: the record says 2"),
     (lambda r: r.update(schema_version=1), "evidence: missing"),
 ])
 def test_each_check_names_the_field_and_fix(tiny_runs, tmp_path, capsys, edit, expected):
@@ -362,7 +362,7 @@ def test_existing_results_are_not_overwritten_silently(tiny_runs, tmp_path, caps
     results = tmp_path / "results"
     assert submit_to(tiny_runs, tmp_path) == 0
     before = (results / "mtrl-mt10" / "mtsac" / "seed-0.json").read_text()
-    edit_record(tiny_runs, 0, lambda r: r.update(created="later"))
+    edit_record(tiny_runs, 0, lambda r: r.update(created="2026-12-20T00:00:00+00:00"))
     assert submit_to(tiny_runs, tmp_path) == 1
     assert "--replace" in capsys.readouterr().err
     assert (results / "mtrl-mt10" / "mtsac" / "seed-0.json").read_text() == before

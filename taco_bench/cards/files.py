@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from taco_bench.cards.schema import CardError
+from taco_bench.store.reading import CARD_LIMIT, InputFileError, read_text_limited
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -28,6 +29,12 @@ _PACKAGE_DIR = Path(__file__).resolve().parent.parent
 def cards_root() -> Path:
     override = os.environ.get("TACO_BENCH_CARDS")
     if override:
+        if not Path(override).is_dir():  # else every card it should hold is "unknown"
+            state = "is not a folder" if Path(override).exists() else "does not exist"
+            raise CardError(override, "", f"{state}, and TACO_BENCH_CARDS names it as the "
+                            "folder of the cards: point TACO_BENCH_CARDS at a folder holding "
+                            "envs/, protocols/ and baselines/, or unset it to use the cards "
+                            "taco-bench ships")
         return Path(override)
     packaged = _PACKAGE_DIR / "_cards"
     if packaged.is_dir():
@@ -53,11 +60,16 @@ def card_names(kind: str, root: Path | None = None) -> list[str]:
 
 
 def read_toml(path: Path) -> dict[str, Any]:
+    """A card file's table: a regular UTF-8 file of at most CARD_LIMIT bytes, valid TOML."""
     try:
-        with open(path, "rb") as handle:
-            return tomllib.load(handle)
+        return tomllib.loads(read_text_limited(path, CARD_LIMIT, "card"))
+    except InputFileError as err:
+        raise CardError(path, "", err.reason) from None
     except tomllib.TOMLDecodeError as err:
         raise CardError(path, "", f"not valid TOML ({err})") from err
+    except RecursionError:  # tomllib recurses into nested arrays and inline tables
+        raise CardError(path, "", "nests deeper than Python can read: a card is a few "
+                        "flat tables") from None
 
 
 def unknown_name_message(what: str, name: str, valid: list[str]) -> str:

@@ -209,10 +209,27 @@ def protocol_aliases(root: Path | None = None) -> dict[str, str]:
 
 @functools.cache
 def _aliases(root: Path | None) -> dict[str, str]:
-    table = {}
-    for name in protocol_names(root):
-        data = read_toml(card_dir("protocols", root) / f"{name}.toml")
-        for alias in data.get("aliases", ()):
+    """alias -> protocol name. An alias claimed by two cards, or that is another card's
+    name, is refused naming both files: which card a command ran must never depend on
+    the order the files are read in."""
+    table: dict[str, str] = {}
+    folder = card_dir("protocols", root)
+    names = protocol_names(root)
+    for name in names:
+        path = folder / f"{name}.toml"
+        aliases = read_toml(path).get("aliases", ())
+        if not isinstance(aliases, list):
+            continue  # build() refuses the card, with its field, when it is loaded
+        for alias in aliases:
+            if not isinstance(alias, str):
+                continue  # likewise
+            if alias in names and alias != name:
+                raise CardError(path, "aliases", f"'{alias}' is the name of the card "
+                                f"{folder / (alias + '.toml')}: remove the alias")
+            if alias in table and table[alias] != name:
+                raise CardError(path, "aliases", f"'{alias}' is claimed also by "
+                                f"{folder / (table[alias] + '.toml')}: an alias names one "
+                                "protocol; remove it from one of the two cards")
             table[alias] = name
     return table
 
@@ -220,9 +237,10 @@ def _aliases(root: Path | None) -> dict[str, str]:
 def load_protocol(name: str, root: Path | None = None) -> ProtocolCard:
     root = root or cards_root()
     names = protocol_names(root)
-    resolved = name if name in names else _aliases(root).get(name)
+    aliases = _aliases(root)  # read on every load: a duplicate alias fails every command
+    resolved = name if name in names else aliases.get(name)
     if resolved is None:
-        raise UnknownNameError("protocol", name, names + sorted(_aliases(root)))
+        raise UnknownNameError("protocol", name, names + sorted(aliases))
     path = card_dir("protocols", root) / f"{resolved}.toml"
     card = build(ProtocolCard, read_toml(path), path)
     if card.name != resolved:

@@ -17,6 +17,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from taco_bench.store.reading import (
+    METRICS_LIMIT,
+    InputFileError,
+    check_regular,
+    parse_json,
+    read_text_limited,
+)
+
 
 def _plain(value: Any) -> Any:
     """JSON-ready: numpy scalars to Python, NaN/inf to None (JSON has neither)."""
@@ -102,6 +110,10 @@ def cover_problem(path: Path, size: int) -> str | None:
         now = "is gone" if held is None else f"holds {held} bytes"
         return (f"{now}, where the checkpoint's lines take {size} (it was cut short or "
                 "deleted since)")
+    try:
+        check_regular(path, METRICS_LIMIT, "metrics file")  # before opening: a FIFO hangs
+    except InputFileError as err:
+        return err.reason
     with open(path, "rb") as handle:
         head = handle.read(size)
     if size and not head.endswith(b"\n"):
@@ -116,9 +128,9 @@ def _parsed(text: str | bytes) -> tuple[Any, str | None]:
     """One line of a metrics file as its object, or why it is none: every reader of the
     file (a resume's check, the sinks, export, submit, --source) says it the same way."""
     try:
-        value = json.loads(text)
-    except ValueError as err:
-        return None, f"not a JSON line ({err})"
+        value = parse_json(text, "line")
+    except InputFileError as err:  # not JSON, nested too deep, a number too long
+        return None, f"not a JSON line ({err.reason})"
     if not isinstance(value, dict):
         return None, f"a JSON {type(value).__name__}, not the object every metrics line is"
     return value, None
@@ -128,15 +140,19 @@ def read_metrics(path: Path, kind: str | None = None) -> list[dict[str, Any]]:
     """The file's lines (of ``kind`` only, if given); a line that is not a JSON object
     raises MetricsFileError naming the file and the line."""
     lines = []
-    with open(path, encoding="utf-8") as handle:
-        for number, line in enumerate(handle, 1):
-            if not line.strip():
-                continue
-            record, problem = _parsed(line)
-            if problem:
-                raise MetricsFileError(f"{path}:{number}: {problem}; the file was cut or "
-                                       "edited since its run wrote it: restore it, or start "
-                                       "its stage over (evaluate --resume RUN_DIR --restart)")
-            if kind is None or record.get("kind") == kind:
-                lines.append(record)
+    try:  # a regular file within its limit: never /dev/zero, a FIFO or a file no run wrote
+        text = read_text_limited(path, METRICS_LIMIT, "metrics file")
+    except InputFileError as err:
+        raise MetricsFileError(f"{err}; restore the file its run wrote, or start its stage "
+                               "over (evaluate --resume RUN_DIR --restart)") from None
+    for number, line in enumerate(text.split("\n"), 1):
+        if not line.strip():
+            continue
+        record, problem = _parsed(line)
+        if problem:
+            raise MetricsFileError(f"{path}:{number}: {problem}; the file was cut or "
+                                   "edited since its run wrote it: restore it, or start "
+                                   "its stage over (evaluate --resume RUN_DIR --restart)")
+        if kind is None or record.get("kind") == kind:
+            lines.append(record)
     return lines

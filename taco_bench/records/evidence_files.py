@@ -10,13 +10,13 @@ submission publishes.
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Mapping
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 from taco_bench.records.types import STAGE_FILES, Curve, RecordLike, as_record
+from taco_bench.store.reading import CHECKPOINT_LIMIT, sha256_limited
 from taco_bench.store.run_files import (
     policy_file_name,
     snapshot_file,
@@ -64,9 +64,10 @@ def submission_files(record: RecordLike, run_dir: Path) -> dict[str, Path]:
 
 
 def file_sha256(path: Path) -> str | None:
-    """``sha256:<hex>`` of a file's bytes, or None if it is not there."""
+    """``sha256:<hex>`` of a file's bytes, or None if it is not there (an InputFileError
+    if it is no regular file, or larger than a checkpoint can be)."""
     try:
-        digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        digest = sha256_limited(path, CHECKPOINT_LIMIT, "run file")
     except FileNotFoundError:
         return None
     return f"sha256:{digest}"

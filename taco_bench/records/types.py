@@ -29,7 +29,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from taco_bench.cards.protocols import BUDGETS
+from taco_bench.records.times import check_times
 from taco_bench.store.atomic import atomic_write_bytes
+from taco_bench.store.reading import InputFileError, load_json
 from taco_bench.store.run_files import METRICS, MTRL_STAGE, POLICY
 
 if TYPE_CHECKING:
@@ -501,13 +503,15 @@ def write_record(path: Path, record: RecordLike) -> None:
 
 
 def load_record(path: Path) -> Record:
-    """The record in a file, validated (a ResultError names the file and the field)."""
+    """The record in a file, validated (a ResultError names the file and the field):
+    read within the limits of :mod:`taco_bench.store.reading` (a regular file, its
+    size, its JSON's depth and numbers)."""
     try:
-        data = json.loads(Path(path).read_text())
-    except json.JSONDecodeError as err:
-        raise ResultError(path, "", f"not valid JSON ({err})") from None
+        data = load_json(path, "result record")
+    except InputFileError as err:
+        raise ResultError(path, "", err.reason) from None
     except OSError as err:
-        raise ResultError(path, "", f"cannot be read ({err})") from None
+        raise ResultError(path, "", f"cannot be read ({err.strerror or err})") from None
     return Record.from_json(data, path)
 
 
@@ -600,8 +604,12 @@ def validate_record(record: Any, source: str = "<record>") -> None:
     seed = _require(record, "seed", int, source)
     if seed < 0:
         raise ResultError(source, "seed", "must be >= 0")
-    _require(record, "overridden", bool, source)
-    _require(record, "overrides", dict, source)
+    overridden = _require(record, "overridden", bool, source)
+    overrides = _require(record, "overrides", dict, source)
+    if overrides and not overridden:
+        raise ResultError(source, "overridden", f"is false, and overrides lists "
+                          f"{', '.join(sorted(overrides))}: a run with --set values is "
+                          "overridden (the record was edited)")
     versions = _require(record, "versions", dict, source)
     for package in ("taco-bench", "torch", "metaworld", "mujoco", "gymnasium", "numpy"):
         if package not in versions:
@@ -609,9 +617,9 @@ def validate_record(record: Any, source: str = "<record>") -> None:
     _require(record, "git", dict, source)
     _require(record, "device", str, source)
     wall = _require(record, "wall_time", float, source)
-    if wall < 0:
-        raise ResultError(source, "wall_time", "must be >= 0")
-    _require(record, "created", str, source)
+    created = _require(record, "created", str, source)
+    for field, reason in check_times(created, wall):
+        raise ResultError(source, field, reason)
     RECORD_TYPES[kind]._validate_body(record, source)
 
 

@@ -29,6 +29,7 @@ from typing import Any
 from taco_bench.records.evidence_files import now_iso
 from taco_bench.records.types import ResultError
 from taco_bench.store.atomic import atomic_write_text
+from taco_bench.store.reading import InputFileError, load_json
 
 STAMP_FILE = "verified.json"
 SUBMIT = "submit --verify"  # from the run folders, by the submitter
@@ -51,10 +52,13 @@ def read_stamps(folder: Path) -> dict[str, dict[str, Any]]:
     if not path.exists():
         return {}
     try:
-        stamps = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise ResultError(path, "", f"cannot be read as JSON ({err}); remove it, and run "
-                          "leaderboard --verify to stamp the row again") from None
+        stamps = load_json(path, "stamp file")
+    except OSError as err:
+        raise ResultError(path, "(file)", f"cannot be read ({err.strerror or err}); remove "
+                          "it, and run leaderboard --verify to stamp the row again") from None
+    except InputFileError as err:  # not JSON, a FIFO, nested too deep, too large
+        raise ResultError(path, "(file)", f"{err.reason}; remove it, and run leaderboard "
+                          "--verify to stamp the row again") from None
     if not isinstance(stamps, dict):
         raise ResultError(path, "(top)", "expected an object of seed-<n> entries")
     for key, entry in stamps.items():

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from taco_bench.cards.files import unknown_name_message
@@ -20,7 +20,7 @@ from taco_bench.cards.plan import BudgetPlan, StagePlan, plan_budget
 from taco_bench.cards.protocols import BUDGETS, ProtocolCard
 from taco_bench.cards.schema import CardError
 from taco_bench.cards.seeding import check_seed
-from taco_bench.cards.tasksets import TaskSetCard, load_task_set
+from taco_bench.cards.tasksets import TaskSetCard, load_task_set, metaworld_task_names
 from taco_bench.methods.registry import available_methods
 from taco_bench.runner.request import RunRequest, run_dir_for
 from taco_bench.runner.sources import check_source
@@ -89,6 +89,45 @@ def _check_batch(plan: StagePlan, overrides: Overrides,
                     f"batch_size to at least {len(widest.tasks)}")
 
 
+# Method hyper-parameters keyed by task name (TaCo's relative task probabilities P): a
+# key that names no task the run trains on would be skipped without a word (a typo in
+# --set task_weights would leave P uniform), so every key is checked against the tasks.
+TASK_KEYED_FIELDS = ("task_weights",)
+
+
+def _run_tasks(protocol: ProtocolCard) -> tuple[str, ...]:
+    """Every task a run of ``protocol`` trains on: its task set, or its transfers'
+    sources and targets."""
+    if protocol.kind == "mtrl":
+        return load_task_set(protocol.task_set).tasks
+    tasks = [task for pair in protocol.transfers
+             for name in (pair.source, pair.targets) for task in load_task_set(name).tasks]
+    return tuple(dict.fromkeys(tasks))
+
+
+def _check_task_keys(plan: BudgetPlan, protocol: ProtocolCard) -> None:
+    """Every key of a task-keyed hyper-parameter names a task: one given with ``--set``
+    a task this run trains on; one of a card (stated for every protocol the method
+    runs) a Meta-World task."""
+    config = plan.train.card.config
+    for field in TASK_KEYED_FIELDS:
+        weights = getattr(config, field, None)
+        if not isinstance(weights, Mapping):
+            continue
+        if field in plan.overrides.method:
+            where, valid = SOURCE, _run_tasks(protocol)
+            scope = f"tasks of {protocol.name}"
+        else:
+            where, valid = plan.train.card.source, metaworld_task_names()
+            scope = "Meta-World tasks"
+        unknown = [task for task in weights if task not in valid]
+        if unknown:
+            raise CardError(where, field, f"names {', '.join(map(repr, unknown))}, which "
+                            f"{'is' if len(unknown) == 1 else 'are'} not among the {scope} "
+                            "(a weight of a task the run does not train is never applied): "
+                            f"use the valid tasks, {', '.join(valid)}")
+
+
 def _check_source_best(folder: Path, source_set: TaskSetCard) -> None:
     """``--source``'s best policy (what the transfer starts from) loads and was trained
     on the pair's source set: read here, before the transfer's run folder is made."""
@@ -117,6 +156,7 @@ def check_requests(requests: Sequence[RunRequest], plan: BudgetPlan) -> None:
     first = requests[0]
     protocol = first.protocol
     learns = first.method.load().learns
+    _check_task_keys(plan, protocol)
     for stage in (plan.train, plan.source):
         if stage is not None and learns:
             if stage.which == "source":  # trained only by methods that transfer from one

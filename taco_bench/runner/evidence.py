@@ -33,6 +33,7 @@ from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard
 from taco_bench.cards.schema import to_plain
 from taco_bench.records.evidence_files import file_sha256, record_snapshot_steps
 from taco_bench.records.types import STAGE_FILES, Problem, Record, RecordLike, as_record
+from taco_bench.store.reading import InputFileError
 from taco_bench.store.run_files import snapshot_file, snapshot_file_name, stage_folder
 
 
@@ -53,6 +54,10 @@ def record_problems(record: RecordLike, protocol: ProtocolCard,
     itself (what its kind must satisfy:
     :meth:`taco_bench.records.types.Record.protocol_problems`)."""
     record = as_record(record)
+    version = record.data["protocol"]["version"]
+    if version != protocol.version:  # a hash of the card as it is, beside another version
+        return [("protocol.version", f"is {version}, and the {protocol.name} card it names "
+                 f"by its hash is version {protocol.version} (the record was edited)")]
     if record.stage != to_plain(protocol.budget(budget).train):
         return [("stage", f"is not {protocol.name}'s {budget} stage (a smoke, an older or "
                  "an overridden budget)")]  # everything else rests on the stage
@@ -89,7 +94,11 @@ def folder_problems(record: RecordLike, run_dir: Path) -> list[Problem]:
             files[f"snapshots.{step}"] = snapshot_file(stage_folder(run_dir, stage), step)
             hashes = {**hashes, f"snapshots.{step}": named.get(str(step))}
         for kind, path in files.items():
-            found = file_sha256(path)
+            try:
+                found = file_sha256(path)
+            except InputFileError as err:  # a FIFO, /dev/zero, a file no run wrote
+                problems.append((f"evidence.{stage}.{kind}", str(err)))
+                continue
             if found is None:
                 why = (" (the run kept no policy at that point: it was started by a "
                        "taco-bench before snapshots; rerun it)" if "." in kind else "")
@@ -287,7 +296,7 @@ def stage_reevaluation_problems(record: RecordLike, stage: str, policy: Path,
     try:
         return reevaluation_problems(record, {stage: policy}, protocol, {stage: snapshots},
                                      budget)
-    except CheckpointError as err:
+    except (CheckpointError, InputFileError) as err:  # the file, named, in one line
         return [(f"policy ({stage})", str(err))]
     except Exception as err:
         try:

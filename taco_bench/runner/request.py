@@ -15,18 +15,20 @@ is the source run.
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, get_args
-
-import torch
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from taco_bench.cards.protocols import ProtocolCard, load_protocol
-from taco_bench.envs.vector import VectorMode
 from taco_bench.methods.registry import MethodEntry, get_method
-from taco_bench.records.types import read_record
+from taco_bench.records.types import ResultError, read_record
+from taco_bench.store.reading import InputFileError, load_json
 from taco_bench.store.run_files import REQUEST_FILE, RESULT_FILE, RunDirError, folder_name
+
+if TYPE_CHECKING:  # torch and the vector env load only when a run starts (--help is instant)
+    import torch
+
+    from taco_bench.envs.vector import VectorMode
 
 # torch.compile's modes; "auto" is reduce-overhead (CUDA graphs) on CUDA, else default
 CompileMode = Literal["auto", "default", "reduce-overhead", "max-autotune"]
@@ -71,11 +73,15 @@ def run_dir_for(request: RunRequest) -> Path:
 def _saved_request(run_dir: Path) -> dict[str, Any]:
     path = Path(run_dir) / REQUEST_FILE
     try:
-        return json.loads(path.read_text())
+        saved = load_json(path, "run request")
     except FileNotFoundError:
         raise RunDirError(f"{run_dir} is not a run folder (no {REQUEST_FILE})") from None
-    except json.JSONDecodeError as err:
-        raise RunDirError(f"{path} is corrupt ({err}); it was left untouched") from None
+    except InputFileError as err:  # not JSON, a FIFO, nested 100,000 deep, ...
+        raise RunDirError(f"{path} is corrupt ({err.reason}); it was left untouched") from None
+    if not isinstance(saved, dict):
+        raise RunDirError(f"{path} is corrupt (a JSON {type(saved).__name__}, not the "
+                          "object a run request is); it was left untouched")
+    return saved
 
 
 # What makes two requests the same run (device and vector mode give the same numbers).
@@ -100,7 +106,11 @@ def finished_record(request: RunRequest) -> dict[str, Any] | None:
     path = run_dir / RESULT_FILE
     if not path.exists() or not holds_request(run_dir, request):
         return None
-    record = read_record(path)
+    try:
+        record = read_record(path)
+    except ResultError as err:  # a corrupt record is the run folder's state, said in a line
+        raise RunDirError(f"{err}; it was left untouched: restore the file, or move the run "
+                          f"folder {run_dir} aside to run again") from None
     if record["protocol"]["hash"] != request.protocol.hash:
         raise RunDirError(
             f"{run_dir} holds a finished run of an older {request.protocol.name} card "
@@ -158,6 +168,8 @@ def stack_requests(request: RunRequest) -> list[RunRequest]:
 
 
 def resolve_device(name: str) -> torch.device:
+    import torch
+
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():

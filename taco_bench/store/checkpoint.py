@@ -16,12 +16,15 @@ import pickle
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from taco_bench.store.atomic import atomic_write_bytes
+from taco_bench.store.reading import CHECKPOINT_LIMIT, InputFileError, read_bytes_limited
 
 MAGIC = b"taco-bench-checkpoint"
 FORMAT_VERSION = 1
+
+
+# torch is imported where a checkpoint is written or read, not with this module: the
+# command-line tools name CheckpointError and answer --help without loading torch.
 
 
 class CheckpointError(RuntimeError):
@@ -33,6 +36,8 @@ def _compact(value: Any) -> Any:
     copy of its own elements: torch.save writes a view's whole storage, so a state
     holding ``buffer[:n]`` of a part-filled 1e6-row replay would carry every empty row.
     Tensors that own their storage are passed through as they are, without a copy."""
+    import torch
+
     if isinstance(value, torch.Tensor):
         if value.untyped_storage().nbytes() > value.numel() * value.element_size():
             return value.clone()
@@ -45,6 +50,8 @@ def _compact(value: Any) -> Any:
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    import torch
+
     buffer = io.BytesIO()
     torch.save(_compact(state), buffer)
     payload = buffer.getvalue()
@@ -58,9 +65,11 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     hint = ("it was left untouched; restore it from a copy, or start a fresh run in a new "
             "--out folder")
     try:
-        data = path.read_bytes()
+        data = read_bytes_limited(path, CHECKPOINT_LIMIT, "checkpoint")
     except FileNotFoundError:
         raise CheckpointError(f"no checkpoint at {path}") from None
+    except InputFileError as err:  # /dev/zero, a FIFO, a file no run can have written
+        raise CheckpointError(str(err)) from None
     header, newline, payload = data.partition(b"\n")
     parts = header.split(b" ")
     if not newline or len(parts) != 3 or parts[0] != MAGIC:
@@ -70,6 +79,8 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
                               f"taco-bench reads format {FORMAT_VERSION}")
     if hashlib.sha256(payload).hexdigest().encode() != parts[2]:
         raise CheckpointError(f"{path} is truncated or corrupt (checksum mismatch); {hint}")
+    import torch
+
     try:
         return torch.load(io.BytesIO(payload), weights_only=True, map_location="cpu")
     except pickle.UnpicklingError as err:

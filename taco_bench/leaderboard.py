@@ -124,6 +124,19 @@ def skipped_records(results_dir: Path, results: Results | None = None) -> list[s
     return skipped
 
 
+def uncarded_records(results_dir: Path, results: Results) -> list[str]:
+    """The records of a protocol this taco-bench has no card for, each as ``path: why``:
+    nothing of them can be checked, so ``--check`` fails on them (a results/ folder is
+    checked against the cards of the same commit)."""
+    known = set(protocol_names())
+    return [f"{_record_path(results_dir, protocol, record)}: protocol '{protocol}' has no "
+            "card in this taco-bench, so none of its checks can run: remove the record, or "
+            "add its protocol's card"
+            for protocol, by_method in sorted(results.items()) if protocol not in known
+            for _, records in sorted(by_method.items())
+            for record in sorted(records, key=lambda r: r.seed)]
+
+
 def _pct(value: float) -> str:
     return "n/a" if not np.isfinite(value) else f"{100 * value:.1f}"
 
@@ -549,6 +562,10 @@ def main(argv: list[str] | None = None) -> int:
                         "those that pass as re-evaluated (results/<protocol>/<method>/"
                         "verified.json), and exit 1 on any difference")
     args = parser.parse_args(argv)
+    from taco_bench.cards.schema import CardError
+    from taco_bench.cli import one_line
+    from taco_bench.store.reading import PAGE_LIMIT, InputFileError, read_text_limited
+
     if not Path(args.results).is_dir():  # a typo must not give an empty page (and delete
         # the figures of the sections it empties)
         print(f"error: --results {args.results} is not a folder (the submitted records: "
@@ -574,8 +591,9 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
         page, figures = build(Path(args.results))
         skipped = skipped_records(Path(args.results))
-    except ResultError as err:
-        print(f"error: {err}", file=sys.stderr)
+        uncarded = uncarded_records(Path(args.results), load_results(Path(args.results)))
+    except (ResultError, CardError) as err:  # a record, or a card, that cannot be read
+        print(f"error: {one_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C: --verify evaluates for minutes; nothing was
         # written yet (verify writes nothing; a build writes after this)
@@ -585,8 +603,13 @@ def main(argv: list[str] | None = None) -> int:
     for line in skipped:
         print(f"skipped {line}", file=sys.stderr)
     if args.check:
-        current = out.read_text() if out.exists() else ""
-        problems = figure_problems(folder, figures)
+        try:
+            current = (read_text_limited(out, PAGE_LIMIT, "leaderboard page")
+                       if out.exists() else "")
+        except (OSError, InputFileError) as err:  # a FIFO, a folder, /dev/zero, unreadable
+            print(f"error: {one_line(err)}", file=sys.stderr)
+            return 2
+        problems = [*uncarded, *figure_problems(folder, figures)]
         if current != page:
             problems.insert(0, f"{out} is not what {args.results} gives")
         for line in problems:

@@ -318,6 +318,10 @@ def main(argv: list[str] | None = None) -> int:
     if not records:
         print(f"no {RESULT_FILE} under {', '.join(args.run_dirs)}", file=sys.stderr)
         return EXIT_USAGE
+    from taco_bench.cards.schema import CardError
+    from taco_bench.cli import one_line
+    from taco_bench.store.checkpoint import CheckpointError
+
     try:
         out.mkdir(parents=True, exist_ok=True)
         for name, plot in (("success curves", plot_success_curves),
@@ -331,6 +335,9 @@ def main(argv: list[str] | None = None) -> int:
         print(os_error_line(err, Path(err.filename or out), atomic=False),
               file=sys.stderr)
         return EXIT_OS
+    except (CardError, CheckpointError) as err:  # a card or checkpoint a figure reads
+        print(f"error: {one_line(err)}", file=sys.stderr)
+        return EXIT_USAGE
     return 0
 
 

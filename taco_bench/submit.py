@@ -325,8 +325,13 @@ def main(argv: list[str] | None = None) -> int:
                         "on runs of any budget (smoke too, each held against its own "
                         "budget), and write nothing; exit 0 if it would be accepted")
     args = parser.parse_args(argv)
+    from taco_bench.cards.schema import CardError
+
     try:
         groups, problems, notes = collect(Path(args.run_dir), args.verify, args.dry_run)
+    except CardError as err:  # a card folder or file that cannot be read: every record's
+        print(f"error: {one_line(err)}", file=sys.stderr)  # check needs the cards
+        return 2
     except KeyboardInterrupt:  # --verify evaluates for minutes; nothing is written yet
         print("stopped by Ctrl-C before anything was written: run the same command again",
               file=sys.stderr)

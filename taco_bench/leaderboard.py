@@ -298,6 +298,8 @@ def _reported(card: ProtocolCard, kinds: tuple[str, ...]) -> tuple[list, list[st
 
 def _mtrl_section(card: ProtocolCard, records: dict[str, list[Record]],
                   marks: dict[str, str]) -> list[str]:
+    from taco_bench.records.markdown import cell_text  # a record's text, as page text
+
     tasks = load_task_set(card.task_set).tasks
     lines = [f"Success rate (%) of the final policy, {card.full.train.eval_episodes_per_task} "
              "evaluation episodes per task on distinct goals. Headline: "
@@ -320,7 +322,7 @@ def _mtrl_section(card: ProtocolCard, records: dict[str, list[Record]],
         poi = ("—" if reference is None or method == MTRL_REFERENCE
                else f"{probability_of_improvement(scores, reference):.2f}")
         lines.append("| " + " | ".join([
-            method, str(len(scores)), marks[method], f"{_pct(mean)} ± {_pct(std)}",
+            cell_text(method), str(len(scores)), marks[method], f"{_pct(mean)} ± {_pct(std)}",
             f"{_pct(point)} [{_pct(low)}, {_pct(high)}]", poi,
             *(_pct(v) for v in per_task)]) + " |")
     reported, notes = _reported(card, ("mtrl",))
@@ -342,6 +344,8 @@ def _target_runs(records: list[Record]) -> dict[str, list[TargetResult]]:
 
 def _transfer_section(card: ProtocolCard, records: dict[str, list[Record]],
                       marks: dict[str, str]) -> list[str]:
+    from taco_bench.records.markdown import cell_text  # a record's text, as page text
+
     scratch = _target_runs(records.get(card.scratch_method, []))
     fixed = card.transfer_mode == "fixed-phi"
     lines = [f"n: env steps (millions) to an evaluation success ≥ {card.success_threshold}, "
@@ -363,7 +367,8 @@ def _transfer_section(card: ProtocolCard, records: dict[str, list[Record]],
             relative = relative_transfer_cost(n, base) if base else np.nan
             final_mean, final_std = mean_std([r.final_success for r in runs])
             rows.append((task, method, [
-                task, method, str(len(runs)), marks[method], _num(mean_n / 1e6, 2),
+                cell_text(task), cell_text(method), str(len(runs)), marks[method],
+                _num(mean_n / 1e6, 2),
                 f"{alpha:.1f}",
                 _num(cost), _num(relative), f"{_pct(final_mean)} ± {_pct(final_std)}"]))
     if not rows:

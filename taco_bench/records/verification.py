@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from taco_bench.records.evidence_files import now_iso
+from taco_bench.records.markdown import cell_text
 from taco_bench.records.types import ResultError
 from taco_bench.store.atomic import atomic_write_text
 from taco_bench.store.reading import InputFileError, load_json
@@ -94,7 +95,8 @@ def row_mark(records: list[Mapping[str, Any]], stamps: Mapping[str, Mapping[str,
     if not records or len(passed) < len(records):
         return CONSISTENCY_ONLY + (f" ({len(passed)} of {len(records)} seeds re-evaluated)"
                                    if passed else "")
-    how = sorted({f"`{entry['command']}`, taco-bench {entry['taco-bench']}"
-                  + (f" ({entry['commit'][:7]})" if entry["commit"] else "")
+    # the version and commit are the stamp's own text: escaped, as all text on the page
+    how = sorted({f"`{entry['command']}`, taco-bench {cell_text(entry['taco-bench'])}"
+                  + (f" ({cell_text(str(entry['commit'])[:7])})" if entry["commit"] else "")
                   for entry in passed})
     return "re-evaluated: " + "; ".join(how)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 
@@ -164,13 +165,48 @@ def build(session: nox.Session) -> None:
             session.log(f"smoke record: {records[0].relative_to(where)}")
 
 
+def ensure_chromium(session: nox.Session) -> None:
+    """Make the browser check possible, or say plainly that it will be skipped.
+
+    The check drives the system's Chromium (Debian's ``chromium`` package; Playwright's own
+    browser download cannot reach its host from a machine that has only the package
+    registries). Where it is missing and this is root with apt, it is installed, as a
+    fresh Debian machine allows; where it cannot be installed the browser part is skipped
+    with a line that says so, except under CI, where a skipped check would pass unseen.
+    """
+    if os.environ.get("TACO_BENCH_DOCS_NO_BROWSER") == "1" or shutil.which("chromium") \
+            or shutil.which("chromium-browser") or os.environ.get("TACO_BENCH_CHROMIUM"):
+        return
+    apt = shutil.which("apt-get")
+    if apt and os.geteuid() == 0:
+        session.log("no chromium: installing Debian's chromium for the docs' browser check")
+        install = [apt, "install", "-y", "-qq", "--no-install-recommends", "chromium"]
+        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+        ok = subprocess.run(install, check=False, **quiet).returncode == 0 or (
+            subprocess.run([apt, "update", "-qq"], check=False, **quiet).returncode == 0
+            and subprocess.run(install, check=False, **quiet).returncode == 0)
+        if ok and shutil.which("chromium"):
+            session.log(f"installed {shutil.which('chromium')}")
+            return
+        reason = "apt-get could not install chromium"
+    else:
+        reason = "not root with apt-get" if apt else "no apt-get on this machine"
+    if os.environ.get("CI"):
+        session.error(f"no chromium for the docs' browser check ({reason}): CI must run it")
+    session.log(f"SKIPPING the docs' browser check: no chromium ({reason}); install Debian's "
+                "`chromium` (or name one in TACO_BENCH_CHROMIUM) to run it")
+    session.env["TACO_BENCH_DOCS_NO_BROWSER"] = "1"
+
+
 @nox.session(default=False)
 def docs(session: nox.Session) -> None:
     """The docs site: `mkdocs build --strict` (docs/gen_pages.py writes the card pages and
     the figures of a smoke run first), then docs/check_site.py: every internal link, and
-    every page opened in headless Chromium. Needs the system's chromium (Debian:
-    `apt-get install -y chromium`); TACO_BENCH_DOCS_NO_BROWSER=1 skips the browser part."""
+    every page opened in headless Chromium. Without the system's chromium the session
+    installs Debian's where it can (root with apt-get), else skips the browser part and
+    says so (never under CI); TACO_BENCH_DOCS_NO_BROWSER=1 skips it on purpose."""
     install_project(session, "docs")
+    ensure_chromium(session)
     # Material prints a banner about MkDocs 2 at every build: not a warning of this site
     env = {"NO_MKDOCS_2_WARNING": "1"}
     session.run("mkdocs", "build", "--strict", env=env)

@@ -25,9 +25,23 @@ MAX_SEEDS = 10_000  # seeds one command may name (each is a run): a range is che
 # against it before it is expanded, so 0-4294967295 is refused, not a MemoryError
 
 
+def add_version_flag(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``--version``: the package's version, and the versions a record's numbers depend on
+    are in every record (versions); this answers without importing torch."""
+    from taco_bench import __version__
+
+    parser.add_argument("--version", action="version",
+                        version=f"{parser.prog} (taco-bench {__version__})")
+    return parser
+
+
 class OneLineParser(argparse.ArgumentParser):
     """argparse, with a bad command line refused in one line, ``error: ...`` and exit
-    status 2, instead of the usage and then the error."""
+    status 2, instead of the usage and then the error; every tool has ``--version``."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        add_version_flag(self)
 
     def error(self, message: str):  # type: ignore[override]
         self.exit(EXIT_USAGE, f"error: {message} (see {self.prog} --help)\n")

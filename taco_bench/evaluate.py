@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -107,10 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
 def print_listing() -> None:
     print("methods:")
     for name, entry in sorted(available_methods().items()):
-        cls = entry.load()
-        kinds = "/".join(sorted(cls.protocol_kinds))
+        kinds = "/".join(sorted(entry.protocol_kinds()))
         origin = f" [plugin: {entry.distribution}]" if entry.is_plugin else ""
-        print(f"  {name:<14} {kinds:<14} {entry.card().description}{origin}")
+        print(f"  {name:<14} {kinds:<14} {entry.description()}{origin}")
     print("protocols:")
     aliases: dict[str, list[str]] = {}
     for alias, name in protocol_aliases().items():
@@ -127,7 +127,9 @@ def _run(job, run_dir: Path) -> int:
     from taco_bench.loop.stage_loop import MethodFailed
     from taco_bench.loop.stopping import Stopped, stop_on_signals
 
-    resume = f"python -m taco_bench.evaluate --resume {Path(run_dir).resolve()}"
+    # quoted for a shell: the line is meant to be pasted, and an --out may hold anything
+    resume = shlex.join(["python", "-m", "taco_bench.evaluate", "--resume",
+                         str(Path(run_dir).resolve())])
     try:
         with stop_on_signals():
             job()
@@ -152,20 +154,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.list:
             print_listing()
             return 0
-        from taco_bench.runner.protocol import (
-            RunRequest,
-            checked_plan,
-            request_from_run_dir,
-            run_dir_for,
-            run_protocols,
-        )
-        from taco_bench.runner.request import stack_requests
-
         if args.restart and args.resume is None:
             parser.error("--restart goes with --resume RUN_DIR")
         sinks = parse_sinks(args.log)
         video = parse_video(args.video)
         if args.resume is not None:
+            from taco_bench.runner.protocol import request_from_run_dir, run_protocols
+            from taco_bench.runner.request import stack_requests
+
             group = [dataclasses.replace(r, log=tuple(dict.fromkeys(r.log + sinks)),
                                          video=video or r.video)
                      for r in stack_requests(request_from_run_dir(Path(args.resume)))]
@@ -184,6 +180,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return EXIT_USAGE
         entry = get_method(args.method)
         protocol = load_protocol(args.protocol)
+        # Names checked: from here on a run starts, and torch and Meta-World load with it.
+        from taco_bench.runner.protocol import (
+            RunRequest,
+            checked_plan,
+            run_dir_for,
+            run_protocols,
+        )
+
         reason = check_fit(entry.load(), protocol)
         if reason:
             print(f"error: {reason}", file=sys.stderr)
@@ -221,6 +225,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             if status:
                 return status
         return 0
+    except KeyboardInterrupt:  # a run's own Ctrl-C is _run's: this one came before it
+        print("stopped by Ctrl-C before the run began: nothing was trained (the same "
+              "command starts it)", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except UnknownNameError as err:
         print(f"error: {one_line(err)}", file=sys.stderr)
         return EXIT_USAGE

@@ -59,6 +59,9 @@ def evaluate_experts(task_set: str, goals_per_task: int, episode_length: int = 5
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m taco_bench.experts", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    from taco_bench.cli import add_version_flag
+
+    add_version_flag(parser)
     parser.add_argument("--task-set", default="mt50")
     parser.add_argument("--goals", type=int, default=10, help="distinct goals per task (<= 50)")
     parser.add_argument("--episode-length", type=int, default=500)

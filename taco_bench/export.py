@@ -143,6 +143,9 @@ def export_csv(roots: list[Path]) -> tuple[str, int, int]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m taco_bench.export", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    from taco_bench.cli import add_version_flag
+
+    add_version_flag(parser)
     parser.add_argument("run_dirs", nargs="+", type=Path, help="run folders (or --out roots)")
     parser.add_argument("--csv", required=True, type=Path, help="the table to write")
     args = parser.parse_args(argv)

@@ -445,10 +445,13 @@ def png_digest(path: Path) -> str | None:
     a file that is no PNG: --check then calls it stale, not a crash)."""
     from PIL import Image  # matplotlib's own PNG library
 
+    from taco_bench.store.reading import POLICY_LIMIT, InputFileError, check_regular
+
     try:
+        check_regular(path, POLICY_LIMIT, "figure")  # a FIFO named <protocol>.png would hang
         with Image.open(path) as image:
             return getattr(image, "text", {}).get(stats.DIGEST_KEY)
-    except OSError:  # PIL's UnidentifiedImageError, a truncated file
+    except (OSError, InputFileError):  # PIL's UnidentifiedImageError, a truncated file
         return None
 
 
@@ -557,6 +560,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m taco_bench.leaderboard",
                                      description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    from taco_bench.cli import add_version_flag
+
+    add_version_flag(parser)
     parser.add_argument("--results", default=str(REPO / "results"), help="results folder")
     parser.add_argument("--out", default=str(REPO / "leaderboard.md"), help="page to write")
     parser.add_argument("--check", action="store_true",

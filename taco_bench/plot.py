@@ -23,10 +23,6 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only: no display needed
-import matplotlib.pyplot as plt
 import numpy as np
 
 from taco_bench.cards.files import UnknownNameError
@@ -38,6 +34,18 @@ from taco_bench.records.protocol_metrics import relative_transfer_cost
 from taco_bench.records.types import Record, RecordLike, ResultError, as_record, load_record
 from taco_bench.store.checkpoint import load_checkpoint
 from taco_bench.store.run_files import BEST, CHECKPOINT, RESULT_FILE
+
+
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend, imported at the first figure (half
+    a second that `--help` and a refused argument do not pay)."""
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only: no display needed
+    import matplotlib.pyplot
+
+    return matplotlib.pyplot
+
 
 Records = list[tuple[Path, RecordLike]]  # (the folder it was read from, the record)
 
@@ -80,14 +88,14 @@ def _save(fig, path: Path, text: dict[str, str] | None = None) -> Path:
     same file on one matplotlib) and with ``text`` as PNG text chunks."""
     fig.tight_layout()
     fig.savefig(path, metadata={"Software": None, **(text or {})})
-    plt.close(fig)
+    pyplot().close(fig)
     return path
 
 
 def _panels(count: int):
     cols = min(count, 3)
     rows = int(np.ceil(count / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=FIGSIZE, dpi=DPI, squeeze=False)
+    fig, axes = pyplot().subplots(rows, cols, figsize=FIGSIZE, dpi=DPI, squeeze=False)
     for ax in axes.flat[count:]:
         ax.set_visible(False)
     return fig, axes.flat
@@ -138,7 +146,7 @@ def plot_transfer_cost(records: Records, out: Path) -> Path | None:
                 bars.append((f"{task}\n({protocol})", method, relative_transfer_cost(n, scratch)))
     if not bars:
         return None
-    fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
+    fig, ax = pyplot().subplots(figsize=FIGSIZE, dpi=DPI)
     labels = sorted({b[0] for b in bars})
     methods = sorted({b[1] for b in bars})
     width = 0.8 / len(methods)
@@ -231,8 +239,8 @@ def draw_aggregate(title: str, result: stats.Aggregates, path: Path, score: str 
                    ) -> Path:
     """IQM, mean, performance profile and probability of improvement, in one PNG that
     carries :func:`taco_bench.records.stats.digest` of what it draws."""
-    fig, axes = plt.subplots(2, 2, figsize=FIGSIZE, dpi=DPI)
-    palette = plt.get_cmap("tab10")
+    fig, axes = pyplot().subplots(2, 2, figsize=FIGSIZE, dpi=DPI)
+    palette = pyplot().get_cmap("tab10")
     colours = {m: palette(i % 10) for i, m in enumerate(sorted(result.methods))}
     _intervals(axes[0, 0], result.methods, "iqm", colours)
     _intervals(axes[0, 1], result.methods, "mean", colours)
@@ -301,6 +309,9 @@ def plot_aggregates(records: Records, out: Path) -> list[Path]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m taco_bench.plot", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    from taco_bench.cli import add_version_flag
+
+    add_version_flag(parser)
     parser.add_argument("run_dirs", nargs="+", help="run folders (or folders holding them)")
     parser.add_argument("--out", default="plots", help="folder for the PNG files")
     args = parser.parse_args(argv)

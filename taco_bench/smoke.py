@@ -202,6 +202,9 @@ def run_phases(phases: list[list[list[Pair]]], out: str, jobs: int) -> list[Pair
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m taco_bench.smoke", description=__doc__)
+    from taco_bench.cli import add_version_flag
+
+    add_version_flag(parser)
     parser.add_argument("--out", default="runs/smoke", help="folder for the smoke runs")
     parser.add_argument("--methods", default=None, help="comma-separated subset of methods")
     parser.add_argument("--protocols", default=None, help="comma-separated subset of protocols")

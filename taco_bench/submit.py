@@ -30,7 +30,7 @@ from typing import Any
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.plan import plan_budget
 from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard, load_protocol
-from taco_bench.cli import one_line
+from taco_bench.cli import add_version_flag, one_line
 from taco_bench.methods.registry import get_method
 from taco_bench.records.evidence_files import submission_files
 from taco_bench.records.types import ResultError, read_record, record_text
@@ -227,19 +227,37 @@ def _write(groups: Groups, results: Path, policies: Path, replace: bool, refuse:
     unless a record would silently replace one with other numbers (without
     ``replace``) or ``refuse``; returns those problems (then nothing is written). Call
     it holding the results folder's lock."""
+    from taco_bench.store.reading import (
+        CHECKPOINT_LIMIT,
+        JSON_LIMIT,
+        InputFileError,
+        read_bytes_limited,
+    )
+
     problems, writes = [], []
     for (protocol, method), seeds in sorted(groups.items()):
         for seed, (path, record) in sorted(seeds.items()):
             target = results / protocol / folder_name(method) / f"seed-{seed}.json"
             text = record_text(record)  # as the run wrote it: the same record, the same bytes
-            if target.exists() and target.read_text() != text and not replace:
+            try:  # within limits: a FIFO or /dev/zero put in results/ is a line, not a hang
+                held = (read_bytes_limited(target, JSON_LIMIT, "result record")
+                        if target.exists() else None)
+            except InputFileError as err:
+                held = None
+                problems.append(f"{err}: remove it, and submit again")
+            if held is not None and held != text.encode() and not replace:
                 problems.append(f"{path}: seed: results already hold {target}, with other "
                                 "numbers; pass --replace to supersede it")
             writes.append((target, text.encode()))
             folder = policies / protocol / folder_name(method) / f"seed-{seed}"
             for name, source in submission_files(record, path.parent).items():
-                if source.exists():
-                    writes.append((folder / name, source.read_bytes()))
+                if not source.exists():
+                    continue
+                try:  # hashed as a regular file by the checks; read as one here too
+                    writes.append((folder / name,
+                                   read_bytes_limited(source, CHECKPOINT_LIMIT, "policy")))
+                except InputFileError as err:
+                    problems.append(str(err))
     if problems or refuse:
         return problems
     for target, data in writes:
@@ -311,6 +329,7 @@ def _rehearse(args: argparse.Namespace, groups: Groups, problems: list[str],
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m taco_bench.submit", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_version_flag(parser)
     parser.add_argument("run_dir", help="the --out folder of taco_bench.evaluate")
     parser.add_argument("--results", default=str(REPO / "results"), help="results folder")
     parser.add_argument("--replace", action="store_true",

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from taco_bench.cards.tasksets import all_task_sets, load_task_set
+from taco_bench.cards.tasksets import METAWORLD_V3_TASKS, all_task_sets, load_task_set
 from taco_bench.envs import NAMESPACE, TaskSetEnv, register_envs, single_task_id, task_set_id
 from taco_bench.envs.goals import NUM_GOALS, task_goals
 
@@ -293,6 +293,15 @@ def test_bad_actions_are_refused_before_mujoco_sees_them(action, message):
     assert np.array_equal(env._lent.data.qpos, before)  # the physics never stepped
     env.step(np.zeros(4, dtype=np.float32))  # and the env goes on
     env.close()
+
+
+def test_the_written_out_task_names_are_the_installed_metaworlds():
+    """Cards check task names against a list written out (so that loading a card does not
+    import Meta-World): it must be the pinned Meta-World's own."""
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    assert tuple(sorted(n.removesuffix("-v3") for n in ALL_V3_ENVIRONMENTS)) == \
+        METAWORLD_V3_TASKS
 
 
 def test_mt50_is_metaworlds_mt50_in_its_order():

@@ -32,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     size = QUICK if "--quick" in (sys.argv[1:] if argv is None else argv) else FULL
     parser = argparse.ArgumentParser(prog="python -m taco_bench.bench", description=bench.__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    from taco_bench.cli import add_version_flag
+
+    add_version_flag(parser)
     parser.add_argument("what", nargs="*", default=["env"],
                         choices=["env", "update", "paco-cost", "cost", "collect", "learn",
                                  "learn-mtrl", "eval-learned", "accel", "accel-ratios"],

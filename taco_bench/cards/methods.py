@@ -143,9 +143,7 @@ def _check_complete(config_cls: type, header: _CardHeader, path: Path) -> None:
             raise CardError(path, f"sources.{key}", "names no hyper-parameter of the method")
 
 
-def load_method_card(name: str, config_cls: type, root: Path | None = None,
-                     target: str = "") -> MethodCard:
-    """The card of reference method ``name``, its config built as ``config_cls``."""
+def _card_header(name: str, root: Path | None) -> tuple[Path, _CardHeader]:
     path = card_dir("baselines", root) / f"{name}.toml"
     if not path.is_file():
         raise CardError(path, "", f"reference method '{name}' has no card; "
@@ -153,6 +151,19 @@ def load_method_card(name: str, config_cls: type, root: Path | None = None,
     header = build(_CardHeader, read_toml(path), path)
     if header.name != name:
         raise CardError(path, "name", f"must equal the file's stem '{name}'")
+    return path, header
+
+
+def method_description(name: str, root: Path | None = None) -> str:
+    """Reference method ``name``'s one-line description, read from its card without the
+    method's class (so ``evaluate --list`` does not import torch)."""
+    return _card_header(name, root)[1].description
+
+
+def load_method_card(name: str, config_cls: type, root: Path | None = None,
+                     target: str = "") -> MethodCard:
+    """The card of reference method ``name``, its config built as ``config_cls``."""
+    path, header = _card_header(name, root)
     config = build(config_cls, header.config, path, prefix="config")
     _check_complete(config_cls, header, path)
     return MethodCard(header.name, header.description, header.paper_name, config, str(path),

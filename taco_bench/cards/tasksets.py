@@ -14,12 +14,29 @@ from taco_bench.cards.schema import CardError, build, content_hash, param
 METAWORLD_SUFFIX = "-v3"
 
 
-@functools.cache
-def metaworld_task_names() -> tuple[str, ...]:
-    """Every Meta-World v3 task, named without its ``-v3`` suffix."""
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+# Meta-World 3.1.1's v3 tasks (``metaworld.env_dict.ALL_V3_ENVIRONMENTS``, without the
+# suffix), sorted. Written out because reading them from Meta-World imports all 50 of its
+# env classes and MuJoCo (half a second), and every card load checks its task names,
+# ``import taco_bench`` and ``--help`` included. The version is pinned (pyproject), and
+# tests/test_envs.py checks this list against the installed Meta-World's.
+METAWORLD_V3_TASKS: tuple[str, ...] = (
+    "assembly", "basketball", "bin-picking", "box-close", "button-press",
+    "button-press-topdown", "button-press-topdown-wall", "button-press-wall",
+    "coffee-button", "coffee-pull", "coffee-push", "dial-turn", "disassemble",
+    "door-close", "door-lock", "door-open", "door-unlock", "drawer-close", "drawer-open",
+    "faucet-close", "faucet-open", "hammer", "hand-insert", "handle-press",
+    "handle-press-side", "handle-pull", "handle-pull-side", "lever-pull",
+    "peg-insert-side", "peg-unplug-side", "pick-out-of-hole", "pick-place",
+    "pick-place-wall", "plate-slide", "plate-slide-back", "plate-slide-back-side",
+    "plate-slide-side", "push", "push-back", "push-wall", "reach", "reach-wall",
+    "shelf-place", "soccer", "stick-pull", "stick-push", "sweep", "sweep-into",
+    "window-close", "window-open",
+)
 
-    return tuple(sorted(name.removesuffix(METAWORLD_SUFFIX) for name in ALL_V3_ENVIRONMENTS))
+
+def metaworld_task_names() -> tuple[str, ...]:
+    """Every Meta-World v3 task, named without its ``-v3`` suffix, sorted."""
+    return METAWORLD_V3_TASKS
 
 
 def check_task_names(tasks: tuple[str, ...], source: str, field: str) -> None:

@@ -352,7 +352,8 @@ class StageLoop:
         """Build the envs and the log, and either start the stage (header, resets, the
         step-0 evaluation) or restore it from its checkpoint."""
         if stopping.requested() is not None:  # asked to stop before this stage began
-            raise stopping.Stopped(stopping.requested())
+            raise stopping.Stopped(stopping.requested(), "before this stage began (nothing of "
+                                   "it to keep)")
         keep_freed_memory()
         run_dir = self.run.run_dir
         if not resume and ((run_dir / CHECKPOINT).exists() or (run_dir / METRICS).exists()):

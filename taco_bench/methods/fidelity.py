@@ -106,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m taco_bench.methods.fidelity",
                                      description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    from taco_bench.cli import add_version_flag
+
+    add_version_flag(parser)
     parser.add_argument("--out", default=str(PAGE), help="page to write")
     parser.add_argument("--check", action="store_true",
                         help="do not write: exit 1 if the page differs from the cards")

@@ -13,6 +13,7 @@ change; from :data:`DUCK_TYPED_REFUSED_FROM` on it is refused (CHANGELOG.md).
 
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 import re
@@ -20,11 +21,21 @@ import sys
 import warnings
 from dataclasses import dataclass
 from importlib.metadata import entry_points
+from typing import TYPE_CHECKING
 
 from taco_bench.cards.files import UnknownNameError
-from taco_bench.cards.methods import MethodCard, load_method_card, plugin_card
+from taco_bench.cards.methods import (
+    MethodCard,
+    load_method_card,
+    method_description,
+    plugin_card,
+)
 from taco_bench.cards.protocols import ProtocolCard
-from taco_bench.methods.base import CONTRACT, Method, contract_problems
+
+if TYPE_CHECKING:
+    # The contract (methods/base.py) imports torch: loaded when a method class is, so
+    # that naming, listing and refusing methods (the CLIs' --help, --list) does not.
+    from taco_bench.methods.base import Method
 
 ENTRY_POINT_GROUP = "taco_bench.methods"
 
@@ -43,6 +54,18 @@ REFERENCE_METHODS: dict[str, str] = {
     "soft-module": "taco_bench.methods.soft_module:SoftModule",
     "care": "taco_bench.methods.care:CARE",
     "moore": "taco_bench.methods.moore:MOORE",
+}
+# The protocol kinds each reference method runs, as its class declares them
+# (``protocol_kinds``), repeated here so that `evaluate --list` answers without importing
+# the classes and torch with them; tests/test_cli_startup.py checks that the two agree.
+REFERENCE_KINDS: dict[str, frozenset[str]] = {
+    "random": frozenset({"mtrl", "transfer"}), "sac": frozenset({"transfer"}),
+    "mtsac": frozenset({"mtrl"}), "mhsac": frozenset({"mtrl"}),
+    "paco": frozenset({"mtrl", "transfer"}), "taco": frozenset({"mtrl", "transfer"}),
+    "taco-online": frozenset({"mtrl", "transfer"}), "anil": frozenset({"transfer"}),
+    "film": frozenset({"mtrl"}), "pcgrad": frozenset({"mtrl"}),
+    "soft-module": frozenset({"mtrl"}), "care": frozenset({"mtrl"}),
+    "moore": frozenset({"mtrl"}),
 }
 
 
@@ -82,6 +105,16 @@ class MethodEntry:
     def load(self) -> type[Method]:
         return load_method_class(self.name, self.target)
 
+    def protocol_kinds(self) -> frozenset[str]:
+        """The kinds of protocol it runs; a reference method's without importing it."""
+        if self.is_plugin:
+            return self.load().protocol_kinds
+        return REFERENCE_KINDS[self.name]
+
+    def description(self) -> str:
+        """Its one-line description; a reference method's from its card alone."""
+        return self.card().description if self.is_plugin else method_description(self.name)
+
     def card(self) -> MethodCard:
         cls = self.load()
         if self.is_plugin:
@@ -92,6 +125,8 @@ class MethodEntry:
 
 def load_method_class(name: str, target: str) -> type[Method]:
     """The class at ``target`` ("module:Class"), checked against the method contract."""
+    from taco_bench.methods.base import Method, contract_problems
+
     module_name, _, attr = target.partition(":")
     cls = original = getattr(importlib.import_module(module_name), attr)
     if isinstance(original, type) and not issubclass(original, Method):
@@ -123,6 +158,8 @@ def load_method_class(name: str, target: str) -> type[Method]:
 
 def duck_typed_missing(cls: type) -> list[str]:
     """The required members of the contract that a class not subclassing Method lacks."""
+    from taco_bench.methods.base import CONTRACT
+
     missing = []
     for member in CONTRACT:
         if not member.required or member.kind == "attribute":  # set by __init__: unseen here
@@ -156,8 +193,10 @@ def _adopt_duck_typed(name: str, target: str, cls: type) -> type[Method]:
             f"method '{name}' ({target}) does not meet the method contract: {cls.__name__} "
             f"does not subclass taco_bench.methods.base.Method and lacks {', '.join(missing)} "
             "(the contract: taco_bench/methods/base.py and SUBMITTING.md)")
+    from taco_bench.methods.base import Method
+
     try:
-        adopted = type(Method)(cls.__name__, (cls, _DuckTypedBase), {
+        adopted = type(Method)(cls.__name__, (cls, _duck_typed_base()), {
             "__doc__": cls.__doc__, "__module__": cls.__module__,
             "__qualname__": cls.__qualname__})
     except TypeError as err:  # a metaclass or layout that cannot sit beside Method's
@@ -169,12 +208,20 @@ def _adopt_duck_typed(name: str, target: str, cls: type) -> type[Method]:
     return adopted
 
 
-class _DuckTypedBase(Method):
-    """Between an adopted duck-typed class and Method: its __init__ owes Method nothing
-    (it never called Method.__init__), so a bare super().__init__() in it stays harmless."""
+@functools.cache
+def _duck_typed_base() -> type[Method]:
+    """The class between an adopted duck-typed class and Method (made once, with the
+    contract's import)."""
+    from taco_bench.methods.base import Method
 
-    def __init__(self, *args: object, **kwargs: object) -> None:
-        pass
+    class _DuckTypedBase(Method):
+        """Its __init__ owes Method nothing (a duck-typed class never called
+        Method.__init__), so a bare super().__init__() in it stays harmless."""
+
+        def __init__(self, *args: object, **kwargs: object) -> None:
+            pass
+
+    return _DuckTypedBase
 
 
 # A method's name becomes a folder name (run folders, results/, policies): letters,

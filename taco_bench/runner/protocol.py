@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shlex
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -199,10 +200,10 @@ def _claim_run_dir(request: RunRequest, resume: bool) -> tuple[dict[str, Any] | 
             return finished, False
         if holds_request(run_dir, request):
             say(f"{run_dir} holds this run, unfinished: continuing it, as "
-                f"--resume {run_dir} does")
+                f"--resume {shlex.quote(str(run_dir))} does")
             return None, True
-        raise RunDirError(f"{run_dir} already holds a run: continue it with --resume {run_dir}, "
-                          "or choose another --out")
+        raise RunDirError(f"{run_dir} already holds a run: continue it with --resume "
+                          f"{shlex.quote(str(run_dir))}, or choose another --out")
     if not resume:
         atomic_write_text(request_path, json.dumps(request.as_dict(), indent=2) + "\n")
     return None, resume

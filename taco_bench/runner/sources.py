@@ -12,6 +12,7 @@ of a stacked run train their missing source runs as one stack.
 
 from __future__ import annotations
 
+import shlex
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -108,7 +109,8 @@ def check_source(folder: Path, method: str, plan: StagePlan,
         raise RunDirError(f"--source {folder} holds no MTRL run ({CHECKPOINT} missing)")
     if not _finished(folder):
         if (folder / REQUEST_FILE).exists():
-            how = f"resume it first: python -m taco_bench.evaluate --resume {folder}"
+            how = ("resume it first: python -m taco_bench.evaluate --resume "
+                   f"{shlex.quote(str(folder))}")
         else:
             how = ("it is the source run of a transfer: run that transfer again without "
                    "--source, and it finishes the source run first")

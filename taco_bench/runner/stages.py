@@ -8,6 +8,7 @@ killed before its first checkpoint, and resumes it otherwise.
 from __future__ import annotations
 
 import contextlib
+import shlex
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -159,7 +160,7 @@ def _resumable(job: StageJob) -> bool:
             raise RunDirError(
                 f"{stage_dir} was started but holds no {CHECKPOINT} (it holds {held}): "
                 "there is nothing to resume it from. Start it over with: python -m "
-                f"taco_bench.evaluate --resume {job.ctx.run_dir} --restart")
+                f"taco_bench.evaluate --resume {shlex.quote(str(job.ctx.run_dir))} --restart")
         stale = stage_dir / f"{METRICS}{ABANDONED}"
         (stage_dir / METRICS).replace(stale)
         say(f"{stage_dir}: no checkpoint was written before the stop; restarting the "

@@ -74,12 +74,15 @@ def _generate(task: str, seed: int) -> TaskGoals:
 
 
 def _read(path: Path, task: str, seed: int) -> TaskGoals | None:
+    from taco_bench.store.reading import MIB, check_regular
+
     try:
+        check_regular(path, MIB, "goal cache file")  # a FIFO there would hang np.load
         with np.load(path, allow_pickle=False) as data:
             goals = TaskGoals(
                 task, seed, data["rand_vecs"], data["obs_low"], data["obs_high"]
             )
-    except (OSError, ValueError, KeyError, EOFError):
+    except (OSError, ValueError, KeyError, EOFError):  # InputFileError is a ValueError
         return None  # unreadable or partial: regenerate rather than trust it
     if goals.rand_vecs.shape[0] != NUM_GOALS or goals.obs_low.shape != goals.obs_high.shape:
         return None

@@ -41,6 +41,7 @@ from taco_bench.logs.scalars import (
     line_step,
 )
 from taco_bench.store.atomic import atomic_write_text
+from taco_bench.store.reading import MIB, load_json
 from taco_bench.store.run_files import TENSORBOARD_DIR, WANDB_DIR, WANDB_STATE
 
 WANDB_PROJECT = "taco-bench"  # unless WANDB_PROJECT names another
@@ -157,9 +158,9 @@ class WandbSink:
             run_id = "".join(secrets.choice(alphabet) for _ in range(8))
             atomic_write_text(self.state_path, json.dumps({"id": run_id}))
             return run_id
-        try:
-            return str(json.loads(self.state_path.read_text())["id"])
-        except (ValueError, KeyError, TypeError) as err:
+        try:  # a small JSON file (within the limits of store/reading.py)
+            return str(load_json(self.state_path, "W&B state file", limit=MIB)["id"])
+        except (ValueError, KeyError, TypeError) as err:  # InputFileError is a ValueError
             raise SinkError(f"{self.state_path} is unreadable ({err}); delete it to start a "
                             "new W&B run for this stage (the metrics are untouched)") from None
 

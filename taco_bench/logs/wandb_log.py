@@ -58,8 +58,10 @@ def history_rows(path: Path) -> list[dict[str, Any]]:
     """The history rows of one ``.wandb`` file, each ``{key: value, "_step": n}``."""
     from wandb.proto import wandb_internal_pb2
 
-    rows = []
-    for payload in _payloads(Path(path).read_bytes()):
+    from taco_bench.store.reading import METRICS_LIMIT, read_bytes_limited
+
+    rows = []  # W&B's log of a stage holds what its metrics.jsonl does: the same limit
+    for payload in _payloads(read_bytes_limited(path, METRICS_LIMIT, "W&B log")):
         record = wandb_internal_pb2.Record()
         try:
             record.ParseFromString(payload)

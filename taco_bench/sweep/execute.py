@@ -5,7 +5,6 @@ from its checkpoints (a retry after a lost worker continues where it stopped).""
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import threading
 import time
@@ -14,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from taco_bench.envs.cores import CPUS_GRANTED
+from taco_bench.store.reading import InputFileError, load_json
 from taco_bench.store.run_files import CHECKPOINT, RESULT_FILE
 
 LOG_DIR = "sweep-logs"  # under the sweep's --out: one log per node
@@ -64,9 +64,9 @@ def _check_request_file(path: Path) -> None:
     from taco_bench.store.run_files import RunDirError
 
     try:
-        saved = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        reason = f"not valid JSON ({err})"
+        saved = load_json(path, "run request")
+    except InputFileError as err:  # not JSON, not UTF-8, a FIFO, nested too deep, ...
+        reason = err.reason
     else:
         if isinstance(saved, dict):
             return

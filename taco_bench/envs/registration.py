@@ -48,7 +48,10 @@ def register_envs() -> list[str]:
     try:
         cards = all_task_sets()
     except (CardError, FileNotFoundError) as err:
-        warnings.warn(f"TaCoBench environments not registered: {err}", stacklevel=2)
+        from taco_bench._startup import cli_module
+
+        if cli_module() is None:  # a tool says it in its own one line, "error: ..."
+            warnings.warn(f"TaCoBench environments not registered: {err}", stacklevel=2)
         return []
     ids = []
     for card in cards:

@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import nox
 
@@ -18,22 +19,24 @@ nox.options.error_on_missing_interpreters = True
 nox.options.default_venv_backend = "uv|virtualenv"
 
 
-def pip_find_links() -> list[str]:
-    """The folders pip is told to find wheels in (its environment, else its config)."""
-    if os.environ.get("PIP_FIND_LINKS"):
-        return os.environ["PIP_FIND_LINKS"].split()
-    try:
-        done = subprocess.run([sys.executable, "-m", "pip", "config", "get",
-                               "global.find-links"], capture_output=True, text=True, timeout=60)
-    except (OSError, subprocess.TimeoutExpired):
-        return []
-    return done.stdout.split() if done.returncode == 0 else []
+# The rule for which torch build to install, shared with the README's command 1
+# (scripts/torch_build.py: the CPU build where there is no NVIDIA GPU and one can be had).
+sys.path.insert(0, str(Path(__file__).resolve().parent / "scripts"))
+import torch_build  # noqa: E402
 
+# uv does not read pip's configuration, and command 1 installs with pip: the sessions hand
+# pip's settings to uv, so that both resolve from the same places under the same caps (a
+# machine whose pip config names local wheels, extra indexes or constraints gets the same
+# torch in both). pip weighs every index alike, which uv does with unsafe-best-match.
+for pip_name, uv_name, joiner in (("find-links", "UV_FIND_LINKS", ","),
+                                  ("index-url", "UV_INDEX_URL", " "),
+                                  ("extra-index-url", "UV_EXTRA_INDEX_URL", " "),
+                                  ("constraint", "UV_CONSTRAINT", " ")):
+    if uv_name not in os.environ and (values := torch_build.pip_setting(pip_name)):
+        os.environ[uv_name] = joiner.join(values)
+if "UV_EXTRA_INDEX_URL" in os.environ or "UV_INDEX_URL" in os.environ:
+    os.environ.setdefault("UV_INDEX_STRATEGY", "unsafe-best-match")
 
-# uv does not read pip's configuration. A machine that keeps wheels in pip's find-links
-# (a CPU build of torch, say; see .ci/run) has them found by uv too.
-if "UV_FIND_LINKS" not in os.environ and (links := pip_find_links()):
-    os.environ["UV_FIND_LINKS"] = ",".join(links)
 # Bytecode: pip compiles a package's as it installs it, uv only when asked, and asked
 # (UV_COMPILE_BYTECODE) it compiled all of torch and its neighbours into every session's
 # venv, 40-57 s a session on 2 cores (measured), most of it for modules nothing imports.
@@ -45,9 +48,8 @@ if "UV_FIND_LINKS" not in os.environ and (links := pip_find_links()):
 SESSION_ENV = {"PYTHONDONTWRITEBYTECODE": ""}
 
 PYPROJECT = nox.project.load_toml("pyproject.toml")
-# Which torch the session venvs get. A plain "torch" may resolve to a CUDA build of
-# several GB; a CPU-only machine can name a CPU build here (CI does, see .ci/run).
-TORCH = os.environ.get("TACO_BENCH_TORCH", "torch")
+# Which torch the session venvs get: scripts/torch_build.py's rule, said once a session.
+TORCH = torch_build.choose()
 # Processes the tests and the smoke run use at once: one a core, at most 4 (each holds
 # torch, Meta-World and its envs, 1-2 GB).
 JOBS = max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
@@ -56,7 +58,8 @@ JOBS = max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffin
 
 def install_project(session: nox.Session, *groups: str) -> None:
     session.env.update(SESSION_ENV)
-    session.install(*TORCH.split())
+    session.log(TORCH.line())
+    session.install(*TORCH.requirement)
     session.install("-e", ".")
     for group in groups:
         session.install(*nox.project.dependency_groups(PYPROJECT, group))
@@ -132,12 +135,12 @@ def build(session: nox.Session) -> None:
         # the session's Python (uv takes the interpreter that venv was made from)
         session.run("uv", "venv", "--quiet", "--python", str(Path(session.bin) / "python"),
                     str(python.parent.parent))
-        # the torch the other sessions install (TACO_BENCH_TORCH; uv finds pip's
+        # the torch the other sessions install (TORCH; uv finds pip's
         # find-links through UV_FIND_LINKS above), hard-linked from uv's cache, then the
         # wheel alone (no bytecode compiled up front: see SESSION_ENV)
         session.env.update(SESSION_ENV)
         session.run("uv", "pip", "install", "--quiet", "--python", str(python),
-                    *TORCH.split())
+                    *TORCH.requirement)
         session.run("uv", "pip", "install", "--quiet", "--python", str(python),
                     str(wheels[0]))
         # nothing of the checkout may leak in: no cards override, no PYTHONPATH, and a

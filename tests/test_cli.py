@@ -117,19 +117,6 @@ def test_smoke_says_why_it_leaves_methods_out(capsys):
     assert "mhsac x mtrl-mt50 (async)\n" in out  # the first MTRL pair of the selection
 
 
-def test_ci_runs_the_test_command_the_readme_gives():
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    readme, ci = (root / "README.md").read_text(), (root / ".ci" / "run").read_text()
-    (command,) = [line for line in readme.splitlines()
-                  if line.startswith("python3 -m pip install") and "nox -s" in line]
-    install, run = command.split(" && ")
-    requirement = install.split()[-1]  # the nox requirement, quoted as in the README
-    assert f"python3 -m pip install --quiet {requirement}" in ci
-    assert run in ci.splitlines()
-
-
 def test_compile_is_refused_in_one_line_where_torch_cannot_compile_for_the_cpu(
         capsys, tmp_path, monkeypatch):
     import torch

@@ -5,8 +5,8 @@ folder goes, a folder where a file goes, a path under a file) in one line on std
 before anything is written; export names a metrics line that is JSON but not an
 object; leaderboard --verify names the record and the tensor of a policy that does
 not fit its network, refuses the records of a method that is not installed, skips
-(and lists, with why) those of a protocol it has no card for, as the build and
---check do, and stops on Ctrl-C with exit 130 and one line. A method whose update
+(and lists, with why) those of a protocol it has no card for, as the build does
+(--check fails on them), and stops on Ctrl-C with exit 130 and one line. A method whose update
 raises or whose actions are NaN stops its run with one line naming the method and the
 env step, exit status 4 (not an OS error's 1), its checkpoints kept. Ctrl-C while the
 env workers start kills no process and stops the run with exit 130, its --resume runs.
@@ -200,8 +200,11 @@ def test_records_it_cannot_check_are_refused_or_skipped_with_why_and_listed_by_t
     page = tmp_path / "leaderboard.md"
     assert leaderboard.main(["--results", str(results), "--out", str(page)]) == 0
     assert why in capsys.readouterr().err
-    assert leaderboard.main(["--results", str(results), "--out", str(page), "--check"]) == 0
-    assert why in capsys.readouterr().err
+    # --check fails on it, naming it (issue 35: none of its checks can run, and CI passed)
+    assert leaderboard.main(["--results", str(results), "--out", str(page), "--check"]) == 1
+    err = capsys.readouterr().err
+    assert why in err
+    assert f"  - {unknown_path}: protocol 'mtrl-mt99' has no card in this taco-bench" in err
 
 
 def as_from_a_terminal() -> None:

@@ -72,12 +72,14 @@ def method_section(card: MethodCard) -> list[str]:
     lines = [f"## {title} (`{card.name}`, card v{card.version})", "", card.description, ""]
     if card.follows:
         lines += [f"Follows {card.follows}.", ""]
-    config = to_plain(card.config)
-    if config:
+    if dataclasses.fields(card.config):
         lines += ["| value | ours | source | what it is |", "|---|---|---|---|"]
         for field in dataclasses.fields(card.config):
             source = card.sources.get(field.name, "")
-            lines.append(f"| `{field.name}` | {_cell(_value(config[field.name]))} | "
+            # every value, also one at its unhashed default (to_plain of the whole
+            # config leaves those out of the hash, not out of the page)
+            value = to_plain(getattr(card.config, field.name))
+            lines.append(f"| `{field.name}` | {_cell(_value(value))} | "
                          f"{_cell(_source(source)) if source else '—'} | "
                          f"{_cell(field_help(type(card.config), field.name))} |")
     else:

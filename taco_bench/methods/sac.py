@@ -8,11 +8,14 @@ code bounds it), Adam, discount 0.99, optionally each network's gradient clipped
 its global norm (Soft-Module's code). Truncations are bootstrapped through: only
 ``terminated`` cuts the target, and Meta-World never terminates.
 
-The three losses are computed in one pass over a task-grouped batch, per chunk,
-then weighted per chunk (``chunk_weights``: filler chunks and PaCo's loss maskout
-weigh 0) and summed into one backward pass. The actor loss evaluates the critics
-on detached parameters, so each loss reaches only its own network; the actor
-therefore sees the critics as they were before this step's update.
+The losses are computed per chunk of a task-grouped batch, weighted per chunk
+(``chunk_weights``: filler chunks and PaCo's loss maskout weigh 0) and averaged. The
+card's ``update_order`` says when each network steps: ``joint`` computes the three
+losses in one pass and sums them into one backward pass, the actor seeing the
+critics as they were before this step; ``critic_first`` (mtrl's sac.py) steps the
+critics on their loss, then the actor and temperature on the updated critics. Either
+way the actor loss evaluates the critics on detached parameters, so each loss
+reaches only its own network.
 
 A method is this class with another network ``family`` (or its own networks, from
 ``make_network``) and, where it needs them, the hooks ``context`` (what a chunk's
@@ -35,13 +38,16 @@ from taco_bench.cards.schema import CardError, param
 from taco_bench.methods.base import Batch, Method, TaskSpec
 from taco_bench.methods.clipping import clip_grad_norms
 from taco_bench.methods.compiled import compile_step
-from taco_bench.methods.stacking import StackedSAC
-from taco_bench.nn.layers import TaskContext
+from taco_bench.methods.stacking import ACTOR_PHASE, CRITIC_PHASE, StackedSAC
+from taco_bench.nn.layers import INIT_SCHEMES, TaskContext, xavier_zero_bias_
 from taco_bench.nn.mlp import PLAIN, Family, TaskMLP
 
 LOG_2 = math.log(2.0)
 LOG_STD_TRANSFORMS = ("tanh", "clamp")
 TEMPERATURE_LOSSES = ("log_alpha", "alpha")
+UPDATE_ORDERS = ("joint", "critic_first")
+TANH_LOG_PROBS = ("exact", "clamped")
+CLAMPED_TANH_EPS = 1e-6  # pytorch_sac's and mtrl's floor under 1 - tanh(u)^2
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -82,6 +88,25 @@ class SACConfig:
         "this global L2 norm before the step (Soft-Module's code: 1.0); none: unclipped")
     replay_capacity: int = param(1_000_000, help="replay buffer size, all tasks together")
     updates_per_vector_step: int = param(1, help="gradient steps per step of the vector env")
+    # Added by issue 34 with the behaviour before as their unhashed default, so that the
+    # cards that keep it keep their hash (and their records).
+    init_scheme: str = param(
+        "torch_default", unhashed_default=True,
+        help="how every layer of the agent starts: 'torch_default', torch.nn.Linear's (weights "
+        "and biases uniform within 1/sqrt(fan_in)), or 'xavier_uniform_zero_bias', Xavier-"
+        "uniform weights (each task's head, each of K sets on its own) and zero biases "
+        "(mtrl's weight_init, pytorch_sac's)")
+    update_order: str = param(
+        "joint", unhashed_default=True,
+        help="when each network steps: 'joint', the three losses in one pass and one backward, "
+        "the actor and temperature on the critics as they were before this step, or "
+        "'critic_first', the critics stepped on their loss, then the actor and temperature "
+        "on the updated critics (mtrl's sac.py, pytorch_sac)")
+    tanh_log_prob: str = param(
+        "exact", unhashed_default=True,
+        help="log pi's tanh correction: 'exact', 2 (log 2 - u - softplus(-2u)) of the pre-tanh "
+        "u, finite for every u, or 'clamped', log(relu(1 - tanh(u)^2) + 1e-6) (pytorch_sac, "
+        "mtrl), floored where the action saturates")
 
     def validate(self, source: str) -> None:
         # TOML (and so --set) reads nan and inf as numbers, and every comparison below
@@ -111,9 +136,11 @@ class SACConfig:
         if self.temperature_loss not in TEMPERATURE_LOSSES:
             raise CardError(source, "temperature_loss",
                             f"must be one of {', '.join(TEMPERATURE_LOSSES)}")
-        if self.log_std_transform not in LOG_STD_TRANSFORMS:
-            raise CardError(source, "log_std_transform",
-                            f"must be one of {', '.join(LOG_STD_TRANSFORMS)}")
+        choices = (("log_std_transform", LOG_STD_TRANSFORMS), ("init_scheme", INIT_SCHEMES),
+                   ("update_order", UPDATE_ORDERS), ("tanh_log_prob", TANH_LOG_PROBS))
+        for name, allowed in choices:
+            if getattr(self, name) not in allowed:
+                raise CardError(source, name, f"must be one of {', '.join(allowed)}")
         bounds = (self.log_alpha_min, self.log_alpha_max)
         if None not in bounds and bounds[0] >= bounds[1]:
             raise CardError(source, "log_alpha_min", "must be below log_alpha_max")
@@ -165,16 +192,37 @@ class SACAgent(Method):
 
     def __init__(self, config: SACConfig, spec: TaskSpec, device: torch.device, seed: int):
         super().__init__(config, spec, device, seed)
+        self.refuse_unsupported_order()
         self.target_entropy = (-float(spec.action_dim) if config.target_entropy is None
                                else config.target_entropy)
         with torch.random.fork_rng(devices=[]):  # initialisation depends on the seed only
             torch.manual_seed(seed)
             self.build_networks()
+            if config.init_scheme == "xavier_uniform_zero_bias":
+                self.reinitialise_networks()
         self.generator = torch.Generator(device=device).manual_seed(seed + 1)
         self.optimizers = self.make_optimizers()
         self.updates = 0
         self._compiled_step: Any = None  # set by compile_update
         self._compile_mode = ""
+
+    # The hooks a critic-first update cannot keep: it computes the losses in two passes,
+    # the second after the critics' step, where these see (or make) all losses at once.
+    JOINT_ONLY_HOOKS: ClassVar[tuple[str, ...]] = ("objective", "loss_and_backward",
+                                                   "chunk_weights")
+
+    def refuse_unsupported_order(self) -> None:
+        """A method whose own hooks need all losses from one pass (PaCo's maskout reads
+        the actor's dQ/da to weigh the critic's loss; PCGrad projects their sum) refuses
+        ``update_order = "critic_first"`` by name rather than training something else."""
+        if self.config.update_order != "critic_first":
+            return
+        own = [name for name in self.JOINT_ONLY_HOOKS
+               if getattr(type(self), name) is not getattr(SACAgent, name)]
+        if own:
+            raise CardError(f"method '{self.name}'", "update_order",
+                            f"'critic_first' is not defined for a method with its own "
+                            f"{', '.join(own)} (they see every loss of one pass); use 'joint'")
 
     # -- construction (hooks) ---------------------------------------------------------
     def network_size(self) -> int:
@@ -201,6 +249,15 @@ class SACAgent(Method):
         )
         for module in (nets.actor, nets.critics, nets.targets):
             module.to(self.device)  # built on the CPU: the same weights on every device
+
+    def reinitialise_networks(self) -> None:
+        """Every trained network (not the targets) by ``init_scheme`` instead of the
+        layers' defaults, then the targets copied from the critics, as mtrl copies them
+        (sac.py:133)."""
+        for name, module in self.nets.named_children():
+            if name != "targets":
+                xavier_zero_bias_(module)
+        self.targets.load_state_dict(self.critics.state_dict())
 
     # Every tensor the agent trains or averages lives in ``nets``, one module, so that
     # the stacked update (methods/stacking.py) can swap them all for batched ones.
@@ -251,13 +308,19 @@ class SACAgent(Method):
         return torch.randn(shape, generator=self.generator, device=self.device)
 
     @staticmethod
-    def squashed_sample(mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor
-                        ) -> tuple[torch.Tensor, torch.Tensor]:
-        """tanh(mean + std * noise) and its log-density (tanh correction, stable form)."""
+    def squashed_sample(mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor,
+                        tanh_log_prob: str = "exact") -> tuple[torch.Tensor, torch.Tensor]:
+        """tanh(mean + std * noise) and its log-density, its tanh correction by the card's
+        ``tanh_log_prob``: the exact form of the pre-tanh u, or pytorch_sac's and mtrl's
+        log(relu(1 - a^2) + 1e-6) of the action a (mtrl/agent/components/actor.py:62-66)."""
         pre_tanh = mean + log_std.exp() * noise
         gaussian = (-0.5 * noise.pow(2) - log_std - LOG_SQRT_2PI).sum(-1)
-        correction = (2.0 * (LOG_2 - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)
-        return torch.tanh(pre_tanh), gaussian - correction
+        action = torch.tanh(pre_tanh)
+        if tanh_log_prob == "clamped":
+            correction = torch.log(F.relu(1.0 - action.pow(2)) + CLAMPED_TANH_EPS).sum(-1)
+        else:
+            correction = (2.0 * (LOG_2 - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)
+        return action, gaussian - correction
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, task_ids: torch.Tensor, deterministic: bool) -> torch.Tensor:
@@ -274,44 +337,50 @@ class SACAgent(Method):
         q1, q2 = (critic(inputs, ctx, detach).squeeze(-1) for critic in critics)
         return q1, q2
 
-    def losses(self, batch: Batch, noise: torch.Tensor) -> dict[str, torch.Tensor]:
+    def losses(self, batch: Batch, noise: torch.Tensor,
+               parts: Sequence[str] = (*CRITIC_PHASE, *ACTOR_PHASE)) -> dict[str, torch.Tensor]:
         """Per-chunk SAC losses ``[C]`` and diagnostics, from one forward pass.
 
         ``noise [2, C, c, A]`` is the policy's Gaussian noise for the next and the
-        current observations, drawn outside so that this function is pure.
+        current observations, drawn outside so that this function is pure. ``parts``:
+        which losses to compute, the critic's (with ``q``) and/or the actor's and the
+        temperature's (with ``entropy`` and the action terms): a critic-first update
+        computes them in two passes, around the critics' step.
         """
         cfg = self.config
         actor_ctx = self.context(batch.chunk_task, "actor")
         critic_ctx = self.context(batch.chunk_task, "critic")
         target_ctx = self.context(batch.chunk_task, "target")
         for ctx in (actor_ctx, critic_ctx, target_ctx):
-            ctx.cache = {}  # each network's task weights are formed once in this update
+            ctx.cache = {}  # each network's task weights are formed once in this pass
         alpha = self.bounded_log_alpha().exp()[batch.chunk_task].unsqueeze(1)  # [C, 1]
-        with torch.no_grad():
-            next_mean, next_log_std = self.policy(batch.next_obs, actor_ctx)
-            next_action, next_logp = self.squashed_sample(next_mean, next_log_std, noise[0])
-            target_q = torch.min(*self.q_values(self.targets, batch.next_obs, next_action,
-                                                target_ctx))
-            soft_next = target_q - alpha * next_logp
-            target = batch.reward + cfg.discount * (1.0 - batch.terminated) * soft_next
-        q1, q2 = self.q_values(self.critics, batch.obs, batch.action, critic_ctx)
-        critic = ((q1 - target).pow(2) + (q2 - target).pow(2)).mean(1)
-
-        mean, log_std = self.policy(batch.obs, actor_ctx)
-        action, logp = self.squashed_sample(mean, log_std, noise[1])
-        q_pi = torch.min(*self.q_values(self.critics, batch.obs, action, critic_ctx,
-                                        detach=True))
-        actor = (alpha.detach() * logp - q_pi).mean(1)
-        log_alpha = self.bounded_log_alpha()[batch.chunk_task]
-        if cfg.temperature_loss == "alpha":
-            temperature = -(log_alpha.exp() * (logp.detach().mean(1) + self.target_entropy))
-        else:
-            temperature = -(log_alpha * (logp.detach().mean(1) + self.target_entropy))
-        return {
-            "critic": critic, "actor": actor, "alpha": temperature,
-            "q": q1.detach().mean(1), "entropy": -logp.detach().mean(1),
-            **self.action_terms(batch, action.detach(), critic_ctx),
-        }
+        out: dict[str, torch.Tensor] = {}
+        if "critic" in parts:
+            with torch.no_grad():
+                next_mean, next_log_std = self.policy(batch.next_obs, actor_ctx)
+                next_action, next_logp = self.squashed_sample(
+                    next_mean, next_log_std, noise[0], cfg.tanh_log_prob)
+                target_q = torch.min(*self.q_values(self.targets, batch.next_obs, next_action,
+                                                    target_ctx))
+                soft_next = target_q - alpha * next_logp
+                target = batch.reward + cfg.discount * (1.0 - batch.terminated) * soft_next
+            q1, q2 = self.q_values(self.critics, batch.obs, batch.action, critic_ctx)
+            out["critic"] = ((q1 - target).pow(2) + (q2 - target).pow(2)).mean(1)
+            out["q"] = q1.detach().mean(1)
+        if "actor" in parts:
+            mean, log_std = self.policy(batch.obs, actor_ctx)
+            action, logp = self.squashed_sample(mean, log_std, noise[1], cfg.tanh_log_prob)
+            q_pi = torch.min(*self.q_values(self.critics, batch.obs, action, critic_ctx,
+                                            detach=True))
+            out["actor"] = (alpha.detach() * logp - q_pi).mean(1)
+            log_alpha = self.bounded_log_alpha()[batch.chunk_task]
+            if cfg.temperature_loss == "alpha":
+                out["alpha"] = -(log_alpha.exp() * (logp.detach().mean(1) + self.target_entropy))
+            else:
+                out["alpha"] = -(log_alpha * (logp.detach().mean(1) + self.target_entropy))
+            out["entropy"] = -logp.detach().mean(1)
+            out.update(self.action_terms(batch, action.detach(), critic_ctx))
+        return out
 
     def action_terms(self, batch: Batch, action: torch.Tensor, critic_ctx: TaskContext
                      ) -> dict[str, torch.Tensor]:
@@ -350,14 +419,17 @@ class SACAgent(Method):
     def stepped_optimizers(self) -> list[torch.optim.Optimizer]:
         return list(self.optimizers.values())
 
-    def objective(self, batch: Batch, noise: torch.Tensor
+    def objective(self, batch: Batch, noise: torch.Tensor,
+                  parts: Sequence[str] = (*CRITIC_PHASE, *ACTOR_PHASE)
                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor], torch.Tensor]:
         """(the scalar a step minimises, the per-chunk losses, the chunk weights): the
-        trained losses, weighted per chunk and averaged over the chunks. Pure in its
-        inputs and the agent's tensors, so the stacked update can vmap it over seeds."""
-        losses = self.losses(batch, noise)
+        trained losses among ``parts``, weighted per chunk and averaged over the chunks.
+        Pure in its inputs and the agent's tensors, so the stacked update can vmap it over
+        seeds."""
+        losses = self.losses(batch, noise, parts)
         weights = self.chunk_weights(batch, losses)
-        total = sum(losses[name] for name in self.trained_losses())
+        total = sum((losses[name] for name in self.trained_losses() if name in losses),
+                    torch.zeros_like(weights))
         return (weights * total).sum() / weights.numel(), losses, weights
 
     def loss_and_backward(self, batch: Batch, noise: torch.Tensor
@@ -381,22 +453,58 @@ class SACAgent(Method):
 
     def step(self, batch: Batch, noise: torch.Tensor) -> dict[str, torch.Tensor]:
         """The whole gradient step, given its noise: zero the gradients, losses and
-        backward, the optimisers, Polyak, the after-update hook. What ``--compile``
-        compiles (and, on CUDA, replays as CUDA graphs)."""
+        backward, the optimisers (by ``update_order``), Polyak, the after-update hook.
+        What ``--compile`` compiles (and, on CUDA, replays as CUDA graphs)."""
         for optimizer in self.optimizers.values():
             optimizer.zero_grad(set_to_none=True)
-        losses, weights = self.loss_and_backward(batch, noise)
-        if self.config.max_grad_norm is not None:
-            clip_grad_norms([list(self.actor.parameters()), *(
-                list(critic.parameters()) for critic in self.critics)],
-                self.config.max_grad_norm)
-        for optimizer in self.stepped_optimizers():
-            optimizer.step()
+        if self.config.update_order == "critic_first":
+            losses, weights = self.critic_first_steps(batch, noise)
+        else:
+            losses, weights = self.loss_and_backward(batch, noise)
+            self.clip_gradients(self.actor, *self.critics)
+            for optimizer in self.stepped_optimizers():
+                optimizer.step()
         self.bound_temperature(self.log_alpha)
         self.soft_update_targets()
         self.after_update(batch, losses, weights)
         norm = weights.sum().clamp_min(1.0)
         return {key: (weights * value.detach()).sum() / norm for key, value in losses.items()}
+
+    def critic_first_steps(self, batch: Batch, noise: torch.Tensor
+                           ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """mtrl's order (sac.py:580-599): the critic loss, backward and the critics' step;
+        then the actor and temperature losses on the updated critics, backward, and the
+        other optimisers' steps (the temperature's loss reads log pi from the same pass,
+        and alpha as it was before its own step, as mtrl's does: sac.py:373-437)."""
+        critic_part, actor_part = self.phase_optimizers()
+        loss, losses, weights = self.objective(batch, noise, CRITIC_PHASE)
+        if loss.requires_grad:
+            loss.backward()
+        self.clip_gradients(*self.critics)
+        for optimizer in critic_part:
+            optimizer.step()
+        loss, actor_losses, _ = self.objective(batch, noise, ACTOR_PHASE)
+        if loss.requires_grad:  # not in a transfer's exploration stage (critic only)
+            loss.backward()
+        self.clip_gradients(self.actor)
+        for optimizer in actor_part:
+            optimizer.step()
+        return {**losses, **actor_losses}, weights
+
+    def phase_optimizers(self) -> tuple[list[Any], list[Any]]:
+        """The stepped optimisers of a critic-first update's two phases: the critics'
+        (the part named "critic") first, every other after the actor's loss. CARE's task
+        encoder is among the others: mtrl steps it last (sac.py:646-658, 507), so the
+        actor's pass reads the encoding the critics' did."""
+        first = [opt for name, opt in self.optimizers.items() if name == "critic"]
+        return first, [opt for opt in self.stepped_optimizers()
+                       if all(opt is not other for other in first)]
+
+    def clip_gradients(self, *networks: nn.Module) -> None:
+        """Each network's gradient within ``max_grad_norm`` (if set), each on its own."""
+        if self.config.max_grad_norm is not None:
+            clip_grad_norms([list(net.parameters()) for net in networks],
+                            self.config.max_grad_norm)
 
     def compile_update(self, mode: str) -> bool:
         """Compile :meth:`step` with ``torch.compile(mode=mode)``; it is compiled at the

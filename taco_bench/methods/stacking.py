@@ -7,7 +7,9 @@ hooks work on each agent exactly as before. One update then runs each seed's
 ``objective`` under ``torch.func.vmap`` over the stacked tensors (a seed is one more
 batch axis of the layers' matmuls), sums the S objectives (no parameter is shared,
 so each seed's gradient is its own), and steps one fused Adam per part over the
-stacked parameters (Adam is elementwise: S independent Adams). Each seed keeps its
+stacked parameters (Adam is elementwise: S independent Adams). A critic-first card
+(``update_order``) does that twice, as a lone agent does: the critics' objective and
+step, then the actor's and temperature's on the updated critics. Each seed keeps its
 own generator, hence its own noise, and its own after-update hook (PaCo's w-reset).
 
 The optimiser state in a seed's checkpoint is its slice of the stacked state, in the
@@ -27,6 +29,11 @@ from taco_bench.methods.base import Batch
 from taco_bench.methods.clipping import clip_grad_norms
 from taco_bench.methods.compiled import compile_step
 
+# The losses of the two phases of a critic-first update (SACConfig.update_order), the
+# critics' and then the actor's and temperature's: defined here, beneath methods/sac.py,
+# which imports them.
+CRITIC_PHASE, ACTOR_PHASE = ("critic",), ("actor", "alpha")
+
 BATCH_FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "chunk_task",
                 "chunk_valid")
 
@@ -39,8 +46,13 @@ class _Objective(nn.Module):
         self.nets = agent.nets
         object.__setattr__(self, "agent", agent)  # not a submodule: its nets are
 
-    def forward(self, fields: tuple[torch.Tensor, ...], noise: torch.Tensor):
-        return self.agent.objective(Batch(*fields), noise)
+    def forward(self, fields: tuple[torch.Tensor, ...], noise: torch.Tensor,
+                parts: tuple[str, ...] | None = None):
+        # a joint update calls objective as a method that overrides it (Soft-Module)
+        # defines it: without parts
+        if parts is None:
+            return self.agent.objective(Batch(*fields), noise)
+        return self.agent.objective(Batch(*fields), noise, parts)
 
     def tensors(self) -> dict[str, torch.Tensor]:
         """Parameters and buffers by name (a tied parameter once, under its first name)."""
@@ -173,25 +185,51 @@ class StackedSAC:
         ``live`` is a seed still training, whose stage (hooks' state) all live share."""
         for optimizer in self.optimizers.values():
             optimizer.zero_grad(set_to_none=True)
-        params = {name: self.stacked[name] for name in self.names}
-        objective = self.objectives[live]
-
-        def seed_objective(tensors, seed_fields, seed_noise):
-            return torch.func.functional_call(objective, tensors, (seed_fields, seed_noise))
-
-        loss, losses, weights = torch.func.vmap(seed_objective)(params, fields, noise)
-        (loss * mask).sum().backward()
-        max_norm = self.agents[live].config.max_grad_norm
-        if max_norm is not None:  # each seed's actor and critics, as a lone seed's
-            groups = [[t for n, t in self.stacked.items() if n.startswith(prefix)]
-                      for prefix in ("nets.actor.", "nets.critics.0.", "nets.critics.1.")]
-            clip_grad_norms(groups, max_norm, per_seed=True)
-        for optimizer in self.agents[live].stepped_optimizers():
-            optimizer.stacked.step()
+        agent = self.agents[live]
+        if agent.config.update_order == "critic_first":
+            critic_part, actor_part = agent.phase_optimizers()
+            losses, weights = self._phase(fields, noise, mask, live, CRITIC_PHASE,
+                                          ("nets.critics.0.", "nets.critics.1."), critic_part)
+            actor_losses, _ = self._phase(fields, noise, mask, live, ACTOR_PHASE,
+                                          ("nets.actor.",), actor_part)
+            losses = {**losses, **actor_losses}
+        else:
+            losses, weights = self._phase(
+                fields, noise, mask, live, None,
+                ("nets.actor.", "nets.critics.0.", "nets.critics.1."),
+                agent.stepped_optimizers())
         self.agents[live].bound_temperature(self.stacked["nets.log_alpha"])  # every seed's
         with torch.no_grad():
             for tau, (targets, online) in self.polyak.items():
                 torch._foreach_lerp_(targets, online, tau)
+        return losses, weights
+
+    def _phase(self, fields: tuple[torch.Tensor, ...], noise: torch.Tensor,
+               mask: torch.Tensor, live: int, parts: tuple[str, ...] | None,
+               clipped: tuple[str, ...], optimizers: Sequence[Any]
+               ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Every seed's objective over ``parts`` (None: all, in one pass) at once, its
+        backward, the gradients of the networks named by ``clipped`` prefixes clipped
+        per seed (if the card clips), and the ``optimizers`` (the agent's slices) stepped
+        over the stacked tensors."""
+        params = {name: self.stacked[name] for name in self.names}
+        objective = self.objectives[live]
+
+        def seed_objective(tensors, seed_fields, seed_noise):
+            return torch.func.functional_call(objective, tensors,
+                                              (seed_fields, seed_noise, parts))
+
+        loss, losses, weights = torch.func.vmap(seed_objective)(params, fields, noise)
+        total = (loss * mask).sum()
+        if total.requires_grad:  # a transfer's exploration stage trains no actor
+            total.backward()
+        max_norm = self.agents[live].config.max_grad_norm
+        if max_norm is not None:  # each seed's networks, as a lone seed's
+            groups = [[t for n, t in self.stacked.items() if n.startswith(prefix)]
+                      for prefix in clipped]
+            clip_grad_norms(groups, max_norm, per_seed=True)
+        for optimizer in optimizers:
+            optimizer.stacked.step()
         return losses, weights
 
     def compile_update(self, mode: str) -> bool:

@@ -42,6 +42,38 @@ def _uniform_(tensor: torch.Tensor, fan_in: int) -> torch.Tensor:
     return nn.init.uniform_(tensor, -bound, bound)
 
 
+INIT_SCHEMES = ("torch_default", "xavier_uniform_zero_bias")
+
+
+def xavier_zero_bias_(module: nn.Module) -> None:
+    """Xavier-uniform weights and zero biases for every layer under ``module``, as mtrl's
+    ``weight_init`` starts nn.Linear and its mixture-of-experts layers (facebookresearch/mtrl
+    mtrl/agent/utils.py:67-71,87-102): each task's head (and each of K sets) drawn as a
+    matrix of its own, bound sqrt(6 / (fan_in + fan_out)). That bound is symmetric in the
+    fans, so our ``[in, out]`` layout draws what nn.Linear's ``[out, in]`` does.
+
+    A layer kind this does not know is refused rather than left at its default: a card
+    that asks for this scheme gets it everywhere or not at all."""
+    for layer in module.modules():
+        if not any(True for _ in layer.parameters(recurse=False)):
+            continue
+        if isinstance(layer, (SharedLinear, OneHotInputLinear, nn.Linear)):
+            nn.init.xavier_uniform_(layer.weight)
+            nn.init.zeros_(layer.bias)
+        elif isinstance(layer, MultiHeadLinear):
+            for head in layer.weight.data:
+                nn.init.xavier_uniform_(head)
+            nn.init.zeros_(layer.bias)
+        elif isinstance(layer, CompositionalLinear):
+            # one draw for all K sets: the K copies start identical, as in the PaCo code
+            first = nn.init.xavier_uniform_(torch.empty_like(layer.phi_weight[0]))
+            layer.phi_weight.data.copy_(first.expand_as(layer.phi_weight))
+            nn.init.zeros_(layer.phi_bias)
+        else:
+            raise ValueError(f"init_scheme 'xavier_uniform_zero_bias' does not know the layer "
+                             f"{type(layer).__name__}; teach nn.layers.xavier_zero_bias_ it")
+
+
 def _affine(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """``x [C, c, in] @ weight [in, out] + bias``, one matmul over all C x c rows.
 

@@ -1,0 +1,440 @@
+"""Golden updates from facebookresearch/mtrl's SAC ``Agent.update``, as test data.
+
+For each method named (``mhsac`` so far), our code builds the agent's initial weights, a
+task-grouped MT10 batch and every update's noise draws from seeds
+(``taco_bench/methods/golden.py``); this script loads those weights into mtrl's own
+``Agent`` (mtrl/agent/sac.py), feeds it the batch through a stub replay buffer and the
+noise through ``torch.randn_like``, runs its ``update`` 10 times, and writes what it
+produced to ``tests/data/golden/mtrl-<method>.json``: each update's losses (critic, actor,
+alpha) and each network's gradient norm as its optimiser stepped on it, and after
+updates 1 and 10 every parameter (per-tensor sum, L2 norm and fixed slices, in our
+layout) and the temperatures. ``tests/test_golden_updates.py`` replays it with our update.
+mtrl's code never enters this repository: it runs from the checkout given, in its own
+virtual environment, in a child process that imports nothing of ours.
+
+Fetch mtrl at the pinned commit and make its environment, outside the repository::
+
+    git clone https://github.com/facebookresearch/mtrl /work/scratch/mtrl
+    git -C /work/scratch/mtrl checkout e282c3f5a205970b4ad7d1c1ebae7aa9b4d56218
+    python3.11 -m venv /work/scratch/mtrl-venv
+    /work/scratch/mtrl-venv/bin/pip install torch==2.14.1 hydra-core==1.0.5
+
+Regenerate the fixtures (from the repository root, with the project's environment)::
+
+    .venv/bin/python scripts/golden_mtrl.py --mtrl /work/scratch/mtrl \
+        --mtrl-python /work/scratch/mtrl-venv/bin/python --out tests/data/golden
+
+How mtrl is driven (the shims below are all the script adds; ``SHIMS`` holds them):
+
+* a stub ``gym`` package (mtrl imports gym's registry, ``AsyncVectorEnv`` and
+  ``spaces.box.Box`` as names at import time; the update never touches an env) and a
+  stub ``termcolor`` (its logger's colours);
+* hydra-core 1.0.5 imported with its config dataclasses made hashable (Python 3.11
+  refuses a dataclass default that is an unhashable dataclass instance, which hydra
+  1.0's own ``hydra/conf`` declares); mtrl uses hydra only for ``instantiate``;
+* a replay buffer whose ``sample()`` returns the fixed batch as mtrl's own
+  ``ReplayBufferSample``, and a logger that keeps what ``update`` logs;
+* the multi-head depth: our mhsac card's network is a 3 x 400 trunk and one linear
+  output layer per task (its [[differences]]: the TaCo paper's description). mtrl's
+  multi-headed ``Actor`` and ``QFunction`` hard-code two layers per head
+  (actor.py:328-334, critic.py:181-186); the closest mtrl config is its own classes with
+  ``num_layers = 2`` (a trunk of three Linear layers, 39 -> 400 -> 400 -> 400,
+  utils.py:105-128, then the ReLU of actor.py:341 / critic.py:195) and each head built
+  by their ``_make_head`` with one layer instead of two (moe_layer.FeedForward with
+  num_layers=1: one [T, 400, out] moe Linear). Everything else is mtrl's as it is:
+  its forward passes, masks, log-std and log-prob, losses, optimisers, order, Polyak.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+MTRL_REPOSITORY = "facebookresearch/mtrl"
+MTRL_COMMIT = "e282c3f5a205970b4ad7d1c1ebae7aa9b4d56218"
+WEIGHT_SEED, BATCH_SEED, NOISE_SEED = 0, 1, 2
+UPDATES = 10
+RECORDED = (1, 10)  # the updates after which every parameter is summarised
+METHODS = ("mhsac",)
+REPO = Path(__file__).resolve().parents[1]
+REGENERATE = ("python scripts/golden_mtrl.py --mtrl /work/scratch/mtrl "
+              "--mtrl-python /work/scratch/mtrl-venv/bin/python --out tests/data/golden")
+
+# Written into a temporary folder at the front of the child's sys.path.
+SHIMS: dict[str, str] = {
+    "gym/__init__.py": (
+        '"""Stub gym: the names mtrl imports at import time; no env is ever built."""\n'
+        "from gym import envs, spaces, vector  # noqa: F401\n"),
+    "gym/envs/__init__.py": (
+        "class _Registry:\n    env_specs: dict = {}\n\n\nregistry = _Registry()\n"),
+    "gym/envs/registration.py": (
+        "from gym.envs import registry\n\n\n"
+        "def register(id, entry_point, **kwargs):\n"
+        "    registry.env_specs[id] = (entry_point, kwargs)\n"),
+    "gym/vector/__init__.py": "from gym.vector import async_vector_env  # noqa: F401\n",
+    "gym/vector/async_vector_env.py": "class AsyncVectorEnv:\n    pass\n",
+    "gym/spaces/__init__.py": "from gym.spaces import box  # noqa: F401\n",
+    "gym/spaces/box.py": "class Box:\n    pass\n",
+    "termcolor.py": "def colored(text, *args, **kwargs):\n    return text\n",
+}
+HYDRA_SHIM = """\
+Python 3.11's dataclasses refuse an unhashable dataclass instance as a field default,
+which hydra-core 1.0.5's hydra/conf declares (JobConf.override_dirname and others): while
+hydra imports, every dataclass it declares is made with unsafe_hash=True. Nothing else of
+hydra changes; mtrl calls only hydra.utils.instantiate."""
+
+
+# -- our side: inputs from our code, the fixture from mtrl's numbers ----------------------
+def mhsac_names(agent: Any) -> dict[str, tuple[str, str]]:
+    """Our tensor name -> (mtrl's name, how the layout maps) for multi-head SAC: our
+    Shared/MultiHead layers to mtrl's nn.Linear trunk (``[out, in]``: transposed) and moe
+    Linear heads (``[T, in, out]``, bias ``[T, 1, out]``)."""
+    names: dict[str, tuple[str, str]] = {"log_alpha": ("log_alpha", "same")}
+    nets = {"actor": "actor.model", "critics.0": "critic.Q1.model",
+            "critics.1": "critic.Q2.model", "targets.0": "critic_target.Q1.model",
+            "targets.1": "critic_target.Q2.model"}
+    for ours, theirs in nets.items():
+        layers = agent.nets.get_submodule(ours).layers
+        last = len(layers) - 1
+        for index in range(len(layers)):
+            if index < last:
+                at = f"{theirs}.0.{2 * index}"
+                names[f"{ours}.layers.{index}.weight"] = (f"{at}.weight", "transpose")
+                names[f"{ours}.layers.{index}.bias"] = (f"{at}.bias", "same")
+            else:
+                at = f"{theirs}.2._model.0"
+                names[f"{ours}.layers.{index}.weight"] = (f"{at}.weight", "same")
+                names[f"{ours}.layers.{index}.bias"] = (f"{at}.bias", "unsqueeze1")
+    return names
+
+
+NAME_MAPS = {"mhsac": mhsac_names}
+
+
+def to_theirs(tensor, how: str):
+    if how == "transpose":
+        return tensor.t()
+    return tensor.unsqueeze(1) if how == "unsqueeze1" else tensor
+
+
+def to_ours(tensor, how: str):
+    if how == "transpose":
+        return tensor.t()
+    return tensor.squeeze(1) if how == "unsqueeze1" else tensor
+
+
+def build_inputs(method: str) -> tuple[Any, Any, Any, dict[str, Any]]:
+    """Our agent, batch and noise, and the child's input file contents (mtrl layout)."""
+    import torch
+
+    from taco_bench.methods import golden
+
+    agent = golden.golden_agent(method, WEIGHT_SEED)
+    batch = golden.golden_batch(agent, BATCH_SEED)
+    noise = golden.golden_noise(batch, UPDATES, NOISE_SEED)
+    names = NAME_MAPS[method](agent)
+    ours = golden.agent_tensors(agent)
+    if set(names) != set(ours):
+        raise SystemExit(f"{method}: the name map misses {sorted(set(ours) - set(names))}")
+    cfg, spec = agent.config, agent.spec
+    flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731 - [C, c, ...] -> [C c, ...]
+    inputs = {
+        "method": method,
+        "state": {theirs: to_theirs(ours[name], how).contiguous()
+                  for name, (theirs, how) in names.items()},
+        "batch": {
+            "env_obs": flat(batch.obs), "action": flat(batch.action),
+            "reward": flat(batch.reward).unsqueeze(1),
+            "next_env_obs": flat(batch.next_obs),
+            "not_done": 1.0 - flat(batch.terminated).unsqueeze(1),
+            "task_obs": batch.chunk_task.repeat_interleave(batch.obs.shape[1]).unsqueeze(1),
+        },
+        "noise": [flat(draw) for draw in noise.flatten(0, 1)],  # in the order drawn
+        "updates": UPDATES,
+        "shape": {"obs": spec.obs_dim, "action": spec.action_dim, "tasks": spec.num_tasks,
+                  "hidden": list(cfg.hidden_sizes), "batch": cfg.batch_size,
+                  "log_std_bounds": [cfg.log_std_min, cfg.log_std_max]},
+    }
+    digests = {"weights": golden.digest(ours), "batch": golden.digest(
+        golden.batch_tensors(batch)), "noise": golden.digest({"noise": noise})}
+    del torch
+    return agent, names, inputs, digests
+
+
+def fixture(method: str, names: dict[str, tuple[str, str]], digests: dict[str, str],
+            result: dict[str, Any]) -> dict[str, Any]:
+    """The JSON fixture: mtrl's numbers, our layout's names, and where they came from."""
+    from taco_bench.methods import golden
+
+    after = {}
+    for update, state in result["states"].items():
+        after[str(update)] = {
+            "params": {name: golden.summarise(to_ours(state[theirs], how))
+                       for name, (theirs, how) in sorted(names.items())},
+            "temperatures": state["log_alpha"].exp().tolist(),
+        }
+    return {
+        "what": f"mtrl's SAC Agent.update on {method}'s MT10 shapes, from our initial "
+                "weights, batch and noise (see scripts/golden_mtrl.py)",
+        "repository": MTRL_REPOSITORY,
+        "commit": MTRL_COMMIT,
+        "regenerate": REGENERATE,
+        "shims": {**SHIMS, "hydra (import shim)": HYDRA_SHIM},
+        "agent_config": result["agent_config"],
+        "inputs": {"method": method, "weight_seed": WEIGHT_SEED, "batch_seed": BATCH_SEED,
+                   "noise_seed": NOISE_SEED, "updates": UPDATES, "digests": digests},
+        "updates": result["updates"],
+        "after": after,
+        # mtrl's own draw of the initial weights: what init_scheme must match in law
+        "mtrl_init": {name: result["init"][theirs] for name, (theirs, _) in sorted(names.items())
+                      if theirs in result["init"]},
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--mtrl", type=Path, required=True,
+                        help=f"a checkout of {MTRL_REPOSITORY} at {MTRL_COMMIT[:8]}")
+    parser.add_argument("--mtrl-python", default=sys.executable,
+                        help="the Python of mtrl's environment (torch, hydra-core 1.0.5)")
+    parser.add_argument("--out", type=Path, default=REPO / "tests" / "data" / "golden")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--side", choices=("ours", "mtrl"), default="ours",
+                        help=argparse.SUPPRESS)  # the child runs --side mtrl
+    parser.add_argument("--inputs", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--result", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.side == "mtrl":
+        run_mtrl(args.mtrl, args.inputs, args.result)
+        return 0
+    import torch
+
+    head = subprocess.run(["git", "-C", str(args.mtrl), "rev-parse", "HEAD"],
+                          capture_output=True, text=True)
+    if head.returncode == 0 and head.stdout.strip() != MTRL_COMMIT:
+        raise SystemExit(f"{args.mtrl} is at {head.stdout.strip()}, not {MTRL_COMMIT}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    for method in args.methods:
+        _, names, inputs, digests = build_inputs(method)
+        with tempfile.TemporaryDirectory() as tmp:
+            inputs_path, result_path = Path(tmp) / "inputs.pt", Path(tmp) / "result.pt"
+            torch.save(inputs, inputs_path)
+            subprocess.run([args.mtrl_python, __file__, "--side", "mtrl", "--mtrl",
+                            str(args.mtrl), "--inputs", str(inputs_path), "--result",
+                            str(result_path)], check=True)
+            result = torch.load(result_path)
+        out = args.out / f"mtrl-{method}.json"
+        out.write_text(json.dumps(fixture(method, names, digests, result), indent=1) + "\n")
+        print(f"{out}: {len(result['updates'])} updates")
+    return 0
+
+
+# -- mtrl's side: their Agent, their update ------------------------------------------------
+def install_shims(folder: Path) -> None:
+    for name, text in SHIMS.items():
+        path = folder / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    sys.path.insert(0, str(folder))
+
+
+def import_hydra() -> Any:
+    import dataclasses
+
+    original = dataclasses.dataclass
+
+    def hashable(cls=None, /, **kwargs):
+        kwargs.setdefault("unsafe_hash", True)
+        return original(**kwargs) if cls is None else original(**kwargs)(cls)
+
+    dataclasses.dataclass = hashable
+    try:
+        import hydra.utils
+    finally:
+        dataclasses.dataclass = original
+    return hydra
+
+
+def one_layer_heads() -> None:
+    """mtrl's multi-head Actor and QFunction build each head with one layer, not two
+    (see the module docstring)."""
+    from mtrl.agent.components import actor, critic
+
+    for cls in (actor.Actor, critic.QFunction):
+        original = cls._make_head
+
+        def make_head(self, *args, _original=original, **kwargs):
+            kwargs["num_layers"] = 1
+            return _original(self, *args, **kwargs)
+
+        cls._make_head = make_head
+
+
+def agent_config(mtrl: Path, shape: dict[str, Any]) -> dict[str, Any]:
+    """mtrl's MT10 multi-headed SAC run (docs baseline.rst:97-116) from its own config
+    files: the optimisers (config/agent/optimizers/metaworld_*.yaml), the SAC values
+    (config/agent/state_sac.yaml builder), the actor's (metaworld_actor.yaml) but for
+    num_layers, set to our trunk (see the module docstring)."""
+    from omegaconf import OmegaConf
+
+    conf = mtrl / "config" / "agent"
+    builder = OmegaConf.to_container(OmegaConf.load(conf / "state_sac.yaml"))["builder"]
+    actor = OmegaConf.to_container(OmegaConf.load(conf / "components" / "metaworld_actor.yaml"))
+    optimizers = {part: OmegaConf.to_container(OmegaConf.load(
+        conf / "optimizers" / f"metaworld_{part}.yaml")) for part in ("actor", "critic", "alpha")}
+    if list(actor["log_std_bounds"]) != shape["log_std_bounds"]:
+        raise SystemExit(f"mtrl's log_std_bounds {actor['log_std_bounds']} are not the card's")
+    if set(shape["hidden"]) != {actor["hidden_dim"]}:
+        raise SystemExit(f"our hidden sizes {shape['hidden']} are not mtrl's {actor['hidden_dim']}")
+    tasks = shape["tasks"]
+    conditioning = {"should_condition_model_on_task_info": False,
+                    "should_condition_encoder_on_task_info": False,
+                    "should_concatenate_task_info_with_encoder": False,
+                    "moe_cfg": {"mode": "soft_modularization", "num_experts": 4,
+                                "should_use": False}}
+    multitask = {
+        "num_envs": tasks, "should_use_disentangled_alpha": True,
+        "should_use_task_encoder": False, "should_use_multi_head_policy": True,
+        "should_use_disjoint_policy": False,
+        "multi_head_policy_cfg": {"mask_cfg": {"num_tasks": tasks, "num_eval_episodes": 1,
+                                               "batch_size": shape["batch"]}},
+        "actor_cfg": conditioning, "critic_cfg": conditioning,
+    }
+    encoder = {"type_to_select": "identity",
+               "identity": {"type": "identity", "feature_dim": shape["obs"]}}
+    trunk_layers = len(shape["hidden"]) - 1  # build_mlp's num_layers: hidden -> hidden count
+    components = {"hidden_dim": actor["hidden_dim"], "num_layers": trunk_layers,
+                  "encoder_cfg": encoder, "multitask_cfg": multitask}
+    sac = {key: builder[key] for key in ("discount", "init_temperature", "actor_update_freq",
+                                         "critic_tau", "critic_target_update_freq",
+                                         "encoder_tau")}
+    return {
+        "actor_cfg": {"_target_": actor["_target_"], "log_std_bounds": actor["log_std_bounds"],
+                      **components},
+        "critic_cfg": {"_target_": "mtrl.agent.components.critic.Critic", **components},
+        "multitask_cfg": multitask,
+        "actor_optimizer_cfg": optimizers["actor"],
+        "critic_optimizer_cfg": optimizers["critic"],
+        "alpha_optimizer_cfg": optimizers["alpha"],
+        **sac,
+    }
+
+
+class FixedBatchBuffer:
+    """mtrl's replay buffer as its update uses it: ``sample()`` gives the one batch."""
+
+    def __init__(self, sample: Any):
+        self._sample = sample
+
+    def sample(self, index: Any = None) -> Any:
+        return self._sample
+
+
+class KeptLog:
+    """What ``Agent.update`` logs (``logger.log(key, value, step)``), kept per step."""
+
+    def __init__(self):
+        self.values: dict[str, float] = {}
+
+    def log(self, key: str, value: Any, step: int, n: int = 1) -> None:
+        self.values[key] = float(value.item() if hasattr(value, "item") else value)
+
+
+def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
+    """In mtrl's environment: their Agent from our weights, their update, its numbers."""
+    import torch
+
+    inputs = torch.load(inputs_path)
+    shape = inputs["shape"]
+    with tempfile.TemporaryDirectory() as shims:
+        install_shims(Path(shims))
+        sys.path.insert(0, str(mtrl))
+        hydra = import_hydra()
+        one_layer_heads()
+        from mtrl.agent.sac import Agent
+        from mtrl.replay_buffer import ReplayBufferSample
+        from omegaconf import OmegaConf
+
+        config = agent_config(mtrl, shape)
+
+        def make_agent() -> Any:
+            kwargs = {key: OmegaConf.create(value) if isinstance(value, dict) else value
+                      for key, value in config.items()}
+            return Agent(env_obs_shape=[shape["obs"]], action_shape=[shape["action"]],
+                         action_range=(-1, 1), device=torch.device("cpu"), **kwargs)
+
+        torch.manual_seed(0)  # mtrl's own initialisation, for its statistics
+        fresh = make_agent()
+        init = {f"{component}.{name}": {"std": tensor.std().item(),
+                                        "max_abs": tensor.abs().max().item(),
+                                        "all_zero": bool((tensor == 0).all())}
+                for component in ("actor", "critic")
+                for name, tensor in getattr(fresh, component).state_dict().items()}
+        agent = make_agent()
+        for component in ("actor", "critic", "critic_target"):
+            prefix = component + "."
+            getattr(agent, component).load_state_dict(
+                {name[len(prefix):]: tensor for name, tensor in inputs["state"].items()
+                 if name.startswith(prefix)}, strict=True)
+        with torch.no_grad():
+            agent.log_alpha.copy_(inputs["state"]["log_alpha"])
+
+        norms: dict[str, float] = {}
+        for part, optimizer in (("critic", agent.critic_optimizer),
+                                ("actor", agent.actor_optimizer),
+                                ("alpha", agent.log_alpha_optimizer)):
+            optimizer.step = recording_step(optimizer, part, norms)
+
+        draws = iter(inputs["noise"])
+
+        def fed_randn_like(tensor, *args, **kwargs):
+            draw = next(draws)
+            assert draw.shape == tensor.shape, (draw.shape, tensor.shape)
+            return draw.clone()
+
+        torch.randn_like = fed_randn_like  # mtrl's actor draws its noise so (actor.py:429)
+        sample = ReplayBufferSample(**inputs["batch"], buffer_index=None)
+        buffer = FixedBatchBuffer(sample)
+        updates, states = [], {}
+        for step in range(1, inputs["updates"] + 1):
+            log = KeptLog()
+            agent.update(buffer, log, step)
+            updates.append({"losses": {"critic": log.values["train/critic_loss"],
+                                       "actor": log.values["train/actor_loss"],
+                                       "alpha": log.values["train/alpha_loss"]},
+                            "grad_norms": dict(norms)})
+            if step in RECORDED:
+                states[step] = {
+                    **{f"{c}.{n}": t.detach().clone() for c in ("actor", "critic",
+                                                                 "critic_target")
+                       for n, t in getattr(agent, c).state_dict().items()},
+                    "log_alpha": agent.log_alpha.detach().clone()}
+        if next(draws, None) is not None:
+            raise SystemExit("mtrl's update drew fewer noise tensors than the fixture holds")
+        del hydra
+    torch.save({"updates": updates, "states": states, "init": init,
+                "agent_config": config}, result_path)
+
+
+def recording_step(optimizer: Any, part: str, norms: dict[str, float]) -> Any:
+    """The optimiser's step, first noting the global norm of the gradients it steps on."""
+    import torch
+
+    original = optimizer.step
+
+    def step(*args, **kwargs):
+        grads = [p.grad.double() for group in optimizer.param_groups for p in group["params"]
+                 if p.grad is not None]
+        norms[part] = torch.sqrt(sum(g.pow(2).sum() for g in grads)).item() if grads else 0.0
+        return original(*args, **kwargs)
+
+    return step
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,144 @@
+"""Golden updates: the inputs that an official code's update and ours both start from,
+and the summaries of what an update leaves behind.
+
+``scripts/golden_mtrl.py`` runs the official code from these inputs and writes its
+numbers under ``tests/data/golden/``; ``tests/test_golden_updates.py`` runs our update
+from the same inputs and compares. Every input (the agent's initial weights, the batch,
+the policy's noise draws) is built here from a seed by our code, on the CPU, so a
+fixture stores the seed and each input's SHA-256 rather than the tensors: the test
+rebuilds them and checks the digests, so an input that no longer rebuilds to the same
+bytes fails by name instead of as a loss that disagrees.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from typing import Any
+
+import torch
+
+from taco_bench.cards.tasksets import load_task_set
+from taco_bench.methods.base import Batch
+from taco_bench.methods.registry import get_method
+
+CPU = torch.device("cpu")
+TERMINATED_SHARE = 0.05  # a few ended episodes, so that the bootstrap's cut is compared too
+SLICE_FRACTIONS = (0.0, 1 / 7, 1 / 3, 1 / 2, 2 / 3, 1.0)  # where each tensor is sampled
+
+
+def mt10_tasks() -> tuple[str, ...]:
+    return tuple(load_task_set("mt10").tasks)
+
+
+def golden_agent(method: str, seed: int, **changes: Any):
+    """The method's agent for MT10 as its card builds it (``changes``: card values set
+    otherwise, for a test that shows the fixture tells them apart)."""
+    # runner.agents is the one place an agent is built; imported here, not above, so that
+    # methods/ imports nothing of the runner at import time
+    from taco_bench.runner.agents import build_agent, task_spec
+
+    card = get_method(method).card()
+    if changes:
+        card = card.with_config(changes, "golden")
+    return build_agent(card, task_spec(mt10_tasks()), CPU, seed)
+
+
+def golden_batch(agent: Any, seed: int) -> Batch:
+    """A task-grouped batch of the card's size: ``T`` chunks of ``batch_size / T``, one per
+    task in task order. Observations and actions in [-1, 1] (Meta-World's action box, its
+    observations' usual range), rewards in [0, 10] (Meta-World's), a few ended episodes."""
+    spec, size = agent.spec, agent.config.batch_size
+    chunks = spec.num_tasks
+    if size % chunks:
+        raise ValueError(f"batch {size} does not split into {chunks} equal task chunks")
+    per = size // chunks
+    gen = torch.Generator().manual_seed(seed)
+
+    def uniform(*shape: int, low: float = -1.0, high: float = 1.0) -> torch.Tensor:
+        return low + (high - low) * torch.rand(shape, generator=gen)
+
+    return Batch(
+        obs=uniform(chunks, per, spec.obs_dim),
+        action=uniform(chunks, per, spec.action_dim),
+        reward=uniform(chunks, per, low=0.0, high=10.0),
+        next_obs=uniform(chunks, per, spec.obs_dim),
+        terminated=(torch.rand((chunks, per), generator=gen) < TERMINATED_SHARE).float(),
+        chunk_task=torch.arange(chunks),
+        chunk_valid=torch.ones(chunks),
+    )
+
+
+def golden_noise(batch: Batch, updates: int, seed: int) -> torch.Tensor:
+    """``[updates, 2, C, c, A]``: each update's standard-normal draws, for the next
+    observations' actions and then the current ones' (the order of SACAgent.losses and of
+    mtrl's update: the target first, then the actor)."""
+    gen = torch.Generator().manual_seed(seed)
+    return torch.randn((updates, 2, *batch.action.shape), generator=gen)
+
+
+def digest(tensors: Mapping[str, torch.Tensor]) -> str:
+    """SHA-256 over the names, dtypes, shapes and bytes of ``tensors``, in name order."""
+    hasher = hashlib.sha256()
+    for name in sorted(tensors):
+        tensor = tensors[name].detach().cpu().contiguous()
+        hasher.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)};".encode())
+        hasher.update(tensor.numpy().tobytes())
+    return "sha256:" + hasher.hexdigest()
+
+
+def batch_tensors(batch: Batch) -> dict[str, torch.Tensor]:
+    return {name: getattr(batch, name) for name in batch.__dataclass_fields__}
+
+
+def agent_tensors(agent: Any) -> dict[str, torch.Tensor]:
+    """Every tensor of the agent's ``nets`` by name: actor, critics, targets, log alpha."""
+    return {name: tensor.detach() for name, tensor in agent.nets.named_parameters()}
+
+
+def slice_indices(numel: int) -> list[int]:
+    return sorted({min(numel - 1, int(f * (numel - 1))) for f in SLICE_FRACTIONS})
+
+
+def summarise(tensor: torch.Tensor) -> dict[str, Any]:
+    """A tensor in a few numbers: its sum and L2 norm (in float64) and its values at
+    fixed places of its flat (row-major, our layout) form."""
+    flat = tensor.detach().double().flatten()
+    places = slice_indices(flat.numel())
+    return {"sum": flat.sum().item(), "norm": flat.norm().item(),
+            "slice": {str(i): flat[i].item() for i in places}}
+
+
+def grad_norm(params: Any) -> float:
+    """The global L2 norm of the parameters' gradients (none counts zero)."""
+    squares = [p.grad.double().pow(2).sum() for p in params if p.grad is not None]
+    return math.sqrt(sum(squares).item()) if squares else 0.0
+
+
+def network_grad_norms(agent: Any) -> dict[str, float]:
+    """Each optimiser part's gradient norm as its last step saw it (the update leaves the
+    gradients in place: the next one zeroes them)."""
+    return {"actor": grad_norm(agent.actor.parameters()),
+            "critic": grad_norm(agent.critics.parameters()),
+            "alpha": grad_norm([agent.log_alpha])}
+
+
+@contextmanager
+def fed_noise(agent: Any, noise: torch.Tensor) -> Iterator[None]:
+    """The agent's updates draw ``noise[0]``, ``noise[1]``, ... instead of its generator's."""
+    draws = iter(noise)
+
+    def from_fixture(shape: torch.Size) -> torch.Tensor:
+        draw = next(draws)
+        if draw.shape != torch.Size(shape):
+            raise ValueError(f"the fixture's noise is {tuple(draw.shape)}, the update asks "
+                             f"for {tuple(shape)}")
+        return draw.clone()
+
+    agent.noise = from_fixture
+    try:
+        yield
+    finally:
+        del agent.noise  # the class's method again

@@ -1,0 +1,173 @@
+"""Our update reproduces the official code's: golden fixtures replayed.
+
+Each fixture under ``tests/data/golden/`` holds what an official implementation's update
+produced from initial weights, a batch and noise draws that our code builds from seeds
+(``taco_bench/methods/golden.py``; the fixture keeps their SHA-256, checked here first),
+written by ``scripts/golden_mtrl.py`` (its docstring: how to fetch the official code and
+regenerate). Here our update runs from the same inputs and must give the same losses,
+gradient norms, parameters and temperatures.
+
+Tolerances, and why: the two codes compute the same sums in other orders (a batched
+matmul of T heads against mtrl's masked sum over every head, PyTorch's fused Adam
+against its for-loop Adam, Polyak as lerp against tau p + (1 - tau) p', log pi's
+Gaussian term summed in another order), so float32 rounding (2^-24 ~ 6e-8 relative per
+operation) separates them, never more. After one update the losses and gradient norms
+agree within rtol 1e-5 (a few hundred roundings deep; measured for mhsac: at most
+1.5e-7); after ten, each update feeding the next, within 1e-4 (measured: 7e-6, the
+actor's gradient norm). Parameters: an element's Adam step is
+lr * m / (sqrt(v) + eps), about lr = 3e-4 in size whatever its gradient, so a
+gradient within rounding of zero can step either way, and a tensor's sum moves by a
+few lr where a few such elements do. Every summarised value (sum, norm, slices) is
+compared within rtol 1e-5 after one update and 1e-4 after ten (measured for mhsac: sums
+and norms at most 1.2e-6 and 1.2e-5 relative, the latter a 400 x 400 weight's sum off
+by 1.2e-3, four elements' steps), with atol 1e-6 / 1e-5 (a three-hundredth and a
+thirtieth of a step) for values near zero (the zero-started biases). A real difference
+between the two updates is far above these: the same fixture replayed in our joint
+order (the actor on the pre-step critics) misses mtrl's first actor loss by 2.2e-3
+relative (``test_the_fixture_tells_the_update_orders_apart``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from taco_bench.methods import golden
+from taco_bench.methods.sac import SACAgent
+
+FIXTURES = Path(__file__).parent / "data" / "golden"
+MTRL_METHODS = ("mhsac",)
+LOSS_RTOL = {1: 1e-5, 10: 1e-4}
+PARAM_TOL = {1: (1e-5, 1e-6), 10: (1e-4, 1e-5)}  # (rtol, atol) by update
+
+
+def load(method: str) -> dict:
+    return json.loads((FIXTURES / f"mtrl-{method}.json").read_text())
+
+
+def replay(method: str, fixture: dict, **changes):
+    """Our agent, batch and noise as the fixture's inputs say; then our updates, with the
+    losses and gradient norms of each and every parameter after the recorded ones."""
+    inputs = fixture["inputs"]
+    agent = golden.golden_agent(method, inputs["weight_seed"], **changes)
+    batch = golden.golden_batch(agent, inputs["batch_seed"])
+    noise = golden.golden_noise(batch, inputs["updates"], inputs["noise_seed"])
+    updates, after = [], {}
+    with golden.fed_noise(agent, noise):
+        for step in range(1, inputs["updates"] + 1):
+            stats = agent.update(batch)
+            updates.append({"losses": {k: stats[k].item() for k in ("critic", "actor", "alpha")},
+                            "grad_norms": golden.network_grad_norms(agent)})
+            if str(step) in fixture["after"]:
+                after[str(step)] = {"params": {
+                    name: golden.summarise(t) for name, t in golden.agent_tensors(agent).items()},
+                    "temperatures": agent.temperatures()}
+    return agent, batch, noise, updates, after
+
+
+@pytest.fixture(scope="module", params=MTRL_METHODS)
+def replayed(request):
+    fixture = load(request.param)
+    return request.param, fixture, replay(request.param, fixture)
+
+
+def test_the_inputs_rebuild_from_their_seeds(replayed):
+    """The fixture stores seeds, not tensors: our code must rebuild the same bytes."""
+    _, fixture, (_, batch, noise, _, _) = replayed
+    digests = fixture["inputs"]["digests"]
+    # the weights before any update: rebuilt afresh (the replayed agent has trained)
+    fresh = golden.golden_agent(fixture["inputs"]["method"], fixture["inputs"]["weight_seed"])
+    assert golden.digest(golden.agent_tensors(fresh)) == digests["weights"]
+    assert golden.digest(golden.batch_tensors(batch)) == digests["batch"]
+    assert golden.digest({"noise": noise}) == digests["noise"]
+
+
+def test_the_fixture_names_its_source(replayed):
+    _, fixture, _ = replayed
+    assert fixture["repository"] == "facebookresearch/mtrl"
+    assert len(fixture["commit"]) == 40 and fixture["regenerate"].startswith(
+        "python scripts/golden_mtrl.py")
+    assert "gym/__init__.py" in fixture["shims"]
+
+
+@pytest.mark.parametrize("step", [1, 10])
+def test_losses_and_gradient_norms_match_the_official_update(replayed, step):
+    _, fixture, (_, _, _, ours, _) = replayed
+    for update in range(step):  # every update up to ``step``, each at that depth's tolerance
+        rtol = LOSS_RTOL[1 if update == 0 else 10]
+        theirs, mine = fixture["updates"][update], ours[update]
+        for kind in ("losses", "grad_norms"):
+            for key, value in theirs[kind].items():
+                assert mine[kind][key] == pytest.approx(value, rel=rtol), (
+                    f"update {update + 1}: {kind} {key}: ours {mine[kind][key]!r}, "
+                    f"mtrl {value!r}")
+
+
+@pytest.mark.parametrize("step", ["1", "10"])
+def test_parameters_and_temperatures_match_the_official_update(replayed, step):
+    _, fixture, (_, _, _, _, after) = replayed
+    rtol, atol = PARAM_TOL[int(step)]
+    theirs, mine = fixture["after"][step], after[step]
+    assert set(mine["params"]) == set(theirs["params"])
+    for name, summary in theirs["params"].items():
+        got = mine["params"][name]
+        for key in ("sum", "norm"):
+            assert got[key] == pytest.approx(summary[key], rel=rtol, abs=atol), (name, key)
+        assert set(got["slice"]) == set(summary["slice"]), name
+        for place, value in summary["slice"].items():
+            assert got["slice"][place] == pytest.approx(value, rel=rtol, abs=atol), (
+                name, place)
+    assert mine["temperatures"] == pytest.approx(theirs["temperatures"], rel=rtol)
+
+
+def test_the_initialisation_follows_the_official_scheme_in_law(replayed):
+    """The initial weights are ours (the fixture is built from them), so the scheme is
+    checked against mtrl's own draw by its law: zero biases where mtrl's are, and each
+    weight's spread within 10% of mtrl's draw (the torch default differs by 40% or
+    more on every layer here: 1/sqrt(3 fan_in) against sqrt(2 / (fan_in + fan_out)))."""
+    _, fixture, _ = replayed
+    fresh = golden.golden_agent(fixture["inputs"]["method"], fixture["inputs"]["weight_seed"])
+    tensors = golden.agent_tensors(fresh)
+    for name, law in fixture["mtrl_init"].items():
+        tensor = tensors[name]
+        if law["all_zero"]:
+            assert bool((tensor == 0).all()), name
+        else:
+            assert tensor.std().item() == pytest.approx(law["std"], rel=0.1), name
+            bound = math.sqrt(6.0 / sum(tensor.shape[-2:]))  # Xavier-uniform's
+            assert tensor.abs().max().item() <= bound, name
+
+
+def test_the_fixture_tells_the_update_orders_apart():
+    """The same inputs in the joint order miss the official actor loss by far more than
+    the tolerance: the fixture can see a wrong order, so its match means something."""
+    fixture = load("mhsac")
+    *_, ours, _ = replay("mhsac", fixture, update_order="joint")
+    theirs = fixture["updates"]
+    first = abs(ours[0]["losses"]["actor"] / theirs[0]["losses"]["actor"] - 1.0)
+    assert first > 100 * LOSS_RTOL[1]
+    assert ours[0]["losses"]["critic"] == pytest.approx(theirs[0]["losses"]["critic"],
+                                                        rel=LOSS_RTOL[1])
+
+
+def test_the_clamped_tanh_correction_is_mtrls_where_actions_saturate():
+    """No action saturates at the fixture's initial weights (there the exact and clamped
+    forms agree to 1e-7, measured), so the fixture cannot tell them apart; where they
+    differ, ours is mtrl's formula, written out here from mtrl/agent/components/
+    actor.py:42-43,62-66 (Gaussian log-density, then less log(relu(1 - a^2) + 1e-6))."""
+    gen = torch.Generator().manual_seed(0)
+    mean = 8.0 * torch.randn((3, 5, 4), generator=gen)  # most |a| within 1e-6 of 1
+    log_std = -9.0 + torch.rand((3, 5, 4), generator=gen)
+    noise = torch.randn((3, 5, 4), generator=gen)
+    action, logp = SACAgent.squashed_sample(mean, log_std, noise, "clamped")
+    pi = torch.tanh(mean + noise * log_std.exp())
+    theirs = ((-0.5 * noise.pow(2) - log_std).sum(-1) - 0.5 * math.log(2 * math.pi) * 4
+              - torch.log(torch.relu(1 - pi.pow(2)) + 1e-6).sum(-1))
+    torch.testing.assert_close(action, pi)
+    torch.testing.assert_close(logp, theirs, rtol=1e-5, atol=1e-5)
+    _, exact = SACAgent.squashed_sample(mean, log_std, noise, "exact")
+    assert (exact - logp).abs().max() > 10.0  # the floor: up to 13.8 a dimension apart

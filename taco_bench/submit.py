@@ -136,8 +136,11 @@ def _version_problems(record: dict[str, Any], pins: dict[str, str]) -> list[Prob
 
 def _verify_problems(record: dict[str, Any], path: Path, card: ProtocolCard,
                      budget: str) -> list[Problem]:
-    print(f"verifying {path}: evaluating its final policies and snapshots again", flush=True)
     policies, snapshots = run_folder_policies(record, path.parent)
+    kept = sum(len(points) for points in snapshots.values())
+    what = (f"its final policies and {kept} curve snapshot(s)" if kept else
+            "its final policies (its run kept no curve snapshots: a smoke budget keeps none)")
+    print(f"verifying {path}: evaluating {what} again", flush=True)
     return [problem for stage, policy in policies.items()  # a failure names its file
             for problem in stage_reevaluation_problems(record, stage, policy, card,
                                                        snapshots.get(stage, {}), budget)]

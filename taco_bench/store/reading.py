@@ -109,7 +109,14 @@ def read_bytes_limited(path: str | Path, limit: int, what: str) -> bytes:
     fd = _open(Path(path), limit, what)
     with os.fdopen(fd, "rb") as handle:
         try:
-            data = handle.read(limit + 1)  # never more, even of a file that grew since
+            # In chunks: read(limit + 1) would allocate the whole limit up front (a
+            # MemoryError for a 1 KB policy under a limit of GBs); never more than the
+            # limit plus one chunk, even of a file that grew since it was checked.
+            chunks, total = [], 0
+            while total <= limit and (chunk := handle.read(min(_CHUNK, limit + 1 - total))):
+                chunks.append(chunk)
+                total += len(chunk)
+            data = b"".join(chunks)
         except MemoryError:  # under its limit, and still more than this machine has free
             raise InputFileError(path, f"is larger than the memory this machine has free "
                                  f"to read a {what} into: free memory, or read it on a "

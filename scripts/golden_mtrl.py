@@ -1,6 +1,6 @@
 """Golden updates from facebookresearch/mtrl's SAC ``Agent.update``, as test data.
 
-For each method named (``mhsac`` so far), our code builds the agent's initial weights, a
+For each method named (``mhsac``, ``mtsac``), our code builds the agent's initial weights, a
 task-grouped MT10 batch and every update's noise draws from seeds
 (``taco_bench/methods/golden.py``); this script loads those weights into mtrl's own
 ``Agent`` (mtrl/agent/sac.py), feeds it the batch through a stub replay buffer and the
@@ -38,11 +38,17 @@ How mtrl is driven (the shims below are all the script adds; ``SHIMS`` holds the
   output layer per task (its [[differences]]: the TaCo paper's description). mtrl's
   multi-headed ``Actor`` and ``QFunction`` hard-code two layers per head
   (actor.py:328-334, critic.py:181-186); the closest mtrl config is its own classes with
-  ``num_layers = 2`` (a trunk of three Linear layers, 39 -> 400 -> 400 -> 400,
+  ``num_layers = 2`` (for mtsac's plain networks, 3: mtrl's own value) (a trunk of three Linear layers, 39 -> 400 -> 400 -> 400,
   utils.py:105-128, then the ReLU of actor.py:341 / critic.py:195) and each head built
   by their ``_make_head`` with one layer instead of two (moe_layer.FeedForward with
   num_layers=1: one [T, 400, out] moe Linear). Everything else is mtrl's as it is:
-  its forward passes, masks, log-std and log-prob, losses, optimisers, order, Polyak.
+  its forward passes, masks, log-std and log-prob, losses, optimisers, order, Polyak;
+* the one-hot task id (mtsac): our MT-SAC reads the observation with the task's one-hot
+  appended (its card's [[differences]]: Meta-World's MT-SAC); mtrl's MT-SAC run gives
+  its networks no task id, so its plain ``Actor`` and ``Critic`` (num_layers = 2, as
+  above) are fed the one-hot as part of the observation (an identity encoder of width
+  39 + 10). Its critic then reads [obs, one-hot, action] where ours reads [obs,
+  action, one-hot]: the first critic layer's rows are moved to match (the same sums).
 """
 
 from __future__ import annotations
@@ -60,7 +66,7 @@ MTRL_COMMIT = "e282c3f5a205970b4ad7d1c1ebae7aa9b4d56218"
 WEIGHT_SEED, BATCH_SEED, NOISE_SEED = 0, 1, 2
 UPDATES = 10
 RECORDED = (1, 10)  # the updates after which every parameter is summarised
-METHODS = ("mhsac",)
+METHODS = ("mhsac", "mtsac")
 REPO = Path(__file__).resolve().parents[1]
 REGENERATE = ("python scripts/golden_mtrl.py --mtrl /work/scratch/mtrl "
               "--mtrl-python /work/scratch/mtrl-venv/bin/python --out tests/data/golden")
@@ -90,10 +96,12 @@ hydra changes; mtrl calls only hydra.utils.instantiate."""
 
 
 # -- our side: inputs from our code, the fixture from mtrl's numbers ----------------------
-def mhsac_names(agent: Any) -> dict[str, tuple[str, str]]:
-    """Our tensor name -> (mtrl's name, how the layout maps) for multi-head SAC: our
-    Shared/MultiHead layers to mtrl's nn.Linear trunk (``[out, in]``: transposed) and moe
-    Linear heads (``[T, in, out]``, bias ``[T, 1, out]``)."""
+def mlp_names(agent: Any, multi_head: bool) -> dict[str, tuple[str, str]]:
+    """Our tensor name -> (mtrl's name, how the layout maps) for a TaskMLP agent (mhsac,
+    mtsac): our Shared/OneHotInput layers to mtrl's nn.Linear layers (``[out, in]``:
+    transposed), our MultiHead output layer to its moe Linear heads (``[T, in, out]``,
+    bias ``[T, 1, out]``). mtrl's multi-head networks are ``Sequential(trunk, ReLU,
+    heads)`` (actor.py:351-361, critic.py:180-195), the others the trunk alone."""
     names: dict[str, tuple[str, str]] = {"log_alpha": ("log_alpha", "same")}
     nets = {"actor": "actor.model", "critics.0": "critic.Q1.model",
             "critics.1": "critic.Q2.model", "targets.0": "critic_target.Q1.model",
@@ -102,29 +110,47 @@ def mhsac_names(agent: Any) -> dict[str, tuple[str, str]]:
         layers = agent.nets.get_submodule(ours).layers
         last = len(layers) - 1
         for index in range(len(layers)):
-            if index < last:
-                at = f"{theirs}.0.{2 * index}"
-                names[f"{ours}.layers.{index}.weight"] = (f"{at}.weight", "transpose")
-                names[f"{ours}.layers.{index}.bias"] = (f"{at}.bias", "same")
-            else:
-                at = f"{theirs}.2._model.0"
-                names[f"{ours}.layers.{index}.weight"] = (f"{at}.weight", "same")
-                names[f"{ours}.layers.{index}.bias"] = (f"{at}.bias", "unsqueeze1")
+            weight, bias = f"{ours}.layers.{index}.weight", f"{ours}.layers.{index}.bias"
+            if multi_head and index == last:
+                names[weight] = (f"{theirs}.2._model.0.weight", "same")
+                names[bias] = (f"{theirs}.2._model.0.bias", "unsqueeze1")
+                continue
+            at = f"{theirs}.0.{2 * index}" if multi_head else f"{theirs}.{2 * index}"
+            # our one-hot critics read [obs, action, one-hot]; mtrl's critic, fed the
+            # one-hot as part of its observation, [obs, one-hot, action] (critic.py:431)
+            one_hot_critic = not multi_head and index == 0 and ours != "actor"
+            names[weight] = (f"{at}.weight", "transpose_critic_input" if one_hot_critic
+                             else "transpose")
+            names[bias] = (f"{at}.bias", "same")
     return names
 
 
-NAME_MAPS = {"mhsac": mhsac_names}
+NAME_MAPS = {"mhsac": lambda agent: mlp_names(agent, multi_head=True),
+             "mtsac": lambda agent: mlp_names(agent, multi_head=False)}
+ONE_HOT_INPUT = {"mhsac": False, "mtsac": True}  # the task's one-hot in mtrl's observation
 
 
-def to_theirs(tensor, how: str):
+def _swap_rows(weight, first: int, second: int):
+    """Rows [a (first), b (second), rest] -> [a, rest, b]: our critic input's action
+    block moved behind the one-hot, or (second = one-hot width) back."""
+    import torch
+
+    return torch.cat([weight[:first], weight[first + second:], weight[first:first + second]])
+
+
+def to_theirs(tensor, how: str, spec: Any = None):
     if how == "transpose":
         return tensor.t()
+    if how == "transpose_critic_input":
+        return _swap_rows(tensor, spec.obs_dim, spec.action_dim).t()
     return tensor.unsqueeze(1) if how == "unsqueeze1" else tensor
 
 
-def to_ours(tensor, how: str):
+def to_ours(tensor, how: str, spec: Any = None):
     if how == "transpose":
         return tensor.t()
+    if how == "transpose_critic_input":
+        return _swap_rows(tensor.t(), spec.obs_dim, spec.num_tasks)
     return tensor.squeeze(1) if how == "unsqueeze1" else tensor
 
 
@@ -143,38 +169,45 @@ def build_inputs(method: str) -> tuple[Any, Any, Any, dict[str, Any]]:
         raise SystemExit(f"{method}: the name map misses {sorted(set(ours) - set(names))}")
     cfg, spec = agent.config, agent.spec
     flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731 - [C, c, ...] -> [C c, ...]
+
+    def observed(obs):
+        """What mtrl's networks read as the observation: ours, or with the one-hot."""
+        if not ONE_HOT_INPUT[method]:
+            return flat(obs)
+        one_hot = torch.eye(spec.num_tasks)[batch.chunk_task]  # [C, T]
+        return flat(torch.cat([obs, one_hot[:, None].expand(*obs.shape[:2], -1)], -1))
     inputs = {
         "method": method,
-        "state": {theirs: to_theirs(ours[name], how).contiguous()
+        "state": {theirs: to_theirs(ours[name], how, spec).contiguous()
                   for name, (theirs, how) in names.items()},
         "batch": {
-            "env_obs": flat(batch.obs), "action": flat(batch.action),
+            "env_obs": observed(batch.obs), "action": flat(batch.action),
             "reward": flat(batch.reward).unsqueeze(1),
-            "next_env_obs": flat(batch.next_obs),
+            "next_env_obs": observed(batch.next_obs),
             "not_done": 1.0 - flat(batch.terminated).unsqueeze(1),
             "task_obs": batch.chunk_task.repeat_interleave(batch.obs.shape[1]).unsqueeze(1),
         },
         "noise": [flat(draw) for draw in noise.flatten(0, 1)],  # in the order drawn
         "updates": UPDATES,
-        "shape": {"obs": spec.obs_dim, "action": spec.action_dim, "tasks": spec.num_tasks,
+        "multi_head": not ONE_HOT_INPUT[method],
+        "shape": {"obs": spec.obs_dim + ONE_HOT_INPUT[method] * spec.num_tasks, "action": spec.action_dim, "tasks": spec.num_tasks,
                   "hidden": list(cfg.hidden_sizes), "batch": cfg.batch_size,
                   "log_std_bounds": [cfg.log_std_min, cfg.log_std_max]},
     }
     digests = {"weights": golden.digest(ours), "batch": golden.digest(
         golden.batch_tensors(batch)), "noise": golden.digest({"noise": noise})}
-    del torch
     return agent, names, inputs, digests
 
 
-def fixture(method: str, names: dict[str, tuple[str, str]], digests: dict[str, str],
-            result: dict[str, Any]) -> dict[str, Any]:
+def fixture(method: str, spec: Any, names: dict[str, tuple[str, str]],
+            digests: dict[str, str], result: dict[str, Any]) -> dict[str, Any]:
     """The JSON fixture: mtrl's numbers, our layout's names, and where they came from."""
     from taco_bench.methods import golden
 
     after = {}
     for update, state in result["states"].items():
         after[str(update)] = {
-            "params": {name: golden.summarise(to_ours(state[theirs], how))
+            "params": {name: golden.summarise(to_ours(state[theirs], how, spec))
                        for name, (theirs, how) in sorted(names.items())},
             "temperatures": state["log_alpha"].exp().tolist(),
         }
@@ -220,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{args.mtrl} is at {head.stdout.strip()}, not {MTRL_COMMIT}")
     args.out.mkdir(parents=True, exist_ok=True)
     for method in args.methods:
-        _, names, inputs, digests = build_inputs(method)
+        agent, names, inputs, digests = build_inputs(method)
         with tempfile.TemporaryDirectory() as tmp:
             inputs_path, result_path = Path(tmp) / "inputs.pt", Path(tmp) / "result.pt"
             torch.save(inputs, inputs_path)
@@ -229,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
                             str(result_path)], check=True)
             result = torch.load(result_path)
         out = args.out / f"mtrl-{method}.json"
-        out.write_text(json.dumps(fixture(method, names, digests, result), indent=1) + "\n")
+        out.write_text(json.dumps(fixture(method, agent.spec, names, digests, result), indent=1) + "\n")
         print(f"{out}: {len(result['updates'])} updates")
     return 0
 
@@ -275,9 +308,9 @@ def one_layer_heads() -> None:
         cls._make_head = make_head
 
 
-def agent_config(mtrl: Path, shape: dict[str, Any]) -> dict[str, Any]:
-    """mtrl's MT10 multi-headed SAC run (docs baseline.rst:97-116) from its own config
-    files: the optimisers (config/agent/optimizers/metaworld_*.yaml), the SAC values
+def agent_config(mtrl: Path, shape: dict[str, Any], multi_head: bool) -> dict[str, Any]:
+    """mtrl's MT10 multi-headed SAC run (docs baseline.rst:97-116), or (``multi_head``
+    false) its MT-SAC run (baseline.rst:76-95), from its own config files: the optimisers (config/agent/optimizers/metaworld_*.yaml), the SAC values
     (config/agent/state_sac.yaml builder), the actor's (metaworld_actor.yaml) but for
     num_layers, set to our trunk (see the module docstring)."""
     from omegaconf import OmegaConf
@@ -299,7 +332,7 @@ def agent_config(mtrl: Path, shape: dict[str, Any]) -> dict[str, Any]:
                                 "should_use": False}}
     multitask = {
         "num_envs": tasks, "should_use_disentangled_alpha": True,
-        "should_use_task_encoder": False, "should_use_multi_head_policy": True,
+        "should_use_task_encoder": False, "should_use_multi_head_policy": multi_head,
         "should_use_disjoint_policy": False,
         "multi_head_policy_cfg": {"mask_cfg": {"num_tasks": tasks, "num_eval_episodes": 1,
                                                "batch_size": shape["batch"]}},
@@ -307,7 +340,9 @@ def agent_config(mtrl: Path, shape: dict[str, Any]) -> dict[str, Any]:
     }
     encoder = {"type_to_select": "identity",
                "identity": {"type": "identity", "feature_dim": shape["obs"]}}
-    trunk_layers = len(shape["hidden"]) - 1  # build_mlp's num_layers: hidden -> hidden count
+    # build_mlp's num_layers n makes n + 1 Linear layers (utils.py:105-128): our hidden
+    # layers, and the output layer too unless the heads are it
+    trunk_layers = len(shape["hidden"]) - 1 if multi_head else len(shape["hidden"])
     components = {"hidden_dim": actor["hidden_dim"], "num_layers": trunk_layers,
                   "encoder_cfg": encoder, "multitask_cfg": multitask}
     sac = {key: builder[key] for key in ("discount", "init_temperature", "actor_update_freq",
@@ -360,7 +395,7 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
         from mtrl.replay_buffer import ReplayBufferSample
         from omegaconf import OmegaConf
 
-        config = agent_config(mtrl, shape)
+        config = agent_config(mtrl, shape, inputs["multi_head"])
 
         def make_agent() -> Any:
             kwargs = {key: OmegaConf.create(value) if isinstance(value, dict) else value
@@ -370,7 +405,8 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
 
         torch.manual_seed(0)  # mtrl's own initialisation, for its statistics
         fresh = make_agent()
-        init = {f"{component}.{name}": {"std": tensor.std().item(),
+        init = {f"{component}.{name}": {"std": tensor.std().item() if tensor.numel() > 1
+                                        else 0.0,
                                         "max_abs": tensor.abs().max().item(),
                                         "all_zero": bool((tensor == 0).all())}
                 for component in ("actor", "critic")

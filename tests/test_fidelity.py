@@ -66,7 +66,10 @@ def test_a_fresh_policys_std_is_its_codes(name):
         _, log_std = agent.policy(obs, agent.context(torch.arange(spec.num_tasks)))
     transform, lo, hi = LOG_STD[name]
     middle = 0.0 if transform == "clamp" else (lo + hi) / 2
-    assert abs(log_std.median().item() - middle) < 1.0, log_std.median()
+    # Within 3: mtrl's Xavier-uniform start (init_scheme, issue 34) spreads a fresh raw
+    # output wider than torch's default (medians -7.5 to -11.0 over 8 seeds, mtsac), and
+    # 3 still tells the two transforms' middles (0 and -9) apart.
+    assert abs(log_std.median().item() - middle) < 3.0, log_std.median()
 
 
 def paco_agent(seed: int = 0):

@@ -77,11 +77,11 @@ def test_the_source_forms_accept_what_the_cards_write():
 
 
 def test_a_new_version_must_say_what_it_changed(card_root):
-    _edit(card_root / "baselines" / "mtsac.toml", "version = 2", "version = 3")
+    _edit(card_root / "baselines" / "mtsac.toml", "\nversion = 3\n", "\nversion = 4\n")
     from taco_bench.methods.sac import SACConfig
 
-    with pytest.raises(CardError, match=r"changes: must say what each version from 2 to 3 "
-                       r"changed, one \[\[changes\]\] entry each \(has \[2\]\)"):
+    with pytest.raises(CardError, match=r"changes: must say what each version from 2 to 4 "
+                       r"changed, one \[\[changes\]\] entry each \(has \[2, 3\]\)"):
         load_method_card("mtsac", SACConfig, card_root)
 
 
@@ -93,8 +93,8 @@ def test_the_version_is_in_the_hash_and_the_citations_are_not(card_root, monkeyp
     path.write_text(re.sub(r'\ntau = "([^"]*)"', r'\ntau = "\1, reworded"', path.read_text()))
     reworded = load_method_card("mtsac", SACConfig, card_root)
     assert reworded.sources["tau"] != before.sources["tau"] and reworded.hash == before.hash
-    _edit(path, "version = 2", "version = 3")
-    path.write_text(path.read_text() + '\n[[changes]]\nversion = 3\nwhat = "a test"\n')
+    _edit(path, "\nversion = 3\n", "\nversion = 4\n")
+    path.write_text(path.read_text() + '\n[[changes]]\nversion = 4\nwhat = "a test"\n')
     assert load_method_card("mtsac", SACConfig, card_root).hash != before.hash
 
 

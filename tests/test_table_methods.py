@@ -138,7 +138,8 @@ def test_pcgrad_each_projection_removes_its_conflict(seed, tasks, dim):
 
 
 def one_update_gradients(method: str, spec: TaskSpec) -> dict[str, torch.Tensor]:
-    card = small_card(method).with_config({"log_std_min": -5.0}, "test")  # both cards alike
+    card = small_card(method).with_config(  # both cards alike (mtsac's update is mtrl's)
+        {"log_std_min": -5.0, "init_scheme": "torch_default", "tanh_log_prob": "exact"}, "test")
     agent = build_agent(card, spec, torch.device("cpu"), 0)
     replay = filled_replay(spec.num_tasks)
     batch = replay.sample(make_layout(np.ones(spec.num_tasks), 24))

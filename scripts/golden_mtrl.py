@@ -38,7 +38,7 @@ How mtrl is driven (the shims below are all the script adds; ``SHIMS`` holds the
   output layer per task (its [[differences]]: the TaCo paper's description). mtrl's
   multi-headed ``Actor`` and ``QFunction`` hard-code two layers per head
   (actor.py:328-334, critic.py:181-186); the closest mtrl config is its own classes with
-  ``num_layers = 2`` (for mtsac's plain networks, 3: mtrl's own value) (a trunk of three Linear layers, 39 -> 400 -> 400 -> 400,
+  ``num_layers = 2`` (a trunk of three Linear layers, 39 -> 400 -> 400 -> 400,
   utils.py:105-128, then the ReLU of actor.py:341 / critic.py:195) and each head built
   by their ``_make_head`` with one layer instead of two (moe_layer.FeedForward with
   num_layers=1: one [T, 400, out] moe Linear). Everything else is mtrl's as it is:
@@ -190,7 +190,8 @@ def build_inputs(method: str) -> tuple[Any, Any, Any, dict[str, Any]]:
         "noise": [flat(draw) for draw in noise.flatten(0, 1)],  # in the order drawn
         "updates": UPDATES,
         "multi_head": not ONE_HOT_INPUT[method],
-        "shape": {"obs": spec.obs_dim + ONE_HOT_INPUT[method] * spec.num_tasks, "action": spec.action_dim, "tasks": spec.num_tasks,
+        "shape": {"obs": spec.obs_dim + ONE_HOT_INPUT[method] * spec.num_tasks,
+                  "action": spec.action_dim, "tasks": spec.num_tasks,
                   "hidden": list(cfg.hidden_sizes), "batch": cfg.batch_size,
                   "log_std_bounds": [cfg.log_std_min, cfg.log_std_max]},
     }
@@ -262,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
                             str(result_path)], check=True)
             result = torch.load(result_path)
         out = args.out / f"mtrl-{method}.json"
-        out.write_text(json.dumps(fixture(method, agent.spec, names, digests, result), indent=1) + "\n")
+        text = json.dumps(fixture(method, agent.spec, names, digests, result), indent=1)
+        out.write_text(text + "\n")
         print(f"{out}: {len(result['updates'])} updates")
     return 0
 
@@ -310,9 +312,11 @@ def one_layer_heads() -> None:
 
 def agent_config(mtrl: Path, shape: dict[str, Any], multi_head: bool) -> dict[str, Any]:
     """mtrl's MT10 multi-headed SAC run (docs baseline.rst:97-116), or (``multi_head``
-    false) its MT-SAC run (baseline.rst:76-95), from its own config files: the optimisers (config/agent/optimizers/metaworld_*.yaml), the SAC values
+    false) its MT-SAC run (baseline.rst:76-95), from its own config files: the
+    optimisers (config/agent/optimizers/metaworld_*.yaml), the SAC values
     (config/agent/state_sac.yaml builder), the actor's (metaworld_actor.yaml) but for
-    num_layers, set to our trunk (see the module docstring)."""
+    num_layers, set to our network (see the module docstring; for mtsac's plain
+    networks it is mtrl's own 3)."""
     from omegaconf import OmegaConf
 
     conf = mtrl / "config" / "agent"

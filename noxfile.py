@@ -56,19 +56,43 @@ JOBS = max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffin
                   else os.cpu_count() or 1))
 
 
+def uv_command() -> list[str]:
+    """How to run uv: nox[uv] brings it to nox's own interpreter."""
+    found = shutil.which("uv")
+    return [found] if found else [sys.executable, "-m", "uv"]
+
+
+def lock_constraints(session: nox.Session) -> str:
+    """uv.lock's versions as a constraints file: every session installs the packages the
+    lock pins, the same on every machine (torch left out where TACO_BENCH_TORCH names
+    another). The lock itself is checked against pyproject.toml by the lint session."""
+    path = Path(session.create_tmp()) / "uv-lock-constraints.txt"
+    skip = ["--no-emit-package", "torch"] if TORCH.build == "as named" else []
+    done = subprocess.run([*uv_command(), "export", "--frozen", "--format", "requirements-txt",
+                           "--no-hashes", "--no-header", "--no-annotate", "--all-extras",
+                           "--all-groups", "--no-emit-project", *skip, "-o", str(path)],
+                          capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        session.error(f"uv export of uv.lock failed: {done.stderr.strip()}")
+    return str(path)
+
+
 def install_project(session: nox.Session, *groups: str) -> None:
     session.env.update(SESSION_ENV)
     session.log(TORCH.line())
-    session.install(*TORCH.requirement)
-    session.install("-e", ".")
+    locked = ["-c", lock_constraints(session)]
+    session.install(*TORCH.requirement, *locked)
+    session.install("-e", ".", *locked)
     for group in groups:
-        session.install(*nox.project.dependency_groups(PYPROJECT, group))
+        session.install(*nox.project.dependency_groups(PYPROJECT, group), *locked)
 
 
 @nox.session
 def lint(session: nox.Session) -> None:
+    """ruff, and uv.lock still what pyproject.toml resolves to (`uv lock --check`)."""
     session.install("ruff")
     session.run("ruff", "check", "taco_bench", "tests", "scripts", "noxfile.py", "examples")
+    session.run(*uv_command(), "lock", "--check", external=True)
 
 
 @nox.session

@@ -1,6 +1,7 @@
 """Which build of torch this machine installs, said in one line: one rule for the README's
 command 1 (``python scripts/torch_build.py --install`` in its venv) and for every nox
-session (the noxfile asks :func:`choose`), so that both get the same torch.
+session (the noxfile asks :func:`choose`), so that both get the same torch: the release
+uv.lock pins (the reference runs'), in the build this machine can use.
 
 PyPI's Linux wheels of torch are CUDA builds of several GB. On a machine without an
 NVIDIA GPU the CPU build does the same work in a tenth of the disk, so, in this order:
@@ -32,6 +33,18 @@ from urllib.parse import urlparse
 
 CPU_INDEX = "https://download.pytorch.org/whl/cpu"
 PROBE_SECONDS = 3.0
+LOCK = Path(__file__).resolve().parents[1] / "uv.lock"
+
+
+def locked_version(package: str, lock: Path = LOCK) -> str | None:
+    """The version uv.lock pins for ``package`` (its first entry), or None without a lock."""
+    try:
+        text = lock.read_text()
+    except OSError:
+        return None
+    found = re.search(rf'^\[\[package\]\]\nname = "{re.escape(package)}"\nversion = "([^"]+)"',
+                      text, re.M)
+    return found.group(1) if found else None
 
 
 @dataclass(frozen=True)
@@ -64,16 +77,18 @@ def pip_setting(name: str) -> list[str]:
     return done.stdout.split() if done.returncode == 0 else []
 
 
-def local_cpu_wheel(find_links: list[str]) -> str | None:
-    """The newest CPU wheel of torch for this Python in the find-links folders, as a
-    pinned requirement (``torch==2.13.0+cpu``), or None."""
+def local_cpu_wheel(find_links: list[str], release: str | None = None) -> str | None:
+    """The newest CPU wheel of torch for this Python in the find-links folders (of
+    ``release`` where one is given), as a pinned requirement (``torch==2.13.0+cpu``), or
+    None."""
     tag = f"cp{sys.version_info.major}{sys.version_info.minor}"
     pattern = re.compile(rf"torch-([0-9][^-]*\+cpu)-{tag}-{tag}-.*\.whl$")
     found = []
     for link in find_links:
         folder = Path(urlparse(link).path if link.startswith("file:") else link)
         if folder.is_dir():
-            found += [m.group(1) for p in folder.iterdir() if (m := pattern.match(p.name))]
+            found += [m.group(1) for p in folder.iterdir() if (m := pattern.match(p.name))
+                      and release in (None, m.group(1).split("+")[0])]
     if not found:
         return None
     newest = max(found, key=lambda v: [int(x) for x in re.findall(r"\d+", v.split("+")[0])])
@@ -94,17 +109,19 @@ def choose() -> TorchBuild:
     named = os.environ.get("TACO_BENCH_TORCH")
     if named:
         return TorchBuild(named.split(), "as named", "TACO_BENCH_TORCH")
+    release = locked_version("torch")
+    torch = f"torch=={release}" if release else "torch"
     if has_nvidia_gpu():
-        return TorchBuild(["torch"], "cuda", "an NVIDIA GPU is here")
-    wheel = local_cpu_wheel(pip_setting("find-links"))
+        return TorchBuild([torch], "cuda", "an NVIDIA GPU is here")
+    wheel = local_cpu_wheel(pip_setting("find-links"), release)
     if wheel:
         return TorchBuild([wheel], "cpu", "no NVIDIA GPU; a CPU wheel in pip's find-links")
     if cpu_index_answers():
-        return TorchBuild(["torch", "--index-url", CPU_INDEX], "cpu",
+        return TorchBuild([torch, "--index-url", CPU_INDEX], "cpu",
                           "no NVIDIA GPU; PyTorch's CPU index")
-    return TorchBuild(["torch"], "cuda", "no NVIDIA GPU, but no CPU build to be had: PyTorch's "
-                      "CPU index does not answer and pip's find-links hold no CPU wheel, so "
-                      "the package index's build, several GB")
+    return TorchBuild([torch], "cuda", "no NVIDIA GPU, but no CPU build to be had: PyTorch's "
+                      "CPU index does not answer and pip's find-links hold no CPU wheel of "
+                      f"torch {release or ''}, so the package index's build, several GB")
 
 
 def main(argv: list[str] | None = None) -> int:

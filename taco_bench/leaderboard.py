@@ -40,6 +40,7 @@ from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard, load_protocol,
 from taco_bench.cards.tasksets import load_task_set
 from taco_bench.export import os_error_line, output_problem
 from taco_bench.records import stats
+from taco_bench.records.locked_versions import version_mark
 from taco_bench.records.protocol_metrics import (
     iqm,
     mean_std,
@@ -73,7 +74,9 @@ CHECKED_LEGEND = (
     "it reached) within sampling error (Fisher's exact test), so the curve came from "
     "policies that had those successes. No check proves the training budget "
     "(that the policies were trained as the record says, and not longer): only training "
-    "again can.",)
+    "again can. **≠ lock** marks a row with records made under other versions of torch, "
+    "MuJoCo, Meta-World, numpy or gymnasium than uv.lock's (the reference runs' and CI's), "
+    "and names them.",)
 
 
 Results = dict[str, dict[str, list[Record]]]  # protocol -> method -> records
@@ -422,6 +425,7 @@ def build(results_dir: Path) -> tuple[str, dict[str, stats.Aggregates]]:
         section = _mtrl_section if card.kind == "mtrl" else _transfer_section
         marks = {method: row_mark([r.to_json() for r in rs],
                                   read_stamps(results_dir / name / folder_name(method)))
+                 + version_mark(r.to_json() for r in rs)
                  for method, rs in records.items()}
         out += [*section(card, records, marks), ""]
         if records:

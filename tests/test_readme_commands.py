@@ -49,22 +49,29 @@ def test_command_1_and_the_nox_sessions_take_torch_by_one_rule():
     assert "torch_build.choose()" in (ROOT / "noxfile.py").read_text()
 
 
-def test_the_rule_takes_a_cpu_wheel_it_finds_and_names_a_gpus_build(tmp_path, monkeypatch):
+def test_the_rule_takes_the_locked_torch_in_the_build_this_machine_can_use(tmp_path,
+                                                                           monkeypatch):
     sys.path.insert(0, str(ROOT / "scripts"))
     try:
         import torch_build
     finally:
         sys.path.remove(str(ROOT / "scripts"))
+    release = torch_build.locked_version("torch")
+    assert release, "uv.lock pins torch"
     tag = f"cp{sys.version_info.major}{sys.version_info.minor}"
-    for version in ("2.9.1+cpu", "2.13.0+cpu", "2.14.1"):  # the last one no CPU build
+    for version in ("2.9.1+cpu", f"{release}+cpu", "99.0.0+cpu", "2.14.1"):
         (tmp_path / f"torch-{version}-{tag}-{tag}-manylinux_2_28_x86_64.whl").touch()
     monkeypatch.delenv("TACO_BENCH_TORCH", raising=False)
     monkeypatch.setenv("PIP_FIND_LINKS", str(tmp_path))
     monkeypatch.setattr(torch_build, "has_nvidia_gpu", lambda: False)
-    chosen = torch_build.choose()
-    assert (chosen.requirement, chosen.build) == (["torch==2.13.0+cpu"], "cpu")
+    chosen = torch_build.choose()  # the locked release's CPU wheel, not the newest one
+    assert (chosen.requirement, chosen.build) == ([f"torch=={release}+cpu"], "cpu")
+    (tmp_path / f"torch-{release}+cpu-{tag}-{tag}-manylinux_2_28_x86_64.whl").unlink()
+    monkeypatch.setattr(torch_build, "cpu_index_answers", lambda: False)
+    chosen = torch_build.choose()  # no CPU build of the locked release: said so
+    assert chosen.requirement == [f"torch=={release}"] and "no CPU build" in chosen.why
     monkeypatch.setattr(torch_build, "has_nvidia_gpu", lambda: True)
-    assert torch_build.choose().build == "cuda"
+    assert torch_build.choose().requirement == [f"torch=={release}"]
     monkeypatch.setenv("TACO_BENCH_TORCH", "torch==2.13.0")
     assert torch_build.choose().requirement == ["torch==2.13.0"]
 

@@ -13,6 +13,7 @@ import pytest
 from taco_bench import leaderboard, submit
 from taco_bench.cards.protocols import load_protocol
 from taco_bench.methods.registry import get_method
+from taco_bench.records.locked_versions import locked_versions, version_differences
 from taco_bench.records.types import ResultError, read_record, validate_record
 from taco_bench.runner.protocol import RunRequest, run_protocol
 
@@ -34,6 +35,9 @@ def as_full(record, seed, method=None, success=None):
     """A full-budget variant of a smoke record (to exercise the machinery only)."""
     record = copy.deepcopy(record)
     record["budget"], record["seed"] = "full", seed
+    # as made under uv.lock's versions (nox's), whatever this test's environment has
+    record["versions"].update({name: min(versions) for name, versions in
+                               locked_versions().items()})
     if method is not None:
         entry = get_method(method)
         record["method"] = {**record["method"], "name": method, "hash": entry.card().hash}
@@ -112,6 +116,29 @@ def test_leaderboard_rows_are_deterministic(tmp_path, smoke_records):
     assert "| 3 | consistency-checked only | 70.0 ± 8.2 |" in row and "| 1.00 |" in row
     assert "TaCo — *reported (Meta-World v2), tab:MT10*" in page
     assert "no full-budget results yet" in page  # the other protocols
+
+
+def test_a_row_made_off_the_lock_says_which_versions_differ(tmp_path, smoke_records):
+    root = results_tree(tmp_path / "results", smoke_records)
+    (path,) = (root / "mtrl-mt10" / "paco").glob("seed-1.json")
+    record = json.loads(path.read_text())
+    record["versions"].update(torch="9.9.9+cpu", mujoco="3.5.0")
+    path.write_text(json.dumps(record))
+    page = leaderboard.render(root)
+    row = next(line for line in page.splitlines() if line.startswith("| paco |"))
+    (locked_torch,) = locked_versions()["torch"]
+    assert (f"consistency-checked only **≠ lock:** mujoco 3.5.0 (lock: 3.3.0); torch "
+            f"9.9.9+cpu (lock: {locked_torch}) |") in row
+    assert "≠ lock" not in next(line for line in page.splitlines()
+                                if line.startswith("| mtsac |"))
+
+
+def test_a_build_label_is_the_same_release_and_a_missing_version_differs():
+    locked = {"torch": frozenset({"2.13.0"}), "numpy": frozenset({"2.2.6", "2.4.6"})}
+    assert version_differences({"torch": "2.13.0+cpu", "numpy": "2.2.6"}, locked) == []
+    assert version_differences({"torch": "2.13.0"}, locked) == [
+        "numpy unrecorded (lock: 2.2.6, 2.4.6)"]
+    assert {"torch", "mujoco", "metaworld", "numpy", "gymnasium"} <= set(locked_versions())
 
 
 def test_leaderboard_refuses_smoke_and_misplaced_records(tmp_path, smoke_records):

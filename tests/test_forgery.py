@@ -172,7 +172,8 @@ def test_a_record_keeps_its_snapshots_and_verify_stamps_its_row(runs, capsys):
 
     path = root / "results" / "mtrl-mt10" / "mtsac" / "seed-0.json"
     edited = json.loads(path.read_text())
-    edited["created"] = "2026-12-20T00:00:00+00:00"  # a record changed since its re-evaluation loses the mark
+    # a record changed since its re-evaluation loses the mark
+    edited["created"] = "2026-12-20T00:00:00+00:00"
     path.write_text(json.dumps(edited))
     assert mark(root) == "consistency-checked only"
 

@@ -192,9 +192,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if reason:
             print(f"error: {reason}", file=sys.stderr)
             return EXIT_USAGE
-        seeds = args.seeds
-        if seeds is None:
-            seeds = list(range(protocol.seeds)) if args.budget == FULL_BUDGET else [0]
+        seeds = list(protocol.default_seeds(args.budget)) if args.seeds is None else args.seeds
         requests = [
             RunRequest(method=entry, protocol=protocol, budget=args.budget, seed=seed,
                        out=Path(args.out), device=args.device, vector_mode=args.vector_mode,

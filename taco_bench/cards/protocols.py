@@ -123,6 +123,12 @@ class TransferPair:
     targets: str = param(help="task-set card of the new tasks, each transferred to alone")
 
 
+def reaches(mean_success: float, threshold: float) -> bool:
+    """An evaluation reaches a success threshold when its mean success is at or above it
+    (the paper's "success >= 0.9"): the one rule behind every "reached" of the package."""
+    return mean_success >= threshold
+
+
 @dataclass(frozen=True, kw_only=True)
 class ProtocolCard:
     name: str = param(help="card name (the file's stem)")
@@ -178,6 +184,18 @@ class ProtocolCard:
     @property
     def hash(self) -> str:
         return content_hash(self)
+
+    def default_seeds(self, budget: str) -> tuple[int, ...]:
+        """The seeds a run of this protocol takes when none are named: the card's count at
+        the full budget (what a result needs), seed 0 at the smoke budget (a check that
+        every stage runs, not a result). `evaluate` and `sweep` both ask this."""
+        return tuple(range(self.seeds)) if budget == FULL_BUDGET else (0,)
+
+    def reached(self, mean_success: float) -> bool:
+        """Whether an evaluation's mean success counts as solved: at or above the card's
+        threshold. The one rule the loop (first evaluation reached), transfer (a policy
+        that does not learn) and the protocols' metrics (steps to threshold) apply."""
+        return reaches(mean_success, self.success_threshold)
 
     def stage_origin(self, budget: str, which: str) -> str:
         """Where a stage's method_overrides come from, for errors: file and table."""

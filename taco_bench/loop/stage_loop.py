@@ -32,7 +32,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from taco_bench.cards.protocols import Stage
+from taco_bench.cards.protocols import Stage, reaches
 from taco_bench.cards.seeding import RunSeeds
 from taco_bench.envs import episodes
 from taco_bench.envs.cores import stack_cores
@@ -262,7 +262,8 @@ class StageLoop:
             save_checkpoint(self.run.run_dir / BEST, {"agent": self.agent.state_dict(),
                                                       "eval": record})
         threshold = self.run.success_threshold
-        if threshold is not None and self.reached_at is None and result.mean_success >= threshold:
+        if threshold is not None and self.reached_at is None and reaches(result.mean_success,
+                                                                         threshold):
             self.reached_at = env_steps
         self.progress.update_success(result.mean_success)
         return result

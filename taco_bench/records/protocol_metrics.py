@@ -20,6 +20,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from taco_bench.cards.protocols import reaches
+
 
 # -- MTRL ----------------------------------------------------------------------------------
 def mtrl_success(success: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -49,7 +51,7 @@ def steps_to_threshold(env_steps: Sequence[int], success: Sequence[float], thres
     for steps, rate in zip(env_steps, success):
         if steps > cap:
             break
-        if rate >= threshold:
+        if reaches(rate, threshold):
             return float(steps)
     return float("nan")
 

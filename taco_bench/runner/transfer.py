@@ -73,8 +73,8 @@ def run_transfer(ctxs: Sequence[Context], sources: Sequence[Mapping[str, SourceP
                 walls = [wall + outcome.wall_time for wall, outcome in zip(walls, outcomes)]
             else:
                 curves = [evaluate_only(job) for job in jobs]
-                reached = [0 if curve[-1]["mean_success"] >= protocol.success_threshold
-                           else None for curve in curves]
+                reached = [0 if protocol.reached(curve[-1]["mean_success"]) else None
+                           for curve in curves]
             for i, (curve, reached_at) in enumerate(zip(curves, reached)):
                 targets[i].append(_target_record(
                     jobs[i].plan, pair.source, curve, reached_at, pair_sources[i],

@@ -121,7 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--methods", required=True, help="comma-separated method names")
     parser.add_argument("--protocols", required=True, help="comma-separated protocols")
     parser.add_argument("--seeds", type=parse_seeds, default=None,
-                        help="e.g. 0-9 (default: each protocol's seed count, full budget)")
+                        help="e.g. 0-9 (default: as evaluate takes them, each protocol's "
+                        "seed count at --budget full, seed 0 at smoke)")
     parser.add_argument("--budget", default=FULL_BUDGET, choices=BUDGETS)
     parser.add_argument("--out", default="runs", help="the run folders (shared storage)")
     parser.add_argument("--engine", default="local", choices=list(ENGINES))

@@ -72,8 +72,9 @@ class SweepSpec:
 
 
 def seeds_of(spec: SweepSpec, protocol: ProtocolCard) -> tuple[int, ...]:
-    """The seeds a protocol's cells run: the grid's, or the protocol's own count."""
-    return tuple(range(protocol.seeds)) if spec.seeds is None else tuple(spec.seeds)
+    """The seeds a protocol's cells run: the grid's, or the protocol's default at the
+    sweep's budget (as `evaluate` takes them)."""
+    return protocol.default_seeds(spec.budget) if spec.seeds is None else tuple(spec.seeds)
 
 
 def _groups(spec: SweepSpec, method: str, seeds: tuple[int, ...]) -> list[tuple[int, ...]]:

@@ -1,0 +1,42 @@
+"""One rule for each protocol fact (issue 36 item 4): what "reached the threshold" means,
+and which seeds a protocol runs when none are named, each written once and asked by every
+part that needs it."""
+
+from __future__ import annotations
+
+import pytest
+
+from taco_bench.cards.protocols import load_protocol, protocol_names, reaches
+from taco_bench.evaluate import build_parser
+from taco_bench.records.protocol_metrics import steps_to_threshold
+from taco_bench.sweep.plan import SweepSpec, seeds_of
+
+
+@pytest.mark.parametrize(("success", "expected"), [(0.9, True), (0.95, True),
+                                                   (0.8999999, False), (0.0, False)])
+def test_reaching_is_at_or_above_the_threshold(success, expected):
+    card = load_protocol("transfer-3to1")
+    assert card.success_threshold == 0.9
+    assert reaches(success, 0.9) is expected and card.reached(success) is expected
+    # the metrics' steps to threshold apply the same rule to a curve
+    n = steps_to_threshold([0, 100], [0.0, success], 0.9, cap=100)
+    assert (n == 100.0) is expected
+
+
+@pytest.mark.parametrize("name", protocol_names())
+def test_evaluate_and_sweep_take_the_same_default_seeds(name):
+    card = load_protocol(name)
+    assert card.default_seeds("full") == tuple(range(card.seeds))
+    assert card.default_seeds("smoke") == (0,)
+    for budget in ("full", "smoke"):
+        spec = SweepSpec(methods=("mtsac",), protocols=(name,), seeds=None, out="/tmp/x",
+                         budget=budget)
+        assert seeds_of(spec, card) == card.default_seeds(budget)
+
+
+def test_the_default_seeds_are_documented_in_both_helps():
+    from taco_bench.sweep.__main__ import build_parser as sweep_parser
+
+    for parser in (build_parser(), sweep_parser()):
+        text = " ".join(parser.format_help().split())
+        assert "seed 0" in text and "smoke" in text, parser.prog

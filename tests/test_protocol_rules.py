@@ -40,3 +40,34 @@ def test_the_default_seeds_are_documented_in_both_helps():
     for parser in (build_parser(), sweep_parser()):
         text = " ".join(parser.format_help().split())
         assert "seed 0" in text and "smoke" in text, parser.prog
+
+
+# The hashes every protocol card had before its cards stated their defaults (b16768092dc3
+# and the rest, as leaderboard.md names them): stating a value the code defaulted to
+# changes no hash, since the hash is of the resolved card.
+HASHES_BEFORE_STATING = {
+    "fixed-phi": "sha256:b16768092dc3", "mtrl-mt10": "sha256:865ae5276b56",
+    "mtrl-mt10-30m": "sha256:6ed6ba7020c9", "mtrl-mt10-mwplus": "sha256:f439f8226453",
+    "mtrl-mt50": "sha256:05480843802e", "mtrl-mt50-mwplus": "sha256:0d8dc49bef5a",
+    "transfer-12": "sha256:ab39e2616f45", "transfer-3to1": "sha256:4cc4430932d5",
+    "transfer-mt10": "sha256:00273dea9c43",
+}
+
+
+def test_stating_the_defaults_changed_no_card_hash():
+    assert {name: load_protocol(name).hash[:19] for name in protocol_names()} == \
+        HASHES_BEFORE_STATING
+
+
+@pytest.mark.parametrize(("card", "field"), [
+    ("transfer-3to1", "success_threshold"), ("transfer-mt10", "scratch_method"),
+    ("transfer-12", "transfer_mode"), ("fixed-phi", "aggregate"), ("mtrl-mt10", "aggregate")])
+def test_a_card_that_leaves_a_value_it_decides_to_the_code_is_refused(card_root, card, field):
+    from taco_bench.cards.schema import CardError
+
+    path = card_root / "protocols" / f"{card}.toml"
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text("".join(line for line in lines if not line.startswith(f"{field} =")))
+    with pytest.raises(CardError) as info:
+        load_protocol(card, card_root)
+    assert info.value.field == field and "states every value" in str(info.value)

@@ -252,6 +252,16 @@ def _aliases(root: Path | None) -> dict[str, str]:
     return table
 
 
+# The values a protocol card decides and so must state, by kind, whatever the code's default
+# (the hash is of the resolved card, so stating a default changes no hash): a transfer card
+# its threshold, baseline, mode and headline statistic; an MTRL card its headline statistic
+# (the other three are transfer's and unused in MTRL).
+STATED_BY_KIND: Mapping[str, tuple[str, ...]] = MappingProxyType({
+    "transfer": ("success_threshold", "scratch_method", "transfer_mode", "aggregate"),
+    "mtrl": ("aggregate",),
+})
+
+
 def load_protocol(name: str, root: Path | None = None) -> ProtocolCard:
     root = root or cards_root()
     names = protocol_names(root)
@@ -260,9 +270,15 @@ def load_protocol(name: str, root: Path | None = None) -> ProtocolCard:
     if resolved is None:
         raise UnknownNameError("protocol", name, names + sorted(aliases))
     path = card_dir("protocols", root) / f"{resolved}.toml"
-    card = build(ProtocolCard, read_toml(path), path)
+    data = read_toml(path)
+    card = build(ProtocolCard, data, path)
     if card.name != resolved:
         raise CardError(path, "name", f"must equal the file's stem '{resolved}'")
+    for field in STATED_BY_KIND[card.kind]:
+        if field not in data:
+            raise CardError(path, field, f"missing: a {card.kind} protocol card states every "
+                            "value it decides (the code's default is not a source), as a "
+                            "method card does")
     for i, pair in enumerate(card.transfers):
         for field in ("source", "targets"):
             try:

@@ -92,17 +92,23 @@ BAD_FILES = {"fifo": put_fifo, "dev-zero": put_dev_zero}
 BAD_FILE_WORDS = {"fifo": "is a FIFO (named pipe)", "dev-zero": "is a character device"}
 
 
+class Hung(BaseException):
+    """A read still blocked at the alarm: a BaseException, so that no ``except
+    Exception`` of the code under test takes it for a failure it can report and go on."""
+
+
 @contextlib.contextmanager
 def no_hang(seconds: int = HANG_S) -> Iterator[None]:
     """Fail, instead of waiting for ever, where the code under test blocks (an open of a
-    FIFO with no writer): SIGALRM interrupts the system call."""
+    FIFO with no writer): SIGALRM interrupts the system call, and again every second
+    after, should the code catch it and block again."""
     def alarm(signum, frame):
-        raise TimeoutError(f"still waiting after {seconds} s: the read hangs")
+        raise Hung(f"still waiting after {seconds} s: the read hangs")
 
     previous = signal.signal(signal.SIGALRM, alarm)
-    signal.alarm(seconds)
+    signal.setitimer(signal.ITIMER_REAL, seconds, 1.0)
     try:
         yield
     finally:
-        signal.alarm(0)
+        signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)

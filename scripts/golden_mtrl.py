@@ -66,7 +66,7 @@ MTRL_COMMIT = "e282c3f5a205970b4ad7d1c1ebae7aa9b4d56218"
 WEIGHT_SEED, BATCH_SEED, NOISE_SEED = 0, 1, 2
 UPDATES = 10
 RECORDED = (1, 10)  # the updates after which every parameter is summarised
-METHODS = ("mhsac", "mtsac")
+METHODS = ("mhsac", "mtsac", "care")
 REPO = Path(__file__).resolve().parents[1]
 REGENERATE = ("python scripts/golden_mtrl.py --mtrl /work/scratch/mtrl "
               "--mtrl-python /work/scratch/mtrl-venv/bin/python --out tests/data/golden")
@@ -125,9 +125,53 @@ def mlp_names(agent: Any, multi_head: bool) -> dict[str, tuple[str, str]]:
     return names
 
 
+def care_names(agent: Any) -> dict[str, tuple[str, str]]:
+    """Our CARE tensor name -> (mtrl's, how): nn.Linear layers as they are (both
+    ``[out, in]``), the experts' stacked weights as mtrl's moe Linear (``[k, in, out]``,
+    bias ``[k, 1, out]``). The experts that the second critic and the actor tie to the
+    first critic's are named once by us (named_parameters) and loaded through each of
+    mtrl's names (its tie_weights makes them one tensor there too)."""
+    names: dict[str, tuple[str, str]] = {"log_alpha": ("log_alpha", "same")}
+    # task encoder: ReLU, then Linear 384 -> 100, ReLU, 100 -> 50, ReLU (its projection,
+    # task_encoder.py:54-62), then build_mlp 50 -> 50 -> 50 -> 50 (task_encoder.py:74-79)
+    encoder_at = ["embedding.2.0", "embedding.2.2", "trunk.0", "trunk.2", "trunk.4"]
+    for index, at in enumerate(encoder_at):
+        for kind in ("weight", "bias"):
+            names[f"task_encoder.mlp.1.{2 * index}.{kind}"] = (f"task_encoder.{at}.{kind}",
+                                                                "same")
+
+    def mixture(ours: str, theirs: str, experts: bool) -> None:
+        for index in range(3):  # the attention MLP: selection_network.trunk
+            for kind in ("weight", "bias"):
+                names[f"{ours}.attention.{2 * index}.{kind}"] = (
+                    f"{theirs}.selection_network.trunk.{2 * index}.{kind}", "same")
+        if experts:
+            for layer, side in ((0, "in"), (2, "out")):
+                names[f"{ours}.experts.weight_{side}"] = (f"{theirs}.moe._model.{layer}.weight",
+                                                          "same")
+                names[f"{ours}.experts.bias_{side}"] = (f"{theirs}.moe._model.{layer}.bias",
+                                                        "unsqueeze1")
+
+    def head(ours: str, theirs: str) -> None:
+        for index, at in enumerate(("0.0", "0.2", "0.4", "1")):
+            for kind in ("weight", "bias"):
+                names[f"{ours}.trunk.{at}.{kind}"] = (f"{theirs}.{2 * index}.{kind}", "same")
+
+    for ours, theirs in (("critics", "critic"), ("targets", "critic_target")):
+        mixture(f"{ours}.0.encoder", f"{theirs}.encoder", experts=True)
+        for i in range(2):
+            head(f"{ours}.{i}.head", f"{theirs}.Q{i + 1}.model")
+    mixture("actor.mixture", "actor.encoder", experts=False)
+    head("actor.head", "actor.model")
+    return names
+
+
 NAME_MAPS = {"mhsac": lambda agent: mlp_names(agent, multi_head=True),
-             "mtsac": lambda agent: mlp_names(agent, multi_head=False)}
-ONE_HOT_INPUT = {"mhsac": False, "mtsac": True}  # the task's one-hot in mtrl's observation
+             "mtsac": lambda agent: mlp_names(agent, multi_head=False),
+             "care": care_names}
+ONE_HOT_INPUT = {"mhsac": False, "mtsac": True, "care": False}  # one-hot in mtrl's obs
+TIED = {"care": {  # mtrl names our named_parameters leave out: each is this one's tensor
+    "actor.encoder.moe._model.{}": "critic.encoder.moe._model.{}"}}
 
 
 def _swap_rows(weight, first: int, second: int):
@@ -189,12 +233,20 @@ def build_inputs(method: str) -> tuple[Any, Any, Any, dict[str, Any]]:
         },
         "noise": [flat(draw) for draw in noise.flatten(0, 1)],  # in the order drawn
         "updates": UPDATES,
-        "multi_head": not ONE_HOT_INPUT[method],
+        "method_kind": {"mhsac": "multi_head", "mtsac": "plain", "care": "care"}[method],
+        "multi_head": method == "mhsac",
+        "metadata": ({"tasks": list(spec.task_names), "embeddings": agent.metadata.tolist()}
+                     if method == "care" else None),
         "shape": {"obs": spec.obs_dim + ONE_HOT_INPUT[method] * spec.num_tasks,
                   "action": spec.action_dim, "tasks": spec.num_tasks,
                   "hidden": list(cfg.hidden_sizes), "batch": cfg.batch_size,
                   "log_std_bounds": [cfg.log_std_min, cfg.log_std_max]},
     }
+    if method == "care":  # mtrl's frozen embedding table: our metadata (a buffer of ours)
+        inputs["state"]["task_encoder.embedding.0.weight"] = agent.metadata.clone()
+    for tied, source in TIED.get(method, {}).items():  # the tied tensors under mtrl's names
+        for key in [k for k in list(inputs["state"]) if k.startswith(source.format(""))]:
+            inputs["state"][tied.format(key[len(source.format("")):])] = inputs["state"][key]
     digests = {"weights": golden.digest(ours), "batch": golden.digest(
         golden.batch_tensors(batch)), "noise": golden.digest({"noise": noise})}
     return agent, names, inputs, digests
@@ -310,7 +362,43 @@ def one_layer_heads() -> None:
         cls._make_head = make_head
 
 
-def agent_config(mtrl: Path, shape: dict[str, Any], multi_head: bool) -> dict[str, Any]:
+def care_config(mtrl: Path, tasks: int, embeddings: Path, task_names: list[str],
+                actor_optimizer: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(the encoder config, the multitask config's task-encoder part) of mtrl's CARE run
+    on MT10 (docs baseline.rst:188-210: the moe encoder in attention mode, 4 experts,
+    the task encoder on pretrained embeddings), from its own files: the moe encoder
+    (config/agent/components/metaworld_encoder.yaml:20-57) and the task encoder
+    (metaworld_multitask.yaml:9-21), their interpolations filled as hydra would (the
+    encoder's width encoder_feature_dim 50, state_sac.yaml:4); the embeddings are ours
+    (the card's [[differences]]), written where mtrl reads them."""
+    from omegaconf import OmegaConf
+
+    conf = mtrl / "config" / "agent" / "components"
+    encoders = OmegaConf.to_container(OmegaConf.load(conf / "metaworld_encoder.yaml"),
+                                      resolve=False)
+    moe = encoders["moe"]
+    moe["encoder_cfg"]["feature_dim"] = 50
+    moe["num_experts"] = 4  # baseline.rst: agent.encoder.moe.num_experts=4
+    selection = moe["task_id_to_encoder_id_cfg"]
+    selection["mode"] = "attention"  # baseline.rst: ...task_id_to_encoder_id_cfg.mode
+    selection["num_envs"] = tasks
+    selection = {"mode": "attention", "num_envs": tasks, "attention": selection["attention"]}
+    moe["task_id_to_encoder_id_cfg"] = selection
+    multitask = OmegaConf.to_container(OmegaConf.load(conf / "metaworld_multitask.yaml"),
+                                       resolve=False)
+    task_encoder = multitask["task_encoder_cfg"]
+    model = task_encoder["model_cfg"]
+    model["pretrained_embedding_cfg"] = {"should_use": True,  # baseline.rst
+                                         "path_to_load_from": str(embeddings),
+                                         "ordered_task_list": task_names}
+    model["num_embeddings"] = tasks
+    task_encoder["optimizer_cfg"] = actor_optimizer  # ${agent.optimizers.actor}
+    return ({"type_to_select": "moe", "moe": moe},
+            {"task_encoder_cfg": task_encoder, "actor_cfg": multitask["actor_cfg"]})
+
+
+def agent_config(mtrl: Path, shape: dict[str, Any], multi_head: bool,
+                 care: dict[str, Any] | None = None) -> dict[str, Any]:
     """mtrl's MT10 multi-headed SAC run (docs baseline.rst:97-116), or (``multi_head``
     false) its MT-SAC run (baseline.rst:76-95), from its own config files: the
     optimisers (config/agent/optimizers/metaworld_*.yaml), the SAC values
@@ -344,6 +432,12 @@ def agent_config(mtrl: Path, shape: dict[str, Any], multi_head: bool) -> dict[st
     }
     encoder = {"type_to_select": "identity",
                "identity": {"type": "identity", "feature_dim": shape["obs"]}}
+    if care is not None:  # CARE: the moe encoder, the task encoder, its conditioning
+        encoder, task_part = care_config(mtrl, tasks, care["path"], care["tasks"],
+                                         optimizers["actor"])
+        conditioning = {**task_part.pop("actor_cfg"), "moe_cfg": conditioning["moe_cfg"]}
+        multitask.update(task_part, should_use_task_encoder=True, actor_cfg=conditioning,
+                         critic_cfg=conditioning)
     # build_mlp's num_layers n makes n + 1 Linear layers (utils.py:105-128): our hidden
     # layers, and the output layer too unless the heads are it
     trunk_layers = len(shape["hidden"]) - 1 if multi_head else len(shape["hidden"])
@@ -399,7 +493,15 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
         from mtrl.replay_buffer import ReplayBufferSample
         from omegaconf import OmegaConf
 
-        config = agent_config(mtrl, shape, inputs["multi_head"])
+        care = None
+        if inputs["metadata"] is not None:  # CARE's task embeddings, where mtrl reads them
+            path = Path(shims) / "embeddings.json"
+            meta = inputs["metadata"]
+            path.write_text(json.dumps(dict(zip(meta["tasks"], meta["embeddings"]))))
+            care = {"path": path, "tasks": meta["tasks"]}
+        config = agent_config(mtrl, shape, inputs["multi_head"], care)
+        components = ("actor", "critic", "critic_target") + (
+            ("task_encoder",) if care else ())
 
         def make_agent() -> Any:
             kwargs = {key: OmegaConf.create(value) if isinstance(value, dict) else value
@@ -413,10 +515,11 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
                                         else 0.0,
                                         "max_abs": tensor.abs().max().item(),
                                         "all_zero": bool((tensor == 0).all())}
-                for component in ("actor", "critic")
-                for name, tensor in getattr(fresh, component).state_dict().items()}
+                for component in components if component != "critic_target"
+                for name, tensor in getattr(fresh, component).state_dict().items()
+                if tensor.is_floating_point()}
         agent = make_agent()
-        for component in ("actor", "critic", "critic_target"):
+        for component in components:
             prefix = component + "."
             getattr(agent, component).load_state_dict(
                 {name[len(prefix):]: tensor for name, tensor in inputs["state"].items()
@@ -427,7 +530,9 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
         norms: dict[str, float] = {}
         for part, optimizer in (("critic", agent.critic_optimizer),
                                 ("actor", agent.actor_optimizer),
-                                ("alpha", agent.log_alpha_optimizer)):
+                                ("alpha", agent.log_alpha_optimizer),
+                                *((("task_encoder", agent.task_encoder_optimizer),)
+                                  if care else ())):
             optimizer.step = recording_step(optimizer, part, norms)
 
         draws = iter(inputs["noise"])
@@ -450,8 +555,7 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
                             "grad_norms": dict(norms)})
             if step in RECORDED:
                 states[step] = {
-                    **{f"{c}.{n}": t.detach().clone() for c in ("actor", "critic",
-                                                                 "critic_target")
+                    **{f"{c}.{n}": t.detach().clone() for c in components
                        for n, t in getattr(agent, c).state_dict().items()},
                     "log_alpha": agent.log_alpha.detach().clone()}
         if next(draws, None) is not None:

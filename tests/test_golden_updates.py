@@ -40,7 +40,7 @@ from taco_bench.methods import golden
 from taco_bench.methods.sac import SACAgent
 
 FIXTURES = Path(__file__).parent / "data" / "golden"
-MTRL_METHODS = ("mhsac", "mtsac")
+MTRL_METHODS = ("mhsac", "mtsac", "care")
 LOSS_RTOL = {1: 1e-5, 10: 1e-4}
 PARAM_TOL = {1: (1e-5, 1e-6), 10: (1e-4, 1e-5)}  # (rtol, atol) by update
 

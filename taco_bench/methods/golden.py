@@ -118,11 +118,11 @@ def grad_norm(params: Any) -> float:
 
 
 def network_grad_norms(agent: Any) -> dict[str, float]:
-    """Each optimiser part's gradient norm as its last step saw it (the update leaves the
-    gradients in place: the next one zeroes them)."""
-    return {"actor": grad_norm(agent.actor.parameters()),
-            "critic": grad_norm(agent.critics.parameters()),
-            "alpha": grad_norm([agent.log_alpha])}
+    """Each optimiser's gradient norm as its last step saw it, by part (actor, critic,
+    alpha, CARE's task_encoder): the update leaves the gradients in place (the next one
+    zeroes them), and an optimiser's parameters are what the official code's steps."""
+    return {part: grad_norm(p for group in optimizer.param_groups for p in group["params"])
+            for part, optimizer in agent.optimizers.items()}
 
 
 @contextmanager

@@ -542,6 +542,10 @@ class SACAgent(Method):
             module.load_state_dict(state["modules"][name])
         self.log_alpha.data.copy_(state["log_alpha"].to(self.device))
         for name, optimizer in self.optimizers.items():
-            optimizer.load_state_dict(state["optimizers"][name])
+            # A copy: torch's Optimizer.load_state_dict keeps the given moment tensors
+            # where their dtype and device fit, so an agent loaded from another live
+            # agent's state_dict would step the other's Adam moments too (a critic-first
+            # update reads them between its two steps, where it shows).
+            optimizer.load_state_dict(copy.deepcopy(state["optimizers"][name]))
         self.generator.set_state(state["generator"])
         self.updates = state["updates"]

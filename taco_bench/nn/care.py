@@ -75,6 +75,16 @@ class Experts(nn.Module):
         self.weight_out = stacked_weight(num_experts, encoder_dim, encoder_dim)
         self.bias_out = stacked_bias(num_experts, encoder_dim, encoder_dim)
 
+    def xavier_zero_bias_(self) -> None:
+        """init_scheme ``xavier_uniform_zero_bias``: each expert's weights drawn as a
+        matrix of its own and zero biases (mtrl's weight_init of its moe Linear layers,
+        mtrl/agent/utils.py:87-92)."""
+        for weight in (self.weight_in, self.weight_out):
+            for expert in weight.data:
+                nn.init.xavier_uniform_(expert)
+        nn.init.zeros_(self.bias_in)
+        nn.init.zeros_(self.bias_out)
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """``[..., k, d]``: every expert's encoding of ``obs [..., obs_dim]``."""
         hidden = torch.einsum("...i,kid->...kd", obs, self.weight_in) + self.bias_in

@@ -57,7 +57,9 @@ def xavier_zero_bias_(module: nn.Module) -> None:
     for layer in module.modules():
         if not any(True for _ in layer.parameters(recurse=False)):
             continue
-        if isinstance(layer, (SharedLinear, OneHotInputLinear, nn.Linear)):
+        if hasattr(layer, "xavier_zero_bias_"):  # a layer kind of another module's
+            layer.xavier_zero_bias_()
+        elif isinstance(layer, (SharedLinear, OneHotInputLinear, nn.Linear)):
             nn.init.xavier_uniform_(layer.weight)
             nn.init.zeros_(layer.bias)
         elif isinstance(layer, MultiHeadLinear):

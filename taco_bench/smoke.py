@@ -220,8 +220,14 @@ def main(argv: list[str] | None = None) -> int:
                              "protocol in worker processes and the rest in this one (default), "
                              "or all alike")
     args = parser.parse_args(argv)
-    # methods named on the command line run wherever they fit: the user asked for them
-    pairs, left_out = smoke_pairs(every_pair=args.all or args.methods is not None)
+    from taco_bench.cards.schema import CardError
+    from taco_bench.cli import one_line
+
+    try:  # methods named on the command line run wherever they fit: the user asked for them
+        pairs, left_out = smoke_pairs(every_pair=args.all or args.methods is not None)
+    except CardError as err:  # a card folder or file that cannot be read: one line
+        print(f"error: {one_line(err)}", file=sys.stderr)
+        return 2
     if args.protocols:
         left_out = {k: v for k, v in left_out.items() if k in args.protocols.split(",")}
     if left_out:

@@ -94,7 +94,7 @@ def test_a_cards_folder_that_does_not_exist_is_one_line_naming_it_and_the_variab
                     "protocols/ and baselines/, or unset it to use the cards taco-bench ships")
 
 
-@pytest.mark.parametrize("tool", ["evaluate", "submit", "leaderboard"])
+@pytest.mark.parametrize("tool", ["evaluate", "submit", "leaderboard", "smoke"])
 def test_a_cards_folder_that_does_not_exist_is_one_line_from_the_start(tool, tmp_path,
                                                                        smoke_runs):
     """As a user meets it: a new process, whose import registers the envs from the cards
@@ -103,7 +103,8 @@ def test_a_cards_folder_that_does_not_exist_is_one_line_from_the_start(tool, tmp
     copy_run(smoke_runs, runs)  # a record, whose checks need the cards
     args = {"evaluate": ["--method", "random", "--protocol", "mtrl", *SMOKE],
             "submit": [str(runs), "--dry-run"],
-            "leaderboard": ["--results", str(tmp_path), "--check"]}[tool]
+            "leaderboard": ["--results", str(tmp_path), "--check"],
+            "smoke": ["--list"]}[tool]
     missing = tmp_path / "no-such-cards"
     env = {"PATH": "/usr/bin:/bin", "TACO_BENCH_CARDS": str(missing)}
     done = subprocess.run([sys.executable, "-m", f"taco_bench.{tool}", *args], env=env,

@@ -107,8 +107,8 @@ def test_submit_names_a_run_file_that_is_no_regular_file(run_dir, capsys, name, 
 def test_submit_names_a_huge_metrics_file_by_its_size(run_dir, capsys):
     put_huge(run_dir / METRICS, reading.METRICS_LIMIT + 1)
     assert submit_main([str(run_dir.parents[3]), "--dry-run"]) == 1
-    assert (f"{run_dir / METRICS}: is 1.0 GiB, more than the 1.0 GiB a metrics file can be"
-            in no_traceback(capsys.readouterr().err))
+    assert (f"{run_dir / METRICS}: is 1,073,741,825 bytes, more than the 1,073,741,824 "
+            "bytes a metrics file can be" in no_traceback(capsys.readouterr().err))
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -137,6 +137,27 @@ def results(run_dir, tmp_path):
     results_with(as_full(read_json(run_dir / RESULT_FILE)), folder)
     assert leaderboard.main(["--results", str(folder), "--out", str(tmp_path / "lb.md")]) == 0
     return folder
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_leaderboard_names_a_seed_file_that_is_no_regular_file(results, tmp_path, capsys,
+                                                                    kind):
+    path = results / "mtrl-mt10" / "random" / "seed-0.json"
+    BAD_FILES[kind](path)
+    with no_hang():
+        assert leaderboard.main(["--results", str(results), "--out", str(tmp_path / "lb.md"),
+                                 "--check"]) == EXIT_USAGE
+    line = one_error_line(capsys.readouterr().err)
+    assert f"{path}: : {BAD_FILE_WORDS[kind]}, where a result record must be" in line
+
+
+def test_the_leaderboard_names_a_huge_seed_file_by_its_size(results, tmp_path, capsys):
+    path = results / "mtrl-mt10" / "random" / "seed-0.json"
+    put_huge(path, 2 * reading.JSON_LIMIT)
+    assert leaderboard.main(["--results", str(results), "--out", str(tmp_path / "lb.md"),
+                             "--check"]) == EXIT_USAGE
+    assert f"{path}: : is 128.0 MiB, more than the 64.0 MiB a result record can be" in \
+        one_error_line(capsys.readouterr().err)
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -82,9 +82,12 @@ def check_regular(path: Path, limit: int, what: str) -> int:
         raise InputFileError(path, f"is {_kind(info.st_mode)}, where a {what} must be a "
                              "regular file: replace it with the file itself")
     if info.st_size > limit:
-        raise InputFileError(path, f"is {_size_words(info.st_size)}, more than the "
-                             f"{_size_words(limit)} a {what} can be: it is not a file "
-                             "taco-bench wrote; replace it with the one the run wrote")
+        size, most = _size_words(info.st_size), _size_words(limit)
+        if size == most:  # just over: the rounded sizes would read the same
+            size, most = f"{info.st_size:,} bytes", f"{limit:,} bytes"
+        raise InputFileError(path, f"is {size}, more than the {most} a {what} can be: it "
+                             "is not a file taco-bench wrote; replace it with the one the "
+                             "run wrote")
     return info.st_size
 
 

@@ -44,8 +44,9 @@ SMOKE_CACHE = REPO / "build" / "docs-smoke"
 SMOKE_COMMAND = ["-m", "taco_bench.evaluate", "--method", "taco", "--protocol", "transfer-3to1",
                  "--budget", "smoke", "--vector-mode", "sync"]
 # Written here at every build; everything else in docs/site/ is committed.
-GENERATED = ("protocols", "methods", "figures", "getting-started.md", "environments.md",
-             "running.md", "statistics.md", "submitting.md", "evidence.md", "fidelity.md")
+GENERATED = ("protocols", "methods", "figures", "leaderboard", "getting-started.md",
+             "environments.md", "running.md", "statistics.md", "submitting.md", "evidence.md",
+             "fidelity.md")
 FIGURE_CAPTIONS = {
     "success_curves.png": "Evaluation success over env steps: mean over seeds with a 95% "
                           "bootstrap band, one panel per protocol (MTRL) or transfer target.",
@@ -460,6 +461,7 @@ def generate() -> list[Any]:
     for page, source in (("submitting.md", "SUBMITTING.md"), ("evidence.md", "docs/EVIDENCE.md"),
                          ("fidelity.md", "docs/FIDELITY.md")):
         _write(SITE_SRC / page, (REPO / source).read_text())
+    leaderboard_pages(protocols)
     return [
         {"Home": "index.md"},
         {"Getting started": "getting-started.md"},
@@ -470,6 +472,8 @@ def generate() -> list[Any]:
                      *({name: f"methods/{name}.md"} for name in methods)]},
         {"Running (GPU, Ray, Slurm)": "running.md"},
         {"Statistics and figures": "statistics.md"},
+        {"Leaderboard": [{"Tables": "leaderboard/index.md"},
+                         *({name: f"leaderboard/{name}.md"} for name in protocols)]},
         {"Submitting": "submitting.md"},
         {"API reference": [{"The method contract": "api/method.md"},
                            {"Cards": "api/cards.md"},
@@ -478,6 +482,20 @@ def generate() -> list[Any]:
         {"Evidence": "evidence.md"},
         {"Fidelity (every method)": "fidelity.md"},
     ]
+
+
+def leaderboard_pages(protocols: list[str]) -> None:
+    """leaderboard.md as the site's Leaderboard page, with each protocol's notes page and
+    figure as `python -m taco_bench.leaderboard` committed them beside it (the page's links
+    into leaderboard/ become links to its neighbours)."""
+    folder = SITE_SRC / "leaderboard"
+    folder.mkdir(parents=True, exist_ok=True)
+    page = (REPO / "leaderboard.md").read_text()
+    _write(folder / "index.md", page.replace("](leaderboard/", "]("))
+    for name in protocols:
+        _write(folder / f"{name}.md", (REPO / "leaderboard" / f"{name}.md").read_text())
+    for figure in (REPO / "leaderboard").glob("*.png"):
+        shutil.copyfile(figure, folder / figure.name)
 
 
 def on_config(config: Any) -> Any:

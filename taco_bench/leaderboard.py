@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -260,16 +261,20 @@ def _card_protocol(card: ProtocolCard) -> dict[str, Any]:
             "eval_episodes_per_task": stage.eval_episodes_per_task, "goals": SUITE_GOALS}
 
 
-def _reported(card: ProtocolCard, kinds: tuple[str, ...]) -> tuple[list, list[str]]:
+Notes = tuple[list[str], list[str]]  # (the page's short lines, the notes page's full ones)
+
+
+def _reported(card: ProtocolCard, kinds: tuple[str, ...]) -> tuple[list, Notes]:
     """The reported rows of ``card``'s section, as (kind, row, label, seeds), and the notes
-    under its table: one per block, lettered, with the protocol it was measured under and
-    its sources. The label marks a block measured under other steps, episode length,
-    evaluation episodes or goals than the card's (**≠ card**) and one whose numbers have
-    no source we could cite (**uncited**)."""
+    under its table, one per block, lettered: on the page a line of provenance (code,
+    protocol match, what was checked), on the protocol's notes page the protocol it was
+    measured under and its sources. The label marks a block measured under other steps,
+    episode length, evaluation episodes or goals than the card's (**≠ card**) and one
+    whose numbers have no source we could cite (**uncited**)."""
     data = load_reported()
     blocks = [(kind, b) for kind in kinds for b in data.get(kind, [])
               if b["protocol"] == card.name]
-    rows, notes = [], []
+    rows, short, notes = [], [], []
     for letter, (kind, block) in zip("abcdefghijklmnopqrstuvwxyz", blocks):
         facts = block["measured"]
         value = {name: fact["value"] for name, fact in facts.items()}
@@ -296,11 +301,17 @@ def _reported(card: ProtocolCard, kinds: tuple[str, ...]) -> tuple[list, list[st
         note.append("Sources: " + "; ".join(f"{MEASURED[n]}: {f['cite']}"
                                             for n, f in facts.items()) + ".")
         notes.append(" ".join(note))
-    return rows, notes
+        match = (f"≠ card: {'; '.join(differs)}" if differs else
+                 f"as the card where stated ({len(unstated)} value(s) not stated)" if unstated
+                 else "as the card")
+        short.append(f"- [{letter}] {block['table']}: code {value['code']}; protocol {match}; "
+                     "checked: the paper's number, not run here"
+                     + ("; **uncited**" if "uncited" in block else "") + ".")
+    return rows, (short, notes)
 
 
 def _mtrl_section(card: ProtocolCard, records: dict[str, list[Record]],
-                  marks: dict[str, str]) -> list[str]:
+                  marks: dict[str, str]) -> tuple[list[str], Notes]:
     from taco_bench.records.markdown import cell_text  # a record's text, as page text
 
     tasks = load_task_set(card.task_set).tasks
@@ -334,7 +345,7 @@ def _mtrl_section(card: ProtocolCard, records: dict[str, list[Record]],
             f"{row['name']} — {label}", seeds, "—",
             f"{row['mean']:.1f} ± " + (f"{row['std']:.1f}" if "std" in row else "n/a"),
             "—", "—", *("—" for _ in tasks)]) + " |")
-    return lines + (["", *notes] if notes else [])
+    return lines, notes
 
 
 def _target_runs(records: list[Record]) -> dict[str, list[TargetResult]]:
@@ -346,7 +357,7 @@ def _target_runs(records: list[Record]) -> dict[str, list[TargetResult]]:
 
 
 def _transfer_section(card: ProtocolCard, records: dict[str, list[Record]],
-                      marks: dict[str, str]) -> list[str]:
+                      marks: dict[str, str]) -> tuple[list[str], Notes]:
     from taco_bench.records.markdown import cell_text  # a record's text, as page text
 
     scratch = _target_runs(records.get(card.scratch_method, []))
@@ -385,49 +396,76 @@ def _transfer_section(card: ProtocolCard, records: dict[str, list[Record]],
                  ["—", "—", "—", "—", f"{row['mean']:.1f} ± {row['std']:.1f}"])
         lines.append("| " + " | ".join([row["target"], f"{row['name']} — {label}",
                                          seeds, "—", *cells]) + " |")
-    return lines + (["", *notes] if notes else [])
+    return lines, notes
 
 
-def _figure_lines(card: ProtocolCard, result: stats.Aggregates) -> list[str]:
+def _figure_lines(card: ProtocolCard, result: stats.Aggregates, folder: str = FIGURES
+                  ) -> list[str]:
     score = record_type(card.kind).SCORE
+    where = f"{folder}/{card.name}.png" if folder else f"{card.name}.png"
     return [f"![{card.name}: IQM and mean with 95% CIs, performance profile, probability "
-            f"of improvement]({FIGURES}/{card.name}.png)", "",
+            f"of improvement]({where})", "",
             f"Figure: rliable's aggregates over this suite's rows above (not the reported "
             f"ones); a score is the {score} of one seed; IQM and mean with 95% stratified "
             f"bootstrap intervals, the performance profile with its band, P(X > Y) with its "
             f"interval; figure data `{stats.digest(result)[:19]}`.", ""]
 
 
-def build(results_dir: Path) -> tuple[str, dict[str, stats.Aggregates]]:
-    """(the page, protocol -> the aggregates its figure draws) from ``results_dir``."""
+INTRO = (
+    "Generated from `results/` by `python -m taco_bench.leaderboard`; do not edit by hand. "
+    "Our rows ran on Meta-World v3; rows marked *reported (Meta-World v2)* are the papers' "
+    "numbers, outside the statistics, each with a line under its table: its code, whether "
+    "it was measured under the card's protocol, and what was checked. **checked** says what "
+    "this repository's build checked of our rows' records; **≠ card**, **≠ lock** and "
+    "**uncited** are explained, with every note and source, on each protocol's notes page "
+    "(`leaderboard/<protocol>.md`, and the docs site's Leaderboard pages).")
+FULL_INTRO = (
+    "Generated from `results/` by `python -m taco_bench.leaderboard`, with leaderboard.md: "
+    "the same table, with the full notes and sources. Results here ran on Meta-World v3 "
+    "(see each record's versions); the papers' numbers were measured on Meta-World v2 and "
+    "appear only as rows marked *reported (Meta-World v2)*, outside the statistics. Each "
+    "such row's letter points to the note under its table: the code and protocol it was "
+    "measured under, with the sources; **≠ card** marks a row measured under other env "
+    "steps, episode length, evaluation episodes or goals than the card's, **uncited** one "
+    "whose number has no source we could cite. Only records made under a protocol card as "
+    "it is now are counted; IQM intervals are 95% stratified bootstrap intervals "
+    f"({BOOTSTRAP_REPS} replicates, seed {BOOTSTRAP_SEED}).")
+
+
+@dataclass(frozen=True)
+class Pages:
+    """One build: the page (tables, a line of provenance per reported row), each
+    protocol's notes page (the same table, the full notes and sources), and the aggregates
+    each section's figure draws."""
+
+    page: str
+    notes: dict[str, str]  # protocol -> its notes page (leaderboard/<protocol>.md)
+    figures: dict[str, stats.Aggregates]
+
+
+def build_pages(results_dir: Path) -> Pages:
     results = load_results(results_dir)
-    out = ["# taco-bench leaderboard", "",
-           "Generated from `results/` by `python -m taco_bench.leaderboard`; do not edit by "
-           "hand. Results here ran on Meta-World v3 (see each record's versions); the "
-           "papers' numbers were measured on Meta-World v2 and appear only as rows marked "
-           "*reported (Meta-World v2)*, outside the statistics. Each such row's letter "
-           "points to the note under its table: the code and protocol it was measured "
-           "under, with the sources; **≠ card** marks a row measured under other env steps, "
-           "episode length, evaluation episodes or goals than the card's, **uncited** one "
-           "whose number has no source we could cite. Only records made under a "
-           "protocol card as it is now are counted; IQM intervals are 95% stratified "
-           f"bootstrap intervals ({BOOTSTRAP_REPS} replicates, seed {BOOTSTRAP_SEED}).", "",
-           *CHECKED_LEGEND, ""]
-    figures = {}
+    out = ["# taco-bench leaderboard", "", INTRO, ""]
+    notes_pages, figures = {}, {}
     for name in protocol_names():
         card = load_protocol(name)
         records, stale = _current(card, results.get(name, {}))
-        out += [f"## {name}", "", f"{card.description} Reproduces `{card.reported_in}`; "
-                f"card v{card.version}, `{card.hash[:19]}`; {card.seeds} seeds per method.", ""]
+        head = [f"{card.description} Reproduces `{card.reported_in}`; card v{card.version}, "
+                f"`{card.hash[:19]}`; {card.seeds} seeds per method.", ""]
         if stale:
-            out += [f"({stale} record(s) made under an earlier version of this card are not "
-                    "shown.)", ""]
+            head += [f"({stale} record(s) made under an earlier version of this card are "
+                     "not shown.)", ""]
         section = _mtrl_section if card.kind == "mtrl" else _transfer_section
         marks = {method: row_mark([r.to_json() for r in rs],
                                   read_stamps(results_dir / name / folder_name(method)))
                  + version_mark(r.to_json() for r in rs)
                  for method, rs in records.items()}
-        out += [*section(card, records, marks), ""]
+        table, (short, full) = section(card, records, marks)
+        link = f"{FIGURES}/{name}.md"
+        out += [f"## {name}", "", *head, *table, "", *short, *([""] if short else []),
+                f"Notes and sources: [{link}]({link}).", ""]
+        notes = [f"# {name}: notes and sources", "", FULL_INTRO, "", *CHECKED_LEGEND, "",
+                 *head, *table, "", *full, *([""] if full else [])]
         if records:
             reference = MTRL_REFERENCE if card.kind == "mtrl" else card.scratch_method
             try:
@@ -437,7 +475,15 @@ def build(results_dir: Path) -> tuple[str, dict[str, stats.Aggregates]]:
             except stats.StatsError as err:
                 raise ResultError(results_dir / name, "tasks", str(err)) from None
             out += _figure_lines(card, figures[name])
-    return "\n".join(out).rstrip() + "\n", figures
+            notes += _figure_lines(card, figures[name], folder="")
+        notes_pages[name] = "\n".join(notes).rstrip() + "\n"
+    return Pages("\n".join(out).rstrip() + "\n", notes_pages, figures)
+
+
+def build(results_dir: Path) -> tuple[str, dict[str, stats.Aggregates]]:
+    """(the page, protocol -> the aggregates its figure draws) from ``results_dir``."""
+    pages = build_pages(results_dir)
+    return pages.page, pages.figures
 
 
 def render(results_dir: Path) -> str:
@@ -470,6 +516,26 @@ def figure_problems(folder: Path, figures: dict[str, stats.Aggregates]) -> list[
             problems.append(f"{path} was drawn from other numbers than {name}'s records give")
     extra = sorted(set(folder.glob("*.png")) - {folder / f"{n}.png" for n in figures})
     problems += [f"{path} belongs to no protocol with records" for path in extra]
+    return problems
+
+
+def notes_problems(folder: Path, notes: dict[str, str]) -> list[str]:
+    """Each protocol's notes page that is missing or not what the records give."""
+    from taco_bench.store.reading import PAGE_LIMIT, InputFileError, read_text_limited
+
+    problems = []
+    for name, text in sorted(notes.items()):
+        path = folder / f"{name}.md"
+        try:
+            current = read_text_limited(path, PAGE_LIMIT, "notes page")
+        except FileNotFoundError:
+            problems.append(f"{path} is missing")
+            continue
+        except (OSError, InputFileError) as err:
+            problems.append(str(err))
+            continue
+        if current != text:
+            problems.append(f"{path} is not what the records and reported numbers give")
     return problems
 
 
@@ -604,7 +670,8 @@ def main(argv: list[str] | None = None) -> int:
             except OSError as err:  # the stamps could not be written
                 print(os_error_line(err, Path(err.filename or args.results)), file=sys.stderr)
                 return 1
-        page, figures = build(Path(args.results))
+        pages = build_pages(Path(args.results))
+        page, figures = pages.page, pages.figures
         skipped = skipped_records(Path(args.results))
         uncarded = uncarded_records(Path(args.results), load_results(Path(args.results)))
     except (ResultError, CardError) as err:  # a record, or a card, that cannot be read
@@ -624,7 +691,8 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, InputFileError) as err:  # a FIFO, a folder, /dev/zero, unreadable
             print(f"error: {one_line(err)}", file=sys.stderr)
             return 2
-        problems = [*uncarded, *figure_problems(folder, figures)]
+        problems = [*uncarded, *figure_problems(folder, figures),
+                    *notes_problems(folder, pages.notes)]
         if current != page:
             problems.insert(0, f"{out} is not what {args.results} gives")
         for line in problems:
@@ -637,8 +705,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         atomic_write_text(out, page)
+        if pages.notes:
+            folder.mkdir(parents=True, exist_ok=True)
+        for name, text in pages.notes.items():
+            atomic_write_text(folder / f"{name}.md", text)
     except OSError as err:
-        print(os_error_line(err, out), file=sys.stderr)
+        print(os_error_line(err, Path(err.filename or out)), file=sys.stderr)
         return 1
     try:
         drawn = write_figures(folder, figures)

@@ -25,6 +25,12 @@ def _section(page: str, protocol: str) -> str:
     return page.split(f"\n## {protocol}\n", 1)[1].split("\n## ", 1)[0]
 
 
+def _notes(tmp_path: Path, protocol: str) -> str:
+    """A protocol's notes page (leaderboard/<protocol>.md): its table and the full notes."""
+    (tmp_path / "results").mkdir(exist_ok=True)
+    return leaderboard.build_pages(tmp_path / "results").notes[protocol]
+
+
 def _rows(section: str, name: str) -> list[str]:
     return [line for line in section.splitlines() if line.startswith(f"| {name} — ")]
 
@@ -44,10 +50,24 @@ def test_the_committed_page_shows_each_blocks_protocol(tmp_path):
     section = _section(_page(tmp_path), "mtrl-mt10")
     taco = _rows(section, "TaCo")[0]
     assert "*reported (Meta-World v2), tab:MT10* [a]" in taco and "≠ card" not in taco
-    note = next(line for line in section.splitlines() if line.startswith("- [a] tab:MT10,"))
+    short = next(line for line in section.splitlines() if line.startswith("- [a] tab:MT10:"))
+    assert short == ("- [a] tab:MT10: code not stated; protocol as the card; checked: the "
+                     "paper's number, not run here.")
+    assert "Notes and sources: [leaderboard/mtrl-mt10.md](leaderboard/mtrl-mt10.md)." in section
+    notes = _notes(tmp_path, "mtrl-mt10")
+    note = next(line for line in notes.splitlines() if line.startswith("- [a] tab:MT10,"))
     assert ("env steps 20,000,000; episode length 150; goals random; evaluation episodes "
             "per task 5; Meta-World v2; seeds 10") in note
     assert "Sources: code: TaCo paper" in note and "tab:general_hyperparameter" in note
+
+
+def test_the_page_and_the_notes_pages_show_the_same_rows(tmp_path):
+    """The page is the notes pages' tables with short notes: every table row (numbers and
+    marks) is the same in both renderings, section by section."""
+    page = _page(tmp_path)
+    for protocol, notes in leaderboard.build_pages(tmp_path / "results").notes.items():
+        rows = [line for line in _section(page, protocol).splitlines() if line.startswith("|")]
+        assert rows and rows == [line for line in notes.splitlines() if line.startswith("|")]
 
 
 def test_moore_is_marked_unlike_the_card_and_uncited(tmp_path):
@@ -56,7 +76,11 @@ def test_moore_is_marked_unlike_the_card_and_uncited(tmp_path):
     section = _section(_page(tmp_path), "mtrl-mt10")
     (moore,) = _rows(section, "MOORE")
     letter = re.search(r"\[([a-z])\] \*\*≠ card\*\* \*\*uncited\*\*", moore).group(1)
-    note = next(line for line in section.splitlines() if line.startswith(f"- [{letter}] "))
+    short = next(line for line in section.splitlines() if line.startswith(f"- [{letter}] "))
+    assert "protocol ≠ card: evaluation episodes per task 10 (card: 5)" in short
+    assert short.endswith("**uncited**.")
+    notes = _notes(tmp_path, "mtrl-mt10")
+    note = next(line for line in notes.splitlines() if line.startswith(f"- [{letter}] "))
     assert "**≠ card:** evaluation episodes per task 10 (card: 5)." in note
     assert "**Uncited:** 88.7 is quoted from issue 17's text" in note
     assert "| 88.7 ± n/a |" in moore
@@ -92,7 +116,10 @@ def test_a_row_measured_under_another_protocol_than_the_cards_is_marked(tmp_path
     section = _section(_page(tmp_path), "mtrl-mt10")
     (row,) = _rows(section, "Some method")
     assert "*reported (Meta-World v2), tab:X* [a] **≠ card**" in row and "| 3 |" in row
-    note = next(line for line in section.splitlines() if line.startswith("- [a] "))
+    short = next(line for line in section.splitlines() if line.startswith("- [a] "))
+    assert f"protocol ≠ card: env steps 10,000,000 (card: {card.total_env_steps:,})" in short
+    note = next(line for line in _notes(tmp_path, "mtrl-mt10").splitlines()
+                if line.startswith("- [a] "))
     assert (f"**≠ card:** env steps 10,000,000 (card: {card.total_env_steps:,}); "
             "goals fixed (card: random).") in note
     assert "Not stated, so not compared with the card: evaluation episodes per task." in note

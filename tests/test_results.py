@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from taco_bench import leaderboard, submit
-from taco_bench.cards.protocols import load_protocol
+from taco_bench.cards.protocols import load_protocol, protocol_names
 from taco_bench.methods.registry import get_method
 from taco_bench.records.locked_versions import locked_versions, version_differences
 from taco_bench.records.types import ResultError, read_record, validate_record
@@ -171,7 +171,8 @@ def test_each_section_with_records_has_its_figure_and_check_holds_it(tmp_path, s
     args = ["--results", str(root), "--out", str(page)]
     assert leaderboard.main(args) == 0
     figure = tmp_path / "leaderboard" / "mtrl-mt10.png"
-    assert sorted((tmp_path / "leaderboard").iterdir()) == [figure]  # no records, no figure
+    assert sorted((tmp_path / "leaderboard").glob("*.png")) == [figure]  # no records, no figure
+    assert len(list((tmp_path / "leaderboard").glob("*.md"))) == len(protocol_names())
     _, figures = leaderboard.build(root)
     digest = stats.digest(figures["mtrl-mt10"])
     assert leaderboard.png_digest(figure) == digest
@@ -193,6 +194,14 @@ def test_each_section_with_records_has_its_figure_and_check_holds_it(tmp_path, s
     assert "transfer-12.png belongs to no protocol with records" in capsys.readouterr().err
     assert leaderboard.main(args) == 0 and not left.exists()
     assert leaderboard.main([*args, "--check"]) == 0
+    notes = tmp_path / "leaderboard" / "mtrl-mt10.md"
+    notes.write_text(notes.read_text().replace("| paco |", "| paco2 |"))  # a row edited by hand
+    assert leaderboard.main([*args, "--check"]) == 1
+    assert f"{notes} is not what the records" in capsys.readouterr().err
+    notes.unlink()
+    assert leaderboard.main([*args, "--check"]) == 1
+    assert f"{notes} is missing" in capsys.readouterr().err
+    assert leaderboard.main(args) == 0 and leaderboard.main([*args, "--check"]) == 0
 
 
 def test_the_committed_leaderboard_is_what_the_results_give():

@@ -494,8 +494,13 @@ def leaderboard_pages(protocols: list[str]) -> None:
     _write(folder / "index.md", page.replace("](leaderboard/", "]("))
     for name in protocols:
         _write(folder / f"{name}.md", (REPO / "leaderboard" / f"{name}.md").read_text())
-    for figure in (REPO / "leaderboard").glob("*.png"):
-        shutil.copyfile(figure, folder / figure.name)
+    import json
+
+    manifest = REPO / "leaderboard" / "manifest.json"  # the figures it made, not a user's
+    made = json.loads(manifest.read_text())["made"] if manifest.exists() else []
+    for name in made:
+        if name.endswith(".png"):
+            shutil.copyfile(REPO / "leaderboard" / name, folder / name)
 
 
 def on_config(config: Any) -> Any:

@@ -28,6 +28,7 @@ means and standard deviations, not per-run scores, so they have nothing to resam
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections import defaultdict
 from dataclasses import dataclass
@@ -514,9 +515,52 @@ def figure_problems(folder: Path, figures: dict[str, stats.Aggregates]) -> list[
             problems.append(f"{path} is missing")
         elif png_digest(path) != stats.digest(result):
             problems.append(f"{path} was drawn from other numbers than {name}'s records give")
-    extra = sorted(set(folder.glob("*.png")) - {folder / f"{n}.png" for n in figures})
-    problems += [f"{path} belongs to no protocol with records" for path in extra]
+    made = read_manifest(folder)  # a PNG of the user's own, not in it, is left alone
+    extra = sorted(name for name in made - {f"{n}.png" for n in figures} if name.endswith(".png"))
+    problems += [f"{folder / name} belongs to no protocol with records" for name in extra]
     return problems
+
+
+# The files the leaderboard made in its folder, so that it removes only those it made and
+# no longer makes (a figure of a protocol left without records) and leaves a user's own.
+MANIFEST = "manifest.json"
+
+
+def read_manifest(folder: Path) -> set[str]:
+    from taco_bench.store.reading import InputFileError, load_json
+
+    try:
+        data = load_json(folder / MANIFEST, "leaderboard manifest")
+    except FileNotFoundError:
+        return set()
+    except InputFileError:  # unreadable: trust none of it, remove nothing
+        return set()
+    names = data.get("made", []) if isinstance(data, dict) else []
+    # a plain name in this folder only: a manifest edited to name ../x removes nothing
+    return {n for n in names if isinstance(n, str) and n == Path(n).name and n != MANIFEST}
+
+
+def folder_problems(folder: Path, names: list[str]) -> list[str]:
+    """Why the leaderboard may not write ``names`` into ``folder``: a symlink, to the folder
+    or to one of its files, would send the write (or a removal) out of it."""
+    if folder.is_symlink():
+        return [f"{folder} is a symlink: the leaderboard writes only into a real folder "
+                "beside its page; replace the link by a folder"]
+    return [f"{folder / name} is a symlink: the leaderboard writes only regular files; "
+            "remove the link" for name in [*names, MANIFEST] if (folder / name).is_symlink()]
+
+
+def tidy_folder(folder: Path, made: list[str]) -> list[Path]:
+    """Remove what an earlier build made and this one does not (never a symlink, never a
+    file it did not make), then record what this one made."""
+    removed = []
+    for name in sorted(read_manifest(folder) - set(made)):
+        path = folder / name
+        if path.is_file() and not path.is_symlink():
+            path.unlink()
+            removed.append(path)
+    atomic_write_text(folder / MANIFEST, json.dumps({"made": sorted(made)}, indent=1) + "\n")
+    return removed
 
 
 def notes_problems(folder: Path, notes: dict[str, str]) -> list[str]:
@@ -540,12 +584,9 @@ def notes_problems(folder: Path, notes: dict[str, str]) -> list[str]:
 
 
 def write_figures(folder: Path, figures: dict[str, stats.Aggregates]) -> list[Path]:
-    """Draw every section's figure and remove those of protocols left with no records."""
+    """Draw every section's figure (tidy_folder removes those no longer made)."""
     from taco_bench.plot import draw_aggregate  # matplotlib only when drawing
 
-    for path in folder.glob("*.png"):
-        if path.stem not in figures:
-            path.unlink()
     if figures:
         folder.mkdir(parents=True, exist_ok=True)
     return [draw_aggregate(name, result, folder / f"{name}.png")
@@ -693,6 +734,9 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         problems = [*uncarded, *figure_problems(folder, figures),
                     *notes_problems(folder, pages.notes)]
+        made = {*(f"{name}.md" for name in pages.notes), *(f"{name}.png" for name in figures)}
+        if read_manifest(folder) != made:
+            problems.append(f"{folder / MANIFEST} does not list what the build makes")
         if current != page:
             problems.insert(0, f"{out} is not what {args.results} gives")
         for line in problems:
@@ -703,6 +747,12 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         print(f"{out} and its {len(figures)} figure(s) match {args.results}")
         return 0
+    made = [*(f"{name}.md" for name in pages.notes), *(f"{name}.png" for name in figures)]
+    refused = folder_problems(folder, made)
+    if refused:
+        for line in refused:
+            print(f"error: {line}", file=sys.stderr)
+        return 2
     try:
         atomic_write_text(out, page)
         if pages.notes:
@@ -719,7 +769,13 @@ def main(argv: list[str] | None = None) -> int:
               + f"; {out} was written: rerun the same command to draw the figures",
               file=sys.stderr)
         return 1
-    print(f"wrote {out}" + (f" and {', '.join(map(str, drawn))}" if drawn else ""))
+    try:
+        removed = tidy_folder(folder, made)
+    except OSError as err:
+        print(os_error_line(err, Path(err.filename or folder)), file=sys.stderr)
+        return 1
+    print(f"wrote {out}" + (f" and {', '.join(map(str, drawn))}" if drawn else "")
+          + (f"; removed {', '.join(map(str, removed))}, which it had made" if removed else ""))
     return 0
 
 

@@ -118,6 +118,37 @@ def test_leaderboard_rows_are_deterministic(tmp_path, smoke_records):
     assert "no full-budget results yet" in page  # the other protocols
 
 
+def test_the_leaderboard_removes_only_what_it_made_and_follows_no_symlink(tmp_path,
+                                                                          smoke_records, capsys):
+    root = results_tree(tmp_path / "results", smoke_records)
+    args = ["--results", str(root), "--out", str(tmp_path / "leaderboard.md")]
+    folder = tmp_path / "leaderboard"
+    folder.mkdir()
+    mine = folder / "my-plot.png"  # a user's own files beside the board's
+    mine.write_bytes(b"not the board's")
+    (folder / "notes.txt").write_text("mine")
+    assert leaderboard.main(args) == 0 and leaderboard.main([*args, "--check"]) == 0
+    assert mine.read_bytes() == b"not the board's" and (folder / "notes.txt").exists()
+    # a manifest edited to name a file outside the folder removes nothing
+    outside = tmp_path / "outside.png"
+    outside.write_bytes(b"x")
+    (folder / leaderboard.MANIFEST).write_text(json.dumps({"made": ["../outside.png"]}))
+    assert leaderboard.main(args) == 0 and outside.exists()
+    # a link in place of a file it writes, or of its folder, is refused: nothing written
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    (folder / "mtrl-mt10.png").unlink()
+    (folder / "mtrl-mt10.png").symlink_to(target / "x.png")
+    before = (tmp_path / "leaderboard.md").read_text()
+    assert leaderboard.main(args) == 2
+    assert "is a symlink" in capsys.readouterr().err and not (target / "x.png").exists()
+    (folder / "mtrl-mt10.png").unlink()
+    folder.rename(tmp_path / "moved")
+    folder.symlink_to(target)
+    assert leaderboard.main(args) == 2 and list(target.iterdir()) == []
+    assert (tmp_path / "leaderboard.md").read_text() == before
+
+
 def test_a_row_made_off_the_lock_says_which_versions_differ(tmp_path, smoke_records):
     root = results_tree(tmp_path / "results", smoke_records)
     (path,) = (root / "mtrl-mt10" / "paco").glob("seed-1.json")
@@ -189,7 +220,10 @@ def test_each_section_with_records_has_its_figure_and_check_holds_it(tmp_path, s
     assert "was drawn from other numbers" in capsys.readouterr().err
     assert leaderboard.main(args) == 0
     left = tmp_path / "leaderboard" / "transfer-12.png"
-    left.write_bytes(figure.read_bytes())  # as if transfer-12's records had been removed
+    left.write_bytes(figure.read_bytes())  # as if transfer-12's records had been removed:
+    manifest = tmp_path / "leaderboard" / leaderboard.MANIFEST  # a figure the build made
+    made = json.loads(manifest.read_text())
+    manifest.write_text(json.dumps({"made": [*made["made"], left.name]}))
     assert leaderboard.main([*args, "--check"]) == 1
     assert "transfer-12.png belongs to no protocol with records" in capsys.readouterr().err
     assert leaderboard.main(args) == 0 and not left.exists()

@@ -426,7 +426,10 @@ class SACAgent(Method):
         trained losses among ``parts``, weighted per chunk and averaged over the chunks.
         Pure in its inputs and the agent's tensors, so the stacked update can vmap it over
         seeds."""
-        losses = self.losses(batch, noise, parts)
+        # the joint update asks in losses(batch, noise), the hook's form before parts
+        # existed, so that a method overriding it with two arguments still runs
+        joint = tuple(parts) == (*CRITIC_PHASE, *ACTOR_PHASE)
+        losses = self.losses(batch, noise) if joint else self.losses(batch, noise, parts)
         weights = self.chunk_weights(batch, losses)
         total = sum((losses[name] for name in self.trained_losses() if name in losses),
                     torch.zeros_like(weights))

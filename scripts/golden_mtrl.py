@@ -1,7 +1,8 @@
 """Golden updates from facebookresearch/mtrl's SAC ``Agent.update``, as test data.
 
-For each method named (``mhsac``, ``mtsac``), our code builds the agent's initial weights, a
-task-grouped MT10 batch and every update's noise draws from seeds
+For each method named (``mhsac``, ``mtsac``, ``care``, ``sac``), our code builds the
+agent's initial weights, a task-grouped MT10 batch (for SAC-scratch: of MT10's first
+task alone, as it learns one task) and every update's noise draws from seeds
 (``taco_bench/methods/golden.py``); this script loads those weights into mtrl's own
 ``Agent`` (mtrl/agent/sac.py), feeds it the batch through a stub replay buffer and the
 noise through ``torch.randn_like``, runs its ``update`` 10 times, and writes what it
@@ -45,10 +46,16 @@ How mtrl is driven (the shims below are all the script adds; ``SHIMS`` holds the
   its forward passes, masks, log-std and log-prob, losses, optimisers, order, Polyak;
 * the one-hot task id (mtsac): our MT-SAC reads the observation with the task's one-hot
   appended (its card's [[differences]]: Meta-World's MT-SAC); mtrl's MT-SAC run gives
-  its networks no task id, so its plain ``Actor`` and ``Critic`` (num_layers = 2, as
-  above) are fed the one-hot as part of the observation (an identity encoder of width
-  39 + 10). Its critic then reads [obs, one-hot, action] where ours reads [obs,
-  action, one-hot]: the first critic layer's rows are moved to match (the same sums).
+  its networks no task id, so its plain ``Actor`` and ``Critic`` (num_layers = 3,
+  mtrl's own: 4 Linear layers) are fed the one-hot as part of the observation (an
+  identity encoder of width 39 + 10). Its critic then reads [obs, one-hot, action] where
+  ours reads [obs, action, one-hot]: the first critic layer's rows are moved to match
+  (the same sums);
+* CARE's embeddings: our task-description embeddings (the care card's [[differences]])
+  written as the JSON file mtrl's TaskEncoder reads (task_encoder.py:38-50), in a
+  temporary folder; nothing else of CARE is changed (the moe encoder in attention mode,
+  4 experts, the task encoder, its own optimiser and losses_to_train, baseline.rst).
+  SAC-scratch is mtrl's MT-SAC run as documented, on one task: no shim beyond the first.
 """
 
 from __future__ import annotations
@@ -66,7 +73,7 @@ MTRL_COMMIT = "e282c3f5a205970b4ad7d1c1ebae7aa9b4d56218"
 WEIGHT_SEED, BATCH_SEED, NOISE_SEED = 0, 1, 2
 UPDATES = 10
 RECORDED = (1, 10)  # the updates after which every parameter is summarised
-METHODS = ("mhsac", "mtsac", "care")
+METHODS = ("mhsac", "mtsac", "care", "sac")
 REPO = Path(__file__).resolve().parents[1]
 REGENERATE = ("python scripts/golden_mtrl.py --mtrl /work/scratch/mtrl "
               "--mtrl-python /work/scratch/mtrl-venv/bin/python --out tests/data/golden")
@@ -96,7 +103,8 @@ hydra changes; mtrl calls only hydra.utils.instantiate."""
 
 
 # -- our side: inputs from our code, the fixture from mtrl's numbers ----------------------
-def mlp_names(agent: Any, multi_head: bool) -> dict[str, tuple[str, str]]:
+def mlp_names(agent: Any, multi_head: bool, one_hot: bool = False
+              ) -> dict[str, tuple[str, str]]:
     """Our tensor name -> (mtrl's name, how the layout maps) for a TaskMLP agent (mhsac,
     mtsac): our Shared/OneHotInput layers to mtrl's nn.Linear layers (``[out, in]``:
     transposed), our MultiHead output layer to its moe Linear heads (``[T, in, out]``,
@@ -118,7 +126,7 @@ def mlp_names(agent: Any, multi_head: bool) -> dict[str, tuple[str, str]]:
             at = f"{theirs}.0.{2 * index}" if multi_head else f"{theirs}.{2 * index}"
             # our one-hot critics read [obs, action, one-hot]; mtrl's critic, fed the
             # one-hot as part of its observation, [obs, one-hot, action] (critic.py:431)
-            one_hot_critic = not multi_head and index == 0 and ours != "actor"
+            one_hot_critic = one_hot and index == 0 and ours != "actor"
             names[weight] = (f"{at}.weight", "transpose_critic_input" if one_hot_critic
                              else "transpose")
             names[bias] = (f"{at}.bias", "same")
@@ -167,9 +175,10 @@ def care_names(agent: Any) -> dict[str, tuple[str, str]]:
 
 
 NAME_MAPS = {"mhsac": lambda agent: mlp_names(agent, multi_head=True),
-             "mtsac": lambda agent: mlp_names(agent, multi_head=False),
+             "mtsac": lambda agent: mlp_names(agent, multi_head=False, one_hot=True),
+             "sac": lambda agent: mlp_names(agent, multi_head=False),
              "care": care_names}
-ONE_HOT_INPUT = {"mhsac": False, "mtsac": True, "care": False}  # one-hot in mtrl's obs
+ONE_HOT_INPUT = {"mhsac": False, "mtsac": True, "care": False, "sac": False}  # in mtrl's obs
 TIED = {"care": {  # mtrl names our named_parameters leave out: each is this one's tensor
     "actor.encoder.moe._model.{}": "critic.encoder.moe._model.{}"}}
 
@@ -233,7 +242,6 @@ def build_inputs(method: str) -> tuple[Any, Any, Any, dict[str, Any]]:
         },
         "noise": [flat(draw) for draw in noise.flatten(0, 1)],  # in the order drawn
         "updates": UPDATES,
-        "method_kind": {"mhsac": "multi_head", "mtsac": "plain", "care": "care"}[method],
         "multi_head": method == "mhsac",
         "metadata": ({"tasks": list(spec.task_names), "embeddings": agent.metadata.tolist()}
                      if method == "care" else None),
@@ -561,8 +569,10 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
         if next(draws, None) is not None:
             raise SystemExit("mtrl's update drew fewer noise tensors than the fixture holds")
         del hydra
+        # the config as the fixture keeps it: without this run's temporary folder
+        stored = json.loads(json.dumps(config, default=str).replace(shims, "<temporary>"))
     torch.save({"updates": updates, "states": states, "init": init,
-                "agent_config": config}, result_path)
+                "agent_config": stored}, result_path)
 
 
 def recording_step(optimizer: Any, part: str, norms: dict[str, float]) -> Any:

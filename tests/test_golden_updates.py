@@ -36,11 +36,13 @@ from pathlib import Path
 import pytest
 import torch
 
+from taco_bench.cards.schema import CardError
 from taco_bench.methods import golden
 from taco_bench.methods.sac import SACAgent
+from taco_bench.nn.layers import xavier_zero_bias_
 
 FIXTURES = Path(__file__).parent / "data" / "golden"
-MTRL_METHODS = ("mhsac", "mtsac", "care")
+MTRL_METHODS = ("mhsac", "mtsac", "care", "sac")
 LOSS_RTOL = {1: 1e-5, 10: 1e-4}
 PARAM_TOL = {1: (1e-5, 1e-6), 10: (1e-4, 1e-5)}  # (rtol, atol) by update
 
@@ -115,8 +117,11 @@ def test_parameters_and_temperatures_match_the_official_update(replayed, step):
     assert set(mine["params"]) == set(theirs["params"])
     for name, summary in theirs["params"].items():
         got = mine["params"][name]
-        for key in ("sum", "norm"):
-            assert got[key] == pytest.approx(summary[key], rel=rtol, abs=atol), (name, key)
+        # a sum's rounding scales with the tensor's norm (each element's error adds up
+        # as a random walk), not with the sum, which cancels to near 0 in a weight
+        assert got["sum"] == pytest.approx(summary["sum"], rel=rtol,
+                                           abs=atol + rtol * summary["norm"]), (name, "sum")
+        assert got["norm"] == pytest.approx(summary["norm"], rel=rtol, abs=atol), (name, "norm")
         assert set(got["slice"]) == set(summary["slice"]), name
         for place, value in summary["slice"].items():
             assert got["slice"][place] == pytest.approx(value, rel=rtol, abs=atol), (
@@ -171,3 +176,23 @@ def test_the_clamped_tanh_correction_is_mtrls_where_actions_saturate():
     torch.testing.assert_close(logp, theirs, rtol=1e-5, atol=1e-5)
     _, exact = SACAgent.squashed_sample(mean, log_std, noise, "exact")
     assert (exact - logp).abs().max() > 10.0  # the floor: up to 13.8 a dimension apart
+
+
+@pytest.mark.parametrize("method", ["paco", "pcgrad", "soft-module"])
+def test_critic_first_is_refused_where_a_method_needs_one_pass(method):
+    """PaCo's maskout, PCGrad's projection and Soft-Module's reweighting see every loss
+    of one pass: a critic-first card for them is refused by name, not trained."""
+    with pytest.raises(CardError, match="'critic_first' is not defined for a method"):
+        golden.golden_agent(method, 0, update_order="critic_first", batch_size=20,
+                            hidden_sizes=[8, 8])
+
+
+def test_xavier_refuses_a_layer_it_does_not_know():
+    """A card asking for mtrl's initialisation gets it on every layer or is refused."""
+    class Odd(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.scale = torch.nn.Parameter(torch.ones(3))
+
+    with pytest.raises(ValueError, match="does not know the layer Odd"):
+        xavier_zero_bias_(torch.nn.Sequential(torch.nn.Linear(2, 3), Odd()))

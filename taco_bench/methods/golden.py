@@ -29,12 +29,22 @@ TERMINATED_SHARE = 0.05  # a few ended episodes, so that the bootstrap's cut is 
 SLICE_FRACTIONS = (0.0, 1 / 7, 1 / 3, 1 / 2, 2 / 3, 1.0)  # where each tensor is sampled
 
 
+# SAC-scratch learns one task at a time (the transfer protocols' baseline): MT10's first
+ONE_TASK_METHODS = frozenset({"sac"})
+
+
 def mt10_tasks() -> tuple[str, ...]:
     return tuple(load_task_set("mt10").tasks)
 
 
+def golden_tasks(method: str) -> tuple[str, ...]:
+    """The tasks a method's golden update is for: MT10, or its first task alone."""
+    tasks = mt10_tasks()
+    return tasks[:1] if method in ONE_TASK_METHODS else tasks
+
+
 def golden_agent(method: str, seed: int, **changes: Any):
-    """The method's agent for MT10 as its card builds it (``changes``: card values set
+    """The method's agent for its golden tasks as its card builds it (``changes``: values set
     otherwise, for a test that shows the fixture tells them apart)."""
     # runner.agents is the one place an agent is built; imported here, not above, so that
     # methods/ imports nothing of the runner at import time
@@ -43,7 +53,7 @@ def golden_agent(method: str, seed: int, **changes: Any):
     card = get_method(method).card()
     if changes:
         card = card.with_config(changes, "golden")
-    return build_agent(card, task_spec(mt10_tasks()), CPU, seed)
+    return build_agent(card, task_spec(golden_tasks(method)), CPU, seed)
 
 
 def golden_batch(agent: Any, seed: int) -> Batch:

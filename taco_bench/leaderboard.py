@@ -694,6 +694,20 @@ def main(argv: list[str] | None = None) -> int:
               "results/ at the repository's root, or where submit --results put them)",
               file=sys.stderr)
         return 2
+    from taco_bench.store.atomic import folder_lock
+    from taco_bench.store.transaction import pending, recover
+
+    journal = pending(Path(args.results))
+    if journal is not None and (args.check or args.verify is not None):
+        print(f"error: {journal}: a submit into {args.results} was killed after it committed "
+              "and before all its files were in place: build the page (python -m "
+              "taco_bench.leaderboard), or run any submit, to complete it first",
+              file=sys.stderr)
+        return 2
+    if journal is not None:  # complete it, as the submit would have: then the page
+        with folder_lock(Path(args.results)):
+            for line in recover(Path(args.results), []):
+                print(line, file=sys.stderr)
     out = Path(args.out)
     folder = out.parent / FIGURES
     if args.verify is None:

@@ -41,8 +41,9 @@ from taco_bench.runner.evidence import (
     run_folder_policies,
     stage_reevaluation_problems,
 )
-from taco_bench.store.atomic import atomic_write_bytes, folder_lock
+from taco_bench.store.atomic import folder_lock
 from taco_bench.store.run_files import RESULT_FILE, folder_name
+from taco_bench.store.transaction import commit_files, recover
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -263,8 +264,7 @@ def _write(groups: Groups, results: Path, policies: Path, replace: bool, refuse:
                     problems.append(str(err))
     if problems or refuse:
         return problems
-    for target, data in writes:
-        atomic_write_bytes(target, data)
+    commit_files(results, writes)  # every record and policy of the submission, or none
     for (protocol, method), seeds in sorted(groups.items()) if verified else ():
         add_stamps(results / protocol / folder_name(method),
                    [record for _, record in seeds.values()], SUBMIT)
@@ -370,15 +370,18 @@ def main(argv: list[str] | None = None) -> int:
             with folder_lock(results, on_wait=lambda: print(
                     f"{results} is in use by another submit: waiting for it to finish",
                     file=sys.stderr, flush=True)):
+                for line in recover(results, [results, policies]):  # a killed submit's
+                    print(line, file=sys.stderr)
                 problems += _write(groups, results, policies, args.replace, refuse=False,
                                    verified=args.verify)
     except OSError as err:
         print(f"error: {one_line(err)} (--results {results}, --policies {policies}: "
               "folders this user can write to)", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:  # each file is written whole (atomic), so a rerun finishes
-        print("stopped by Ctrl-C while writing: the files written are whole; run the same "
-              "command again to write the rest", file=sys.stderr)
+    except KeyboardInterrupt:  # all or nothing (store/transaction.py)
+        print("stopped by Ctrl-C while writing: the submission is in place whole or not at "
+              "all (the next submit or leaderboard build completes a committed one)",
+              file=sys.stderr)
         return EXIT_INTERRUPTED
     if problems:
         _say_refused("submission refused", problems)

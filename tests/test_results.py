@@ -331,10 +331,10 @@ def _mean_only(record):
     (lambda r: r["method"].update(hash="sha256:" + "1" * 64), "method.hash"),
     # a record made before the card's last version: the message names what changed
     (lambda r: r["method"]["card"].update(version=1),
-     "method.card.version: the run used mtsac card v1; the installed card is v2, which "
+     "method.card.version: the run used mtsac card v1; the installed card is v3, which "
      "changed v2: issue 24"),
-    (lambda r: r["method"]["card"].update(version=3),
-     "method.card.version: the run used mtsac card v3, newer than the installed v2"),
+    (lambda r: r["method"]["card"].update(version=4),
+     "method.card.version: the run used mtsac card v4, newer than the installed v3"),
     # the forgeries of issue 15, each alone
     (_success_one, "metrics.success: differs from the curve's last evaluation"),
     (_mean_only, "metrics.mean_success: is 0.95, and its per-task numbers give"),

@@ -50,6 +50,15 @@ NOT_RUN = {
     "python -m taco_bench.evaluate --method mypkg:mymethod --protocol mtrl --budget smoke":
         "a placeholder plugin; tests/test_plugins.py runs the example plugin so",
     "git add results/ leaderboard.md": "git",
+    # the JAX example: tests/test_jax_plugin.py installs it as a user would and runs it
+    "pip install ./examples/taco-bench-jax-mtsac": "an install; tests/test_jax_plugin.py "
+    "installs the JAX example so",
+    "python -m taco_bench.evaluate --method taco_bench_jax_mtsac:mtsac --protocol mtrl-mt10 "
+    "--budget smoke --out runs/": "needs the JAX example installed; tests/test_jax_plugin.py "
+    "runs it so",
+    "python -m taco_bench.evaluate --method taco_bench_jax_mtsac:mtsac --protocol "
+    "transfer-3to1 --budget smoke --out runs/": "needs the JAX example installed; "
+    "tests/test_jax_plugin.py runs it so",
 }
 
 

@@ -12,19 +12,22 @@ matmul of T heads against mtrl's masked sum over every head, PyTorch's fused Ada
 against its for-loop Adam, Polyak as lerp against tau p + (1 - tau) p', log pi's
 Gaussian term summed in another order), so float32 rounding (2^-24 ~ 6e-8 relative per
 operation) separates them, never more. After one update the losses and gradient norms
-agree within rtol 1e-5 (a few hundred roundings deep; measured for mhsac: at most
-1.5e-7); after ten, each update feeding the next, within 1e-4 (measured: 7e-6, the
-actor's gradient norm). Parameters: an element's Adam step is
-lr * m / (sqrt(v) + eps), about lr = 3e-4 in size whatever its gradient, so a
-gradient within rounding of zero can step either way, and a tensor's sum moves by a
-few lr where a few such elements do. Every summarised value (sum, norm, slices) is
-compared within rtol 1e-5 after one update and 1e-4 after ten (measured for mhsac: sums
-and norms at most 1.2e-6 and 1.2e-5 relative, the latter a 400 x 400 weight's sum off
-by 1.2e-3, four elements' steps), with atol 1e-6 / 1e-5 (a three-hundredth and a
-thirtieth of a step) for values near zero (the zero-started biases). A real difference
-between the two updates is far above these: the same fixture replayed in our joint
-order (the actor on the pre-step critics) misses mtrl's first actor loss by 2.2e-3
-relative (``test_the_fixture_tells_the_update_orders_apart``).
+agree within rtol 1e-5 (a few hundred roundings deep; measured over mhsac, mtsac, care
+and sac: at most 6.3e-7, sac's temperature gradient); after ten, each update feeding
+the next, within 1e-4 (measured: at most 7.1e-6, mhsac's actor gradient norm).
+Parameters: an element's Adam step is lr * m / (sqrt(v) + eps), about lr = 3e-4 in size
+whatever its gradient, so a gradient within rounding of zero can step either way, and
+a tensor's sum moves by a few lr where a few such elements do. Every summarised value
+is compared within rtol 1e-5 after one update and 1e-4 after ten, with atol 1e-6 /
+1e-5 (a three-hundredth and a thirtieth of a step) for values near zero (the
+zero-started biases); a sum's atol also takes rtol times the tensor's norm, the scale
+its rounding has (a random walk over the elements) where a weight's sum cancels to
+near zero. Measured: sums within 8.1e-7 / 1.2e-5 of max(|sum|, norm) after 1 / 10
+updates (the latter a 400 x 400 weight of mhsac's actor, off by 1.2e-3: four elements'
+steps), slices within 3e-8 / 9.4e-7. A real difference between the two updates is far
+above these: the same fixture replayed in our joint order (the actor on the pre-step
+critics) misses mtrl's first actor loss by 2.2e-3 relative
+(``test_the_fixture_tells_the_update_orders_apart``).
 """
 
 from __future__ import annotations

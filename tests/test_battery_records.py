@@ -98,6 +98,17 @@ def test_resume_refuses_a_run_json_nested_100000_deep_in_one_line(run_dir, capsy
     assert f"{run_dir / REQUEST_FILE} is corrupt ({DEEP}" in line
 
 
+@pytest.mark.parametrize(("edit", "found"), [
+    (lambda r: r.pop("protocol"), "has no 'protocol', where a run request holds a string"),
+    (lambda r: r.update(seed="0"), "its 'seed' is '0', where a run request holds an integer"),
+])
+def test_resume_refuses_a_run_json_without_what_a_request_holds(run_dir, capsys, edit, found):
+    edit_json(run_dir / REQUEST_FILE, edit)
+    assert evaluate_main(["--resume", str(run_dir)]) == EXIT_RUN
+    line = one_error_line(capsys.readouterr().err)
+    assert f"{run_dir / REQUEST_FILE} is corrupt ({found}); it was left untouched" in line
+
+
 def test_evaluate_refuses_a_finished_runs_corrupt_result_json_in_one_line(run_dir, capsys):
     """The same command again finds the run finished and reads its record: corrupt, it
     was a ResultError traceback."""

@@ -81,7 +81,22 @@ def _saved_request(run_dir: Path) -> dict[str, Any]:
     if not isinstance(saved, dict):
         raise RunDirError(f"{path} is corrupt (a JSON {type(saved).__name__}, not the "
                           "object a run request is); it was left untouched")
+    for key, (kind, words) in _SAVED_FIELDS.items():
+        value = saved.get(key)
+        if key not in saved or not isinstance(value, kind) or isinstance(value, bool):
+            found = f"has no {key!r}" if key not in saved else f"its {key!r} is {value!r}"
+            raise RunDirError(f"{path} is corrupt ({found}, where a run request holds "
+                              f"{words}); it was left untouched")
     return saved
+
+
+# What every run.json holds, and what of it a resume reads before anything else (the
+# fields added later, compile, stack, log and video, default when they are absent).
+_SAVED_FIELDS: dict[str, tuple[type | tuple[type, ...], str]] = {
+    "method": (str, "a string"), "protocol": (str, "a string"), "budget": (str, "a string"),
+    "seed": (int, "an integer"), "device": (str, "a string"),
+    "vector_mode": (str, "a string"), "overrides": (list, "a list"),
+    "source": ((str, type(None)), "a string or null")}
 
 
 # What makes two requests the same run (device and vector mode give the same numbers).

@@ -496,10 +496,10 @@ def png_digest(path: Path) -> str | None:
     a file that is no PNG: --check then calls it stale, not a crash)."""
     from PIL import Image  # matplotlib's own PNG library
 
-    from taco_bench.store.reading import POLICY_LIMIT, InputFileError, check_regular
+    from taco_bench.store.reading import FIGURE_LIMIT, InputFileError, check_regular
 
     try:
-        check_regular(path, POLICY_LIMIT, "figure")  # a FIFO named <protocol>.png would hang
+        check_regular(path, FIGURE_LIMIT, "figure")  # a FIFO named <protocol>.png would hang
         with Image.open(path) as image:
             return getattr(image, "text", {}).get(stats.DIGEST_KEY)
     except (OSError, InputFileError):  # PIL's UnidentifiedImageError, a truncated file

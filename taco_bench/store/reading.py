@@ -1,8 +1,9 @@
 """Reading a file that came from a user or a run folder, and the JSON in it, with limits.
 
-Every file taco-bench reads from outside its own package (a card, a run folder's
+Every file taco-bench reads from a user or a run folder (a card, a run folder's
 ``run.json``, ``result.json`` and ``metrics.jsonl``, a checkpoint or policy, a record
-or stamp in ``results/``) comes through here, so that no input, however made, can
+or stamp in ``results/``, the page and figures ``leaderboard --check`` compares) comes
+through here, so that no input, however made, can
 hang a command or fill its memory: it must be a regular file (``/dev/zero`` and
 FIFOs are refused before they are opened, and the open itself cannot block), it may
 hold at most a stated number of bytes (read as that many and one more, never all of a
@@ -36,7 +37,7 @@ METRICS_LIMIT = 1 * GIB
 # with its one-hot task id: 89 floats) is ~0.8 GiB; the limit leaves room for larger
 # buffers set by --set replay_capacity, and stays below the memory of a training box.
 CHECKPOINT_LIMIT = 32 * GIB
-POLICY_LIMIT = 1 * GIB  # a policy (the agent alone): a few MiB for every reference method
+FIGURE_LIMIT = 64 * MIB  # a leaderboard figure: a few hundred KiB
 PAGE_LIMIT = 64 * MIB  # the leaderboard page that --check compares
 
 # JSON: taco-bench's own files nest at most 6 deep and hold no number longer than 25

@@ -107,11 +107,9 @@ def test_the_agent_resumes_from_its_checkpoint_to_the_same_update(tmp_path, monk
 
 
 # -- the plugin, installed and run ----------------------------------------------------
-@pytest.fixture(scope="module")
-def plugin_env(tmp_path_factory) -> dict[str, str]:
-    """The environment of a process that has the example installed (built offline, as
-    tests/test_plugins.py builds the torch example)."""
-    site = tmp_path_factory.mktemp("site")
+def installed(site: Path) -> dict[str, str]:
+    """The environment of a process that has the example installed in ``site`` (built
+    offline, as tests/test_plugins.py builds the torch example)."""
     build = subprocess.run(
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps",
          "--no-build-isolation", "--target", str(site), str(EXAMPLE)],
@@ -136,63 +134,64 @@ def run_ok(env: dict[str, str], *args: str) -> None:
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-4000:]
 
 
-@pytest.fixture(scope="module")
-def runs(plugin_env, tmp_path_factory) -> Path:
-    """One --out folder with the plugin's mtrl-mt10 and transfer-3to1 smoke runs."""
-    out = tmp_path_factory.mktemp("runs")
-    run_ok(plugin_env, *smoke_args("mtrl-mt10", out))
-    run_ok(plugin_env, *smoke_args("transfer-3to1", out))
-    return out
-
-
 def comparable(run_dir: Path) -> list[dict]:
     """A run's metrics lines, less what the clock (or the git checkout) decides."""
-    lines = []
-    for line in read_metrics(run_dir / "metrics.jsonl"):
-        line = {k: v for k, v in line.items() if k not in CLOCK_FIELDS | {"git"}}
-        lines.append(line)
-    return lines
+    return [{k: v for k, v in line.items() if k not in CLOCK_FIELDS | {"git"}}
+            for line in read_metrics(run_dir / "metrics.jsonl")]
 
 
-@pytest.mark.slow
-def test_the_plugin_runs_mtrl_and_transfer_and_submit_accepts_its_records(
-        runs, plugin_env, monkeypatch, capsys):
-    listing = subprocess.run(evaluate("--list"), capture_output=True, text=True,
-                             env=plugin_env, timeout=120)
-    assert METHOD in listing.stdout and "[plugin: taco-bench-jax-mtsac]" in listing.stdout
-    mtrl = json.loads((runs / "mtrl-mt10" / FOLDER / "smoke" / "seed-0" / "result.json"
-                       ).read_text())
-    transfer = json.loads((runs / "transfer-3to1" / FOLDER / "smoke" / "seed-0" /
-                           "result.json").read_text())
-    assert mtrl["method"]["distribution"] == "taco-bench-jax-mtsac"
-    assert transfer["transfer_mode"] == "finetune"
-    assert all(target["source_run"]["method"] == METHOD for target in transfer["targets"])
-    monkeypatch.syspath_prepend(plugin_env["PYTHONPATH"].split(os.pathsep)[0])
-    assert submit.main([str(runs), "--dry-run"]) == 0, capsys.readouterr().err
-    said = capsys.readouterr().out
-    assert "mtrl-mt10" in said and "transfer-3to1" in said
-
-
-@pytest.mark.slow
-def test_a_killed_run_resumes_to_the_uninterrupted_runs_metrics(runs, plugin_env, tmp_path):
-    victim = subprocess.Popen(evaluate(*smoke_args("mtrl-mt10", tmp_path)),
-                              env=plugin_env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)
-    run_dir = tmp_path / "mtrl-mt10" / FOLDER / "smoke" / "seed-0"
-    checkpoint = run_dir / "checkpoint.pt"
+def killed_after_its_first_checkpoint(env: dict[str, str], out: Path) -> Path:
+    """The run folder of an mtrl-mt10 smoke run SIGKILLed once its first checkpoint is
+    written (half-way: the smoke stage checkpoints at 200 of its 400 env steps)."""
+    victim = subprocess.Popen(evaluate(*smoke_args("mtrl-mt10", out)), env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    run_dir = out / "mtrl-mt10" / FOLDER / "smoke" / "seed-0"
     deadline = time.time() + 900
-    while time.time() < deadline and victim.poll() is None:  # killed after its first one
-        if checkpoint.exists():
+    while time.time() < deadline and victim.poll() is None:
+        if (run_dir / "checkpoint.pt").exists():
             break
         time.sleep(0.05)
     assert victim.poll() is None, "the run ended before it could be killed mid-run"
     os.killpg(victim.pid, signal.SIGKILL)
     victim.wait()
-    state = load_checkpoint(checkpoint)
-    assert not state["finished"] and state["vstep"] > 0
-    run_ok(plugin_env, "--resume", str(run_dir))
+    return run_dir
+
+
+# One test, not three: the runs are shared, and pytest-xdist would make a module
+# fixture's runs once per worker.
+@pytest.mark.slow
+def test_the_installed_plugin_runs_both_protocols_resumes_a_kill_and_is_submitted(
+        tmp_path, monkeypatch, capsys):
+    env = installed(tmp_path / "site")
+    listing = subprocess.run(evaluate("--list"), capture_output=True, text=True, env=env,
+                             timeout=120)
+    assert METHOD in listing.stdout and "[plugin: taco-bench-jax-mtsac]" in listing.stdout
+
+    runs = tmp_path / "runs"
+    run_ok(env, *smoke_args("mtrl-mt10", runs))
+    run_ok(env, *smoke_args("transfer-3to1", runs))
     reference = runs / "mtrl-mt10" / FOLDER / "smoke" / "seed-0"
+    mtrl = json.loads((reference / "result.json").read_text())
+    transfer = json.loads((runs / "transfer-3to1" / FOLDER / "smoke" / "seed-0" /
+                           "result.json").read_text())
+    assert mtrl["method"]["distribution"] == "taco-bench-jax-mtsac"
+    assert transfer["transfer_mode"] == "finetune"
+    assert all(target["source_run"]["method"] == METHOD for target in transfer["targets"])
+
+    # killed after its first checkpoint, resumed: the uninterrupted run's numbers
+    run_dir = killed_after_its_first_checkpoint(env, tmp_path / "killed")
+    state = load_checkpoint(run_dir / "checkpoint.pt")
+    assert not state["finished"] and state["vstep"] > 0
+    run_ok(env, "--resume", str(run_dir))
     assert comparable(run_dir) == comparable(reference)
     for name in ("curve", "metrics"):
-        assert (json.loads((run_dir / "result.json").read_text())[name]
-                == json.loads((reference / "result.json").read_text())[name])
+        assert (json.loads((run_dir / "result.json").read_text())[name] == mtrl[name])
+
+    # submit's rehearsal accepts both records (it loads the plugin: its card is checked)
+    monkeypatch.syspath_prepend(str(tmp_path / "site"))
+    capsys.readouterr()
+    assert submit.main([str(runs), "--dry-run"]) == 0, capsys.readouterr().err
+    said = capsys.readouterr().out
+    assert f"mtrl-mt10/{METHOD}: seed(s) 0 (smoke budget)" in said
+    assert f"transfer-3to1/{METHOD}: seed(s) 0 (smoke budget)" in said

@@ -279,6 +279,8 @@ def fixture(method: str, spec: Any, names: dict[str, tuple[str, str]],
         "commit": MTRL_COMMIT,
         "regenerate": REGENERATE,
         "shims": {**SHIMS, "hydra (import shim)": HYDRA_SHIM},
+        # the rest of what the script does to drive mtrl (heads, one-hot, embeddings)
+        "driven": __doc__[__doc__.index("How mtrl is driven"):].strip(),
         "agent_config": result["agent_config"],
         "inputs": {"method": method, "weight_seed": WEIGHT_SEED, "batch_seed": BATCH_SEED,
                    "noise_seed": NOISE_SEED, "updates": UPDATES, "digests": digests},

@@ -446,7 +446,7 @@ class Pages:
 
 def build_pages(results_dir: Path) -> Pages:
     results = load_results(results_dir)
-    out = ["# taco-bench leaderboard", "", INTRO, ""]
+    out = ["# taco-bench leaderboard", "", INTRO, "", *CHECKED_LEGEND, ""]
     notes_pages, figures = {}, {}
     for name in protocol_names():
         card = load_protocol(name)

@@ -100,7 +100,9 @@ def mark(root: Path) -> str:
     page = leaderboard.render(root / "results")
     section = page.split("\n## mtrl-mt10\n", 1)[1]
     row = next(line for line in section.splitlines() if line.startswith("| mtsac |"))
-    return row.split(" | ")[2]
+    # what was checked; a "≠ lock" mark says which torch this test's environment has
+    # (tests/test_results.py tests that mark), which is not what these tests are about
+    return row.split(" | ")[2].split(" **≠ lock:**")[0]
 
 
 def rewrite(folder: Path, curve: list[dict]) -> None:

@@ -33,6 +33,21 @@ METAWORLD_NUM_GOALS = 50
 LOG_INTERVAL = 15_000
 
 
+SNAPSHOTS = 5  # evaluation points per stage whose policy is kept: k/5 of it, k = 1..5
+
+
+def snapshot_steps(total_env_steps: int, eval_interval: int, end: int) -> list[int]:
+    """The evaluation points of a stage whose policies it keeps besides the final one:
+    k/SNAPSHOTS of its ``total_env_steps`` for k = 1..SNAPSHOTS-1, each rounded down to
+    the evaluation schedule (multiples of ``eval_interval``), after 0 and before ``end``
+    (where the stage's curve ends: the final policy, policy.pt, is that point's). A fact
+    of the stage, so the loop that keeps them and the records that hash them both read
+    it here."""
+    points = {total_env_steps * k // SNAPSHOTS // eval_interval * eval_interval
+              for k in range(1, SNAPSHOTS)}
+    return sorted(step for step in points if 0 < step < end)
+
+
 @dataclass(frozen=True, kw_only=True)
 class Stage:
     """One training stage: an MTRL run, or the training on one transfer target."""

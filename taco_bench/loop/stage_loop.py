@@ -32,7 +32,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from taco_bench.cards.protocols import Stage, reaches
+from taco_bench.cards.protocols import Stage, reaches, snapshot_steps
 from taco_bench.cards.seeding import RunSeeds
 from taco_bench.envs import episodes
 from taco_bench.envs.cores import stack_cores
@@ -48,7 +48,6 @@ from taco_bench.loop.progress import Progress, SeedProgress
 from taco_bench.loop.replay import ReplayBuffer
 from taco_bench.loop.window import TrainWindow
 from taco_bench.methods.base import Batch, Method
-from taco_bench.records.evidence_files import snapshot_steps
 from taco_bench.store.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from taco_bench.store.run_files import BEST, CHECKPOINT, METRICS, POLICY, RunDirError, snapshot_file
 

@@ -15,6 +15,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from taco_bench.cards.protocols import snapshot_steps
 from taco_bench.records.types import STAGE_FILES, Curve, RecordLike, as_record
 from taco_bench.store.reading import CHECKPOINT_LIMIT, sha256_limited
 from taco_bench.store.run_files import (
@@ -24,22 +25,10 @@ from taco_bench.store.run_files import (
     stage_folder,
 )
 
-SNAPSHOTS = 5  # evaluation points per stage whose policy is kept: k/5 of it, k = 1..5
-
 
 def stage_curves(record: RecordLike) -> dict[str, Curve]:
     """Each stage's curve, by its name: 'final' (MTRL) or a transfer target's task."""
     return as_record(record).stage_curves()
-
-
-def snapshot_steps(total_env_steps: int, eval_interval: int, end: int) -> list[int]:
-    """The evaluation points of a stage whose policies it keeps besides the final one:
-    k/SNAPSHOTS of its ``total_env_steps`` for k = 1..SNAPSHOTS-1, each rounded down to
-    the evaluation schedule (multiples of ``eval_interval``), after 0 and before ``end``
-    (where the stage's curve ends: the final policy, policy.pt, is that point's)."""
-    points = {total_env_steps * k // SNAPSHOTS // eval_interval * eval_interval
-              for k in range(1, SNAPSHOTS)}
-    return sorted(step for step in points if 0 < step < end)
 
 
 def record_snapshot_steps(record: RecordLike) -> dict[str, list[int]]:

@@ -14,7 +14,7 @@ Three levels, each a list of problems ``(field, reason)`` (empty: none):
   success. On the CPU evaluation is deterministic, so this is exact for runs made on
   the CPU; a run made on a GPU may differ by an episode where float arithmetic tips a
   success, and the message says so. Each stage's snapshots (the policies of 4 evenly
-  spaced evaluation points before its end, results.snapshot_steps) are evaluated
+  spaced evaluation points before its end, cards.protocols.snapshot_steps) are evaluated
   again too, and must have had the curve's success there within sampling error
   (:func:`fisher_p`), so that a curve has to come from policies that had it.
 

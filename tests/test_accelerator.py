@@ -116,8 +116,13 @@ def test_the_compiled_update_gives_the_eager_losses_and_parameters(method, trans
                                                                   explore_steps):
     card, spec, source = small_card(method), task_spec(MT3), None
     if transfer is None:
+        # the exact tanh correction: mtrl's clamped one (mtsac's card) is ill-conditioned
+        # where an action saturates, one rounding of tanh moving log pi by up to 0.11, and
+        # inductor's tanh rounds otherwise (measured: 2.8e-3 on the third update's actor
+        # loss); this test is of the compiled critic-first step, not of that formula
         card = get_method(method).card().with_config(
-            {"batch_size": 40, "hidden_sizes": [32, 32], "replay_capacity": 200}, "test")
+            {"batch_size": 40, "hidden_sizes": [32, 32], "replay_capacity": 200,
+             "tanh_log_prob": "exact"}, "test")
         spec = task_spec(MT10)
     else:
         trained = build_agent(card, spec, torch.device("cpu"), 0)

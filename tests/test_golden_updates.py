@@ -164,8 +164,8 @@ def test_the_fixture_tells_the_update_orders_apart():
 
 def test_the_clamped_tanh_correction_is_mtrls_where_actions_saturate():
     """No action saturates at the fixture's initial weights (there the exact and clamped
-    forms agree to 1e-7, measured), so the fixture cannot tell them apart; where they
-    differ, ours is mtrl's formula, written out here from mtrl/agent/components/
+    forms agree to 1e-7, measured), so the first update cannot tell them apart; where
+    they differ, ours is mtrl's formula, written out here from mtrl/agent/components/
     actor.py:42-43,62-66 (Gaussian log-density, then less log(relu(1 - a^2) + 1e-6))."""
     gen = torch.Generator().manual_seed(0)
     mean = 8.0 * torch.randn((3, 5, 4), generator=gen)  # most |a| within 1e-6 of 1

@@ -48,7 +48,7 @@ LOG_STD_TRANSFORMS = ("tanh", "clamp")
 TEMPERATURE_LOSSES = ("log_alpha", "alpha")
 UPDATE_ORDERS = ("joint", "critic_first")
 TANH_LOG_PROBS = ("exact", "clamped")
-CLAMPED_TANH_EPS = 1e-6  # pytorch_sac's and mtrl's floor under 1 - tanh(u)^2
+CLAMPED_TANH_EPS = 1e-6  # pytorch_sac's and mtrl's floor under 1 - tanh(u)^2 (actor.py:66)
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -320,6 +320,12 @@ class SACAgent(Method):
         gaussian = (-0.5 * noise.pow(2) - log_std - LOG_SQRT_2PI).sum(-1)
         action = torch.tanh(pre_tanh)
         if tanh_log_prob == "clamped":
+            # mtrl's own float32 expression, so that its update is reproduced to the
+            # rounding (tests/test_golden_updates.py). Ill-conditioned where |a| nears 1:
+            # one rounding of a moves it by up to log(1 + 1.2e-7 / 1e-6) = 0.11 a
+            # dimension, so kernels that round tanh otherwise (a compiled update's) give
+            # other log pi there, as mtrl's own would. The same formula from u (no
+            # cancellation) missed mtrl's 10th mtsac update by 2e-4 (measured).
             correction = torch.log(F.relu(1.0 - action.pow(2)) + CLAMPED_TANH_EPS).sum(-1)
         else:
             correction = (2.0 * (LOG_2 - pre_tanh - F.softplus(-2.0 * pre_tanh))).sum(-1)

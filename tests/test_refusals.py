@@ -99,8 +99,8 @@ def test_a_scratch_method_that_names_no_method_is_refused_at_load(card_root, tmp
                                                                   capsys):
     path = card_root / "protocols" / "transfer-mt10.toml"
     text = path.read_text()
-    assert "scratch_method" not in text
-    path.write_text(text.replace("version = 1\n", 'version = 1\nscratch_method = "sacc"\n', 1))
+    assert 'scratch_method = "sac"' in text  # the card states it (cards/protocols.py)
+    path.write_text(text.replace('scratch_method = "sac"', 'scratch_method = "sacc"', 1))
     out = tmp_path / "runs"
     assert evaluate_main(["--method", "random", "--protocol", "transfer-mt10", "--budget",
                           "smoke", "--vector-mode", "sync", "--device", "cpu",

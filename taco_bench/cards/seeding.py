@@ -43,10 +43,3 @@ def derive_seeds(seed: int, num_envs: int) -> RunSeeds:
         replay=int(replay.generate_state(1)[0]),
         explore=int(explore.generate_state(1)[0]),
     )
-
-
-def child_seed(seed: int, index: int) -> int:
-    """The ``index``-th stream a component derives from its own ``seed`` (a method's
-    sampling beside its initialisation): a SeedSequence child, so that no two streams of
-    any two runs coincide, as ``seed + 1`` would (seed 0's second is seed 1's first)."""
-    return int(np.random.SeedSequence(seed).spawn(index + 1)[index].generate_state(1)[0])

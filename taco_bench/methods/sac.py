@@ -35,7 +35,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from taco_bench.cards.schema import CardError, param
-from taco_bench.cards.seeding import child_seed
 from taco_bench.methods.base import Batch, Method, TaskSpec
 from taco_bench.methods.clipping import clip_grad_norms
 from taco_bench.methods.compiled import compile_step
@@ -201,9 +200,7 @@ class SACAgent(Method):
             self.build_networks()
             if config.init_scheme == "xavier_uniform_zero_bias":
                 self.reinitialise_networks()
-        # its sampling (reparameterised noise, w-reset mixes, PCGrad orders): a stream of
-        # its own, derived from the method's seed as every stream of a run is
-        self.generator = torch.Generator(device=device).manual_seed(child_seed(seed, 0))
+        self.generator = torch.Generator(device=device).manual_seed(seed + 1)
         self.optimizers = self.make_optimizers()
         self.updates = 0
         self._compiled_step: Any = None  # set by compile_update

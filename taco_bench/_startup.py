@@ -52,9 +52,20 @@ def _was_running(tb: TracebackType | None) -> bool:
     return False
 
 
+def _is_interrupt(error: BaseException | None) -> bool:
+    """A Ctrl-C, or an error raised because of one: a KeyboardInterrupt that lands while a
+    class is created comes out as "RuntimeError: Error calling __set_name__", its cause."""
+    seen = 0
+    while error is not None and seen < 16:
+        if isinstance(error, KeyboardInterrupt):
+            return True
+        error, seen = error.__cause__ or error.__context__, seen + 1
+    return False
+
+
 def _report_interrupt(kind: type[BaseException], value: BaseException,
                       tb: TracebackType | None, fallback=sys.excepthook) -> None:
-    if not issubclass(kind, KeyboardInterrupt):
+    if not _is_interrupt(value):
         fallback(kind, value, tb)
         return
     if _was_running(tb):

@@ -124,3 +124,18 @@ def test_ctrl_c_at_any_moment_exits_130_without_a_traceback(tmp_path, delay):
     assert child.returncode == 130, (out, err)
     assert "Traceback" not in err, err
     assert err.strip(), "a Ctrl-C says what it stopped"
+
+
+def test_an_interrupt_that_class_creation_wrapped_is_still_an_interrupt():
+    """Seen at 0.15 s under load: Ctrl-C inside a cached_property's __set_name__ (the
+    ipaddress module's import) reached the hook as a RuntimeError caused by it."""
+    from taco_bench._startup import _is_interrupt
+
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as err:
+            raise RuntimeError("Error calling __set_name__") from err
+    except RuntimeError as wrapped:
+        assert _is_interrupt(wrapped)
+    assert not _is_interrupt(RuntimeError("a bug")) and not _is_interrupt(None)

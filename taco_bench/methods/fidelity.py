@@ -108,9 +108,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m taco_bench.methods.fidelity",
                                      description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    from taco_bench.cli import add_version_flag
+    # the version line of every tool (taco_bench.cli's), written here: the methods sit
+    # below the command-line layer and do not import it
+    from taco_bench import __version__
 
-    add_version_flag(parser)
+    parser.add_argument("--version", action="version",
+                        version=f"{parser.prog} (taco-bench {__version__})")
     parser.add_argument("--out", default=str(PAGE), help="page to write")
     parser.add_argument("--check", action="store_true",
                         help="do not write: exit 1 if the page differs from the cards")

@@ -178,9 +178,9 @@ def test_a_corrupt_run_json_or_result_json_fails_its_node_alone(tmp_path, capsys
     (broken / "run.json").write_text('{"method": "mtsac", ')  # cut short
     unreadable = run_dir(out, "mhsac")
     unreadable.mkdir(parents=True)
-    (unreadable / "run.json").write_text(json.dumps({
-        "method": "mhsac", "protocol": "mtrl-mt10", "budget": "smoke", "seed": 0,
-        "overrides": [], "source": None}))
+    (unreadable / "run.json").write_text(json.dumps({  # a whole run request: its record
+        "method": "mhsac", "protocol": "mtrl-mt10", "budget": "smoke", "seed": 0,  # is bad
+        "device": "auto", "vector_mode": "sync", "overrides": [], "source": None}))
     (unreadable / "result.json").write_text("\0" * 64)
     grid = ["--methods", "mtsac,mhsac,random", *SMOKE, "--out", str(out)]
 

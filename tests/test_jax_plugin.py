@@ -115,8 +115,11 @@ def installed(site: Path) -> dict[str, str]:
          "--no-build-isolation", "--target", str(site), str(EXAMPLE)],
         capture_output=True, text=True, timeout=300)
     assert build.returncode == 0, build.stderr
+    # XLA on one thread, as the suite runs one test a core: its default thread pool on
+    # both cores starved the Ray sweep tests beside it past their timeouts
     return {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(site), os.environ.get("PYTHONPATH", "")])}
+        [str(site), os.environ.get("PYTHONPATH", "")]),
+        "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"}
 
 
 def evaluate(*args: str) -> list[str]:

@@ -174,7 +174,8 @@ def test_a_run_that_fails_for_a_reason_of_its_own_fails_alone(tmp_path, capsys):
     taken = out / "mtrl-mt10" / "mtsac" / "smoke" / "seed-0"
     taken.mkdir(parents=True)
     (taken / "run.json").write_text(json.dumps({"method": "mtsac", "protocol": "mtrl-mt10",
-                                                "budget": "smoke", "seed": 0,
+                                                "budget": "smoke", "seed": 0, "device": "auto",
+                                                "vector_mode": "sync",
                                                 "overrides": ["num_envs=1"], "source": None}))
     assert sweep_main(["--methods", "mtsac,random", "--protocols", "mtrl", "--seeds", "0",
                        "--budget", "smoke", "--engine", "local", "--vector-mode", "sync",

@@ -6,6 +6,12 @@ import os
 import shutil
 from pathlib import Path
 
+# JAX (the JAX plugin's tests) on one thread, in this process and every one it starts: the
+# suite runs one worker a core, and XLA's default pool on every core starved the tests
+# beside it (the Ray sweeps) past their timeouts.
+os.environ.setdefault("XLA_FLAGS",
+                      "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+
 import gymnasium as gym
 import pytest
 

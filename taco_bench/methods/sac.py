@@ -13,7 +13,9 @@ The losses are computed per chunk of a task-grouped batch, weighted per chunk
 card's ``update_order`` says when each network steps: ``joint`` computes the three
 losses in one pass and sums them into one backward pass, the actor seeing the
 critics as they were before this step; ``critic_first`` (mtrl's sac.py) steps the
-critics on their loss, then the actor and temperature on the updated critics. Either
+critics on their loss, then the actor and temperature on the updated critics;
+``actor_first`` (MushroomRL's SAC, MOORE's MTSAC) steps the actor and the temperature
+first, then the critics on targets from the updated actor and temperature. Either
 way the actor loss evaluates the critics on detached parameters, so each loss
 reaches only its own network.
 
@@ -45,7 +47,7 @@ from taco_bench.nn.mlp import PLAIN, Family, TaskMLP
 LOG_2 = math.log(2.0)
 LOG_STD_TRANSFORMS = ("tanh", "clamp")
 TEMPERATURE_LOSSES = ("log_alpha", "alpha")
-UPDATE_ORDERS = ("joint", "critic_first")
+UPDATE_ORDERS = ("joint", "critic_first", "actor_first")
 TANH_LOG_PROBS = ("exact", "clamped")
 CLAMPED_TANH_EPS = 1e-6  # pytorch_sac's and mtrl's floor under 1 - tanh(u)^2 (actor.py:66)
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -101,7 +103,12 @@ class SACConfig:
         help="when each network steps: 'joint', the three losses in one pass and one backward, "
         "the actor and temperature on the critics as they were before this step, or "
         "'critic_first', the critics stepped on their loss, then the actor and temperature "
-        "on the updated critics (mtrl's sac.py, pytorch_sac)")
+        "on the updated critics (mtrl's sac.py, pytorch_sac), or 'actor_first', the actor "
+        "and temperature stepped first, then the critics on targets from the updated actor "
+        "and temperature (MushroomRL's SAC, MOORE's MTSAC)")
+    # the init_scheme values a method's config accepts: a method whose code starts its
+    # networks otherwise adds its own (and overrides SACAgent.reinitialise_networks)
+    init_schemes: ClassVar[tuple[str, ...]] = INIT_SCHEMES
     tanh_log_prob: str = param(
         "exact", unhashed_default=True,
         help="log pi's tanh correction: 'exact', 2 (log 2 - u - softplus(-2u)) of the pre-tanh "
@@ -136,7 +143,7 @@ class SACConfig:
         if self.temperature_loss not in TEMPERATURE_LOSSES:
             raise CardError(source, "temperature_loss",
                             f"must be one of {', '.join(TEMPERATURE_LOSSES)}")
-        choices = (("log_std_transform", LOG_STD_TRANSFORMS), ("init_scheme", INIT_SCHEMES),
+        choices = (("log_std_transform", LOG_STD_TRANSFORMS), ("init_scheme", self.init_schemes),
                    ("update_order", UPDATE_ORDERS), ("tanh_log_prob", TANH_LOG_PROBS))
         for name, allowed in choices:
             if getattr(self, name) not in allowed:
@@ -198,7 +205,7 @@ class SACAgent(Method):
         with torch.random.fork_rng(devices=[]):  # initialisation depends on the seed only
             torch.manual_seed(seed)
             self.build_networks()
-            if config.init_scheme == "xavier_uniform_zero_bias":
+            if config.init_scheme != "torch_default":
                 self.reinitialise_networks()
         self.generator = torch.Generator(device=device).manual_seed(seed + 1)
         self.optimizers = self.make_optimizers()
@@ -206,22 +213,25 @@ class SACAgent(Method):
         self._compiled_step: Any = None  # set by compile_update
         self._compile_mode = ""
 
-    # The hooks a critic-first update cannot keep: it computes the losses in two passes,
-    # the second after the critics' step, where these see (or make) all losses at once.
+    # The hooks a critic-first (or actor-first) update cannot keep: it computes the losses
+    # in two passes, the second after the first's step, where these see (or make) all
+    # losses at once.
     JOINT_ONLY_HOOKS: ClassVar[tuple[str, ...]] = ("objective", "loss_and_backward",
                                                    "chunk_weights")
 
     def refuse_unsupported_order(self) -> None:
         """A method whose own hooks need all losses from one pass (PaCo's maskout reads
         the actor's dQ/da to weigh the critic's loss; PCGrad projects their sum) refuses
-        ``update_order = "critic_first"`` by name rather than training something else."""
-        if self.config.update_order != "critic_first":
+        ``update_order = "critic_first"`` (or ``"actor_first"``) by name rather than training
+        something else."""
+        order = self.config.update_order
+        if order == "joint":
             return
         own = [name for name in self.JOINT_ONLY_HOOKS
                if getattr(type(self), name) is not getattr(SACAgent, name)]
         if own:
             raise CardError(f"method '{self.name}'", "update_order",
-                            f"'critic_first' is not defined for a method with its own "
+                            f"'{order}' is not defined for a method with its own "
                             f"{', '.join(own)} (they see every loss of one pass); use 'joint'")
 
     # -- construction (hooks) ---------------------------------------------------------
@@ -253,7 +263,8 @@ class SACAgent(Method):
     def reinitialise_networks(self) -> None:
         """Every trained network (not the targets) by ``init_scheme`` instead of the
         layers' defaults, then the targets copied from the critics, as mtrl copies them
-        (sac.py:133)."""
+        (sac.py:133). Hook: a method whose config adds a scheme of its own code's
+        (``init_schemes``) starts its networks by it here."""
         for name, module in self.nets.named_children():
             if name != "targets":
                 xavier_zero_bias_(module)
@@ -468,6 +479,8 @@ class SACAgent(Method):
             optimizer.zero_grad(set_to_none=True)
         if self.config.update_order == "critic_first":
             losses, weights = self.critic_first_steps(batch, noise)
+        elif self.config.update_order == "actor_first":
+            losses, weights = self.actor_first_steps(batch, noise)
         else:
             losses, weights = self.loss_and_backward(batch, noise)
             self.clip_gradients(self.actor, *self.critics)
@@ -500,9 +513,32 @@ class SACAgent(Method):
             optimizer.step()
         return {**losses, **actor_losses}, weights
 
+    def actor_first_steps(self, batch: Batch, noise: torch.Tensor
+                          ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """MushroomRL's order, as MOORE's MTSAC.fit has it (moore/algorithms/actor_critic/
+        deep_actor_critic/mtsac.py:109-122): the actor and temperature losses on the
+        step's starting networks (the actor's with alpha before its step), backward, their
+        steps; then the critic loss, its targets' next actions drawn from the updated
+        actor and weighed by the updated alpha, backward, the critics' step."""
+        critic_part, actor_part = self.phase_optimizers()
+        loss, actor_losses, _ = self.objective(batch, noise, ACTOR_PHASE)
+        if loss.requires_grad:  # not in a transfer's exploration stage (critic only)
+            loss.backward()
+        self.clip_gradients(self.actor)
+        for optimizer in actor_part:
+            optimizer.step()
+        self.bound_temperature(self.log_alpha)  # before the targets read it
+        loss, losses, weights = self.objective(batch, noise, CRITIC_PHASE)
+        if loss.requires_grad:
+            loss.backward()
+        self.clip_gradients(*self.critics)
+        for optimizer in critic_part:
+            optimizer.step()
+        return {**losses, **actor_losses}, weights
+
     def phase_optimizers(self) -> tuple[list[Any], list[Any]]:
-        """The stepped optimisers of a critic-first update's two phases: the critics'
-        (the part named "critic") first, every other after the actor's loss. CARE's task
+        """The stepped optimisers of a two-phase update: the critics' (the part named
+        "critic"), and every other, stepped after the actor's loss. CARE's task
         encoder is among the others: mtrl steps it last (sac.py:646-658, 507), so the
         actor's pass reads the encoding the critics' did."""
         first = [opt for name, opt in self.optimizers.items() if name == "critic"]

@@ -9,7 +9,8 @@ batch axis of the layers' matmuls), sums the S objectives (no parameter is share
 so each seed's gradient is its own), and steps one fused Adam per part over the
 stacked parameters (Adam is elementwise: S independent Adams). A critic-first card
 (``update_order``) does that twice, as a lone agent does: the critics' objective and
-step, then the actor's and temperature's on the updated critics. Each seed keeps its
+step, then the actor's and temperature's on the updated critics (an actor-first card:
+the other way round). Each seed keeps its
 own generator, hence its own noise, and its own after-update hook (PaCo's w-reset).
 
 The optimiser state in a seed's checkpoint is its slice of the stacked state, in the
@@ -192,6 +193,14 @@ class StackedSAC:
                                           ("nets.critics.0.", "nets.critics.1."), critic_part)
             actor_losses, _ = self._phase(fields, noise, mask, live, ACTOR_PHASE,
                                           ("nets.actor.",), actor_part)
+            losses = {**losses, **actor_losses}
+        elif agent.config.update_order == "actor_first":
+            critic_part, actor_part = agent.phase_optimizers()
+            actor_losses, _ = self._phase(fields, noise, mask, live, ACTOR_PHASE,
+                                          ("nets.actor.",), actor_part)
+            agent.bound_temperature(self.stacked["nets.log_alpha"])  # before the targets
+            losses, weights = self._phase(fields, noise, mask, live, CRITIC_PHASE,
+                                          ("nets.critics.0.", "nets.critics.1."), critic_part)
             losses = {**losses, **actor_losses}
         else:
             losses, weights = self._phase(

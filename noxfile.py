@@ -66,7 +66,10 @@ def lock_constraints(session: nox.Session) -> str:
     """uv.lock's versions as a constraints file: every session installs the packages the
     lock pins, the same on every machine (torch left out where TACO_BENCH_TORCH names
     another). The lock itself is checked against pyproject.toml by the lint session."""
-    path = Path(session.create_tmp()) / "uv-lock-constraints.txt"
+    # In the session's folder, not session.create_tmp(): that sets TMPDIR inside the
+    # virtualenv for every command after it, and Ray's workers refuse a temp dir there
+    # (the tests' Ray sweeps then hung until their timeouts).
+    path = Path(session.virtualenv.location) / "uv-lock-constraints.txt"
     skip = ["--no-emit-package", "torch"] if TORCH.build == "as named" else []
     done = subprocess.run([*uv_command(), "export", "--frozen", "--format", "requirements-txt",
                            "--no-hashes", "--no-header", "--no-annotate", "--all-extras",

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 from conftest import TINY_FULL, tiny_stage
+from ray_logs import diagnosis
 
 from taco_bench.store.atomic import folder_lock, remove_orphans
 from taco_bench.sweep.__main__ import LOCK, build_parser
@@ -158,10 +159,38 @@ def test_a_ray_sweep_without_address_starts_its_own_cluster(tmp_path):
     out = tmp_path / "runs"
     command = sweep_cli(out, "random")
     command[command.index("local")] = "ray"
-    done = subprocess.run(command, capture_output=True, text=True, timeout=180,
-                          env={**os.environ, "RAY_ADDRESS": "127.0.0.1:1"})
+    try:
+        done = subprocess.run(command, capture_output=True, text=True, timeout=180,
+                              env={**os.environ, "RAY_ADDRESS": "127.0.0.1:1"})
+    except subprocess.TimeoutExpired as timeout:
+        pytest.fail(f"the Ray sweep did not end in 180 s; it printed {timeout.stdout!r} "
+                    f"{timeout.stderr!r}; the sweep and Ray logged:\n{diagnosis(out)}")
     assert done.returncode == 0, done.stdout + done.stderr
     assert (run_dir(out, "random") / "result.json").exists()
+
+
+def test_a_ray_temp_dir_inside_the_virtualenv_is_refused_before_anything_runs(
+        tmp_path, monkeypatch, capsys):
+    """Ray's workers refuse a temp dir inside the active virtualenv and the tasks then
+    wait forever (nox's TMPDIR once did that to the Ray tests): said, with the fix."""
+    pytest.importorskip("ray")
+    venv = tmp_path / "venv"
+    (venv / "tmp").mkdir(parents=True)
+    monkeypatch.setenv("VIRTUAL_ENV", str(venv))
+    monkeypatch.setenv("TMPDIR", str(venv / "tmp"))
+    monkeypatch.delenv("RAY_TMPDIR", raising=False)
+    monkeypatch.setattr("tempfile.tempdir", None)  # gettempdir() reads TMPDIR again
+    out = tmp_path / "runs"
+    command = sweep_cli(out, "random")[3:]  # the sweep's arguments
+    command[command.index("local")] = "ray"
+    assert sweep_main(command) == 2
+    err = capsys.readouterr().err
+    assert f"is inside the virtualenv {venv}" in err and "RAY_TMPDIR" in err
+    assert not out.exists()  # refused before --out was touched
+    monkeypatch.setenv("RAY_TMPDIR", str(tmp_path))  # the fix it names
+    from taco_bench.sweep.engines import ray_temp_dir_problem
+
+    assert ray_temp_dir_problem() is None
 
 
 def test_address_auto_is_what_joins_a_running_cluster():

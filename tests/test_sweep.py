@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from ray_logs import diagnosis
 
 from taco_bench.sweep.__main__ import main as sweep_main
 from taco_bench.sweep.plan import SweepSpec, build_plan
@@ -118,10 +119,12 @@ def ray_sweep(out: Path, address: str) -> subprocess.Popen:
                             start_new_session=True)
 
 
-def wait_for(condition, what: str, seconds: float = 300) -> None:
+def wait_for(condition, what: str, seconds: float = 300, out: Path | None = None) -> None:
     deadline = time.time() + seconds
     while not condition():
-        assert time.time() < deadline, f"timed out waiting for {what}"
+        if time.time() >= deadline:
+            pytest.fail(f"timed out waiting for {what}"
+                        + (f"; what the sweep and Ray logged:\n{diagnosis(out)}" if out else ""))
         time.sleep(0.1)
 
 
@@ -143,17 +146,17 @@ def test_a_ray_sweep_on_two_nodes_survives_a_killed_worker_and_a_stopped_driver(
     try:
         # a worker killed mid-run, after its run's first checkpoint: Ray retries it
         wait_for(lambda: pid_file.exists() and (Path(source.folders[0]) / "checkpoint.pt")
-                 .exists(), "the source run's first checkpoint")
+                 .exists(), "the source run's first checkpoint", out=out)
         os.kill(int(pid_file.read_text()), signal.SIGKILL)
         # then the driver itself stopped, half-way through the sweep
         wait_for(lambda: progress.exists() and json.loads(progress.read_text())["done"] >= 2,
-                 "half of the sweep")
+                 "half of the sweep", out=out)
         os.killpg(drivers[0].pid, signal.SIGKILL)
         drivers[0].wait()
         before = json.loads(progress.read_text())["states"]
         drivers.append(ray_sweep(out, cluster.address))  # started again
         output, _ = drivers[1].communicate(timeout=600)
-        assert drivers[1].returncode == 0, output
+        assert drivers[1].returncode == 0, output + diagnosis(out)
         # the retried and resumed runs: the same numbers
         assert records(out) == {k: v for k, v in reference.items() if "/seed-0/" in k}
         after = json.loads(progress.read_text())["states"]

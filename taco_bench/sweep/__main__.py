@@ -51,7 +51,13 @@ from taco_bench.runner.request import COMPILE_MODES
 from taco_bench.store.atomic import atomic_write_text
 from taco_bench.store.checkpoint import CheckpointError
 from taco_bench.store.run_files import RunDirError
-from taco_bench.sweep.engines import ENGINES, EngineMissing, engine_module
+from taco_bench.sweep.engines import (
+    ENGINES,
+    EngineMissing,
+    EngineUnusable,
+    engine_module,
+    ray_temp_dir_problem,
+)
 from taco_bench.sweep.execute import FINISHED, node_state
 from taco_bench.sweep.plan import SweepSpec, build_plan, describe, env_steps, misfits
 
@@ -226,12 +232,14 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         return 0
     try:
         engine_module(args.engine)  # a missing package refused before --out is touched
+        if args.engine == "ray" and args.address is None and ray_temp_dir_problem():
+            raise EngineUnusable(ray_temp_dir_problem())  # as is a cluster that would hang
         with hold_out(Path(spec.out)), stopping.stop_on_signals():
             return _sweep(args, spec, plan, argv)
     except OutInUse as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_RUN
-    except EngineMissing as err:
+    except (EngineMissing, EngineUnusable) as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as err:  # --out not writable, under /proc, a full disk

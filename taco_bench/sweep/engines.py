@@ -38,6 +38,28 @@ class EngineMissing(RuntimeError):
     """The package an engine runs on is not installed."""
 
 
+class EngineUnusable(RuntimeError):
+    """The engine is installed but cannot run here as things are set up (the fix named)."""
+
+
+def ray_temp_dir_problem() -> str | None:
+    """Why a Ray cluster started here would hang, or None: Ray's workers refuse a temp dir
+    inside the active virtualenv (they exit at start, and the raylet starts others, so
+    the tasks wait forever without an error). Ray's temp dir is RAY_TMPDIR, else TMPDIR,
+    else /tmp; nox sets TMPDIR inside the session's virtualenv when a session makes a
+    temporary folder."""
+    import os
+    import tempfile
+
+    venv = os.environ.get("VIRTUAL_ENV")
+    temp = os.environ.get("RAY_TMPDIR") or tempfile.gettempdir()
+    if not venv or not Path(temp).resolve().is_relative_to(Path(venv).resolve()):
+        return None
+    return (f"Ray's temp dir {temp} (RAY_TMPDIR, else TMPDIR) is inside the virtualenv "
+            f"{venv}, where Ray's workers refuse to start: set RAY_TMPDIR to a folder "
+            "outside it (for example RAY_TMPDIR=/tmp)")
+
+
 def engine_module(engine: str):
     """The package the engine ``engine`` runs on (None for ``local``); EngineMissing if
     it is not installed."""
@@ -84,9 +106,15 @@ def run_ray(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
     ``address="auto"`` joins, when asked)."""
     ray = _engine_module("ray")
     started_here = not ray.is_initialized()
+    problem = ray_temp_dir_problem() if started_here and address is None else None
+    if problem:
+        raise EngineUnusable(problem)
     if started_here:
-        ray.init(address="local" if address is None else address, log_to_driver=False,
-                 runtime_env={"env_vars": {"PYTHONUNBUFFERED": "1"}})
+        # No runtime_env: one puts Ray's runtime-env agent on every worker's start, where
+        # an agent that never answers leaves the tasks pending without an error (Ray's
+        # issues 17558, 19411); a node's output goes to its log through execute's own
+        # flushed file, so the workers' stdout buffering does not matter.
+        ray.init(address="local" if address is None else address, log_to_driver=False)
     try:
         largest = max((n["Resources"].get("CPU", 0) for n in ray.nodes() if n["Alive"]),
                       default=1)

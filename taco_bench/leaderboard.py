@@ -5,10 +5,18 @@ count, the paper's statistic (mean +- std over seeds), the IQM with a 95% strati
 bootstrap interval and the per-task (or per-target) numbers; the papers' own
 numbers (``data/reported.toml``) follow as separate rows labelled as reported, each
 pointing to a note with the code and protocol it was measured under and where each is
-stated, and marked where that protocol is not the card's. Only records
-made under the protocol card as it is now count; smoke-budget records are refused.
-The build, ``--check`` and ``--verify`` list on stderr each record they leave out (an
-older card's, or one of a protocol this taco-bench has no card for), with why.
+stated, and marked where that protocol is not the card's.
+
+The page shows only what its build checked. Every build (and ``--check``, which CI runs,
+and ``--verify``) runs on every record in results/ each check ``submit`` ran that the
+repository can run again (:func:`admit`): the protocol and method cards as they are now
+(versions, hashes), no overrides, the pinned packages, the protocol's arithmetic, the
+metrics files the submission published beside the record (their hashes in its evidence,
+their headers, their eval lines against its curve), and each row's seed count. A record
+that fails one is refused by name on stderr and left off the page, and the command
+exits 1; a row's seeds and marks count only what passed. Smoke-budget and misplaced
+records stop the build (exit 2). The policies are not in the repository: their hashes
+and their numbers are what ``--verify`` checks.
 Each row says what was checked of its records (:mod:`taco_bench.records.verification`):
 re-evaluated (``--verify`` evaluates every record's final policies and snapshots from
 the published policies again and stamps those that pass, by command and version), or
@@ -68,8 +76,9 @@ EXIT_INTERRUPTED = 130  # 128 + SIGINT: Ctrl-C during --verify
 # What the "checked" column means (SUBMITTING.md, "What a row proves", says it too)
 CHECKED_LEGEND = (
     "**checked** says what was checked of a row's records. *consistency-checked only*: "
-    "each record agrees with its protocol card, with its own arithmetic and with the "
-    "hashed files of its run, as `submit` checks; its numbers are self-reported. "
+    "this page's build checked each record again, as `submit` did, against its protocol "
+    "and method cards, its own arithmetic and the metrics files published beside it in "
+    "`results/` (their hashes and its curve); its numbers are self-reported. "
     "*re-evaluated*: its policies were evaluated again, by the command and taco-bench "
     "version named, and gave the record's final success exactly and its curve's success "
     "at the evaluation points 1/5, 2/5, 3/5 and 4/5 of the way through each stage (those "
@@ -107,39 +116,44 @@ def _record_path(results_dir: Path, protocol: str, record: Record) -> Path:
             / f"seed-{record.seed}.json")
 
 
-def skipped_records(results_dir: Path, results: Results | None = None) -> list[str]:
-    """The records in ``results_dir`` that no section shows, each as ``path: why`` (a
-    protocol this taco-bench has no card for; a card changed since the run)."""
+@dataclass(frozen=True)
+class Admission:
+    """What a build shows of ``results/`` and what it refused: every record held again to
+    every check ``submit`` runs that the repository can run (its cards, its arithmetic,
+    the metrics files published beside it, the row's seed count)."""
+
+    shown: Results
+    refused: list[str]  # "path: field: reason", each naming the fix
+
+
+def admit(results_dir: Path, results: Results | None = None) -> Admission:
+    """Every record of ``results_dir`` checked (:func:`taco_bench.runner.admission.
+    admission_problems` and :func:`taco_bench.runner.evidence.published_problems`); a
+    row whose passing records are fewer than its protocol's seeds is refused whole."""
+    from taco_bench.runner.admission import admission_problems, pinned_versions, seed_shortfall
+    from taco_bench.runner.evidence import published_problems
+
     results = load_results(results_dir) if results is None else results
-    known, skipped = set(protocol_names()), []
+    pins, refused = pinned_versions(), []
+    shown: Results = defaultdict(dict)
     for protocol, by_method in sorted(results.items()):
-        card = load_protocol(protocol) if protocol in known else None
-        for _, records in sorted(by_method.items()):
+        for method, records in sorted(by_method.items()):
+            passed = []
             for record in sorted(records, key=lambda r: r.seed):
                 path = _record_path(results_dir, protocol, record)
-                if card is None:
-                    skipped.append(f"{path}: protocol '{protocol}' has no card in this "
-                                   "taco-bench, so no section shows it (remove the record, or "
-                                   "use the taco-bench whose card it names)")
-                elif record.protocol_hash != card.hash:
-                    skipped.append(f"{path}: made under an earlier {protocol} card "
-                                   f"({record.protocol_hash[:19]}; the card is now "
-                                   f"{card.hash[:19]}), so not shown: rerun it under the "
-                                   "current card")
-    return skipped
-
-
-def uncarded_records(results_dir: Path, results: Results) -> list[str]:
-    """The records of a protocol this taco-bench has no card for, each as ``path: why``:
-    nothing of them can be checked, so ``--check`` fails on them (a results/ folder is
-    checked against the cards of the same commit)."""
-    known = set(protocol_names())
-    return [f"{_record_path(results_dir, protocol, record)}: protocol '{protocol}' has no "
-            "card in this taco-bench, so none of its checks can run: remove the record, or "
-            "add its protocol's card"
-            for protocol, by_method in sorted(results.items()) if protocol not in known
-            for _, records in sorted(by_method.items())
-            for record in sorted(records, key=lambda r: r.seed)]
+                card, problems = admission_problems(record.to_json(), pins, FULL_BUDGET)
+                if card is not None:
+                    problems += published_problems(record, path.with_suffix(""))
+                refused += [f"{path}: {field}: {reason}" for field, reason in problems]
+                if not problems:
+                    passed.append(record)
+            short = seed_shortfall(protocol, [r.seed for r in passed]) if passed else None
+            if short is not None:
+                row = Path(results_dir) / protocol / folder_name(method)
+                refused.append(f"{row}: {short} that pass (none of the row is shown)")
+            elif passed:
+                shown[protocol][method] = passed
+    return Admission(shown, refused)
 
 
 def _pct(value: float) -> str:
@@ -150,18 +164,6 @@ def _num(value: float, digits: int = 3) -> str:
     if np.isnan(value):
         return "n/a"
     return "inf" if np.isinf(value) else f"{value:.{digits}f}"
-
-
-def _current(card: ProtocolCard, by_method: dict[str, list[Record]]
-             ) -> tuple[dict[str, list[Record]], int]:
-    """Records made under the card as it is now, and how many older ones were left out."""
-    current, stale = {}, 0
-    for method, records in sorted(by_method.items()):
-        keep = [r for r in records if r.protocol_hash == card.hash]
-        stale += len(records) - len(keep)
-        if keep:
-            current[method] = sorted(keep, key=lambda r: r.seed)
-    return current, stale
 
 
 # -- reported rows: the papers' numbers and the protocol each was measured under ----------
@@ -428,8 +430,8 @@ FULL_INTRO = (
     "such row's letter points to the note under its table: the code and protocol it was "
     "measured under, with the sources; **≠ card** marks a row measured under other env "
     "steps, episode length, evaluation episodes or goals than the card's, **uncited** one "
-    "whose number has no source we could cite. Only records made under a protocol card as "
-    "it is now are counted; IQM intervals are 95% stratified bootstrap intervals "
+    "whose number has no source we could cite. Only records that pass every check this "
+    "build runs (a protocol card as it is now among them) are counted; IQM intervals are 95% stratified bootstrap intervals "
     f"({BOOTSTRAP_REPS} replicates, seed {BOOTSTRAP_SEED}).")
 
 
@@ -442,20 +444,18 @@ class Pages:
     page: str
     notes: dict[str, str]  # protocol -> its notes page (leaderboard/<protocol>.md)
     figures: dict[str, stats.Aggregates]
+    refused: list[str]  # the records left off the page, each "path: field: reason"
 
 
 def build_pages(results_dir: Path) -> Pages:
-    results = load_results(results_dir)
+    admission = admit(results_dir)
     out = ["# taco-bench leaderboard", "", INTRO, "", *CHECKED_LEGEND, ""]
     notes_pages, figures = {}, {}
     for name in protocol_names():
         card = load_protocol(name)
-        records, stale = _current(card, results.get(name, {}))
+        records = admission.shown.get(name, {})
         head = [f"{card.description} Reproduces `{card.reported_in}`; card v{card.version}, "
                 f"`{card.hash[:19]}`; {card.seeds} seeds per method.", ""]
-        if stale:
-            head += [f"({stale} record(s) made under an earlier version of this card are "
-                     "not shown.)", ""]
         section = _mtrl_section if card.kind == "mtrl" else _transfer_section
         marks = {method: row_mark([r.to_json() for r in rs],
                                   read_stamps(results_dir / name / folder_name(method)))
@@ -478,7 +478,7 @@ def build_pages(results_dir: Path) -> Pages:
             out += _figure_lines(card, figures[name])
             notes += _figure_lines(card, figures[name], folder="")
         notes_pages[name] = "\n".join(notes).rstrip() + "\n"
-    return Pages("\n".join(out).rstrip() + "\n", notes_pages, figures)
+    return Pages("\n".join(out).rstrip() + "\n", notes_pages, figures, admission.refused)
 
 
 def build(results_dir: Path) -> tuple[str, dict[str, stats.Aggregates]]:
@@ -629,18 +629,13 @@ def verify(results_dir: Path, policies: Path) -> int:
     ``<target>.pt``, and their snapshots ``<stage>@<env_steps>.pt``), evaluated again;
     the records it leaves out are listed, with why. Each record that passes is stamped
     in its row's verified.json (:mod:`taco_bench.records.verification`)."""
-    results = load_results(results_dir)
-    skipped = skipped_records(results_dir, results)
+    admission = admit(results_dir)
     problems, checked = [], 0
     passed: dict[Path, list[Record]] = defaultdict(list)
-    for protocol, by_method in sorted(results.items()):
-        if protocol not in protocol_names():
-            continue  # listed as skipped
+    for protocol, by_method in sorted(admission.shown.items()):
         card = load_protocol(protocol)
         for method, records in sorted(by_method.items()):
-            for record in sorted(records, key=lambda r: r.seed):
-                if record.protocol_hash != card.hash:
-                    continue  # listed as skipped
+            for record in records:
                 name = f"{protocol}/{method}/seed-{record.seed}"
                 print(f"verifying {name} ...", flush=True)
                 folder = policies / protocol / folder_name(method) / f"seed-{record.seed}"
@@ -651,20 +646,20 @@ def verify(results_dir: Path, policies: Path) -> int:
                     passed[results_dir / protocol / folder_name(method)].append(record)
     for row, records in sorted(passed.items()):
         add_stamps(row, [record.to_json() for record in records], LEADERBOARD)
-    for line in skipped:
-        print(f"skipped {line}", file=sys.stderr)
+    for line in admission.refused:
+        print(f"refused {line}", file=sys.stderr)
     for line in problems:
         print(f"  - {line}", file=sys.stderr)
     print(f"verified {checked} record(s) against their policies in {policies}: "
-          f"{len(problems)} problem(s)" + (f", {len(skipped)} record(s) skipped (not on the "
-                                           "page)" if skipped else ""),
-          file=sys.stderr if problems else sys.stdout)
+          f"{len(problems)} problem(s)" + (f", {len(admission.refused)} record(s) refused "
+                                           "(not on the page)" if admission.refused else ""),
+          file=sys.stderr if problems or admission.refused else sys.stdout)
     stamped = sum(map(len, passed.values()))
     if stamped:
         print(f"stamped the {stamped} record(s) that passed as re-evaluated (verified.json "
               f"in their rows' folders of {results_dir}): rebuild the page with `python -m "
               "taco_bench.leaderboard` and commit both", flush=True)
-    return 1 if problems else 0
+    return 1 if problems or admission.refused else 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -727,8 +722,6 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
         pages = build_pages(Path(args.results))
         page, figures = pages.page, pages.figures
-        skipped = skipped_records(Path(args.results))
-        uncarded = uncarded_records(Path(args.results), load_results(Path(args.results)))
     except (ResultError, CardError) as err:  # a record, or a card, that cannot be read
         print(f"error: {one_line(err)}", file=sys.stderr)
         return 2
@@ -737,8 +730,8 @@ def main(argv: list[str] | None = None) -> int:
         print("stopped by Ctrl-C before anything was written: run the same command again",
               file=sys.stderr)
         return EXIT_INTERRUPTED
-    for line in skipped:
-        print(f"skipped {line}", file=sys.stderr)
+    for line in pages.refused:  # on the page: only what passed; CI fails on these
+        print(f"refused {line}", file=sys.stderr)
     if args.check:
         try:
             current = (read_text_limited(out, PAGE_LIMIT, "leaderboard page")
@@ -746,7 +739,8 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, InputFileError) as err:  # a FIFO, a folder, /dev/zero, unreadable
             print(f"error: {one_line(err)}", file=sys.stderr)
             return 2
-        problems = [*uncarded, *figure_problems(folder, figures),
+        problems = [*(f"refused {line}" for line in pages.refused),
+                    *figure_problems(folder, figures),
                     *notes_problems(folder, pages.notes)]
         made = {*(f"{name}.md" for name in pages.notes), *(f"{name}.png" for name in figures)}
         if read_manifest(folder) != made:
@@ -790,6 +784,11 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print(f"wrote {out}" + (f" and {', '.join(map(str, drawn))}" if drawn else "")
           + (f"; removed {', '.join(map(str, removed))}, which it had made" if removed else ""))
+    if pages.refused:
+        print(f"{len(pages.refused)} problem(s) above: the page shows only the records that "
+              f"passed every check; fix or remove the others in {args.results}",
+              file=sys.stderr)
+        return 1
     return 0
 
 

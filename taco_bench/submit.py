@@ -23,21 +23,17 @@ from __future__ import annotations
 import argparse
 import sys
 from collections import defaultdict
-from importlib.metadata import PackageNotFoundError, requires
 from pathlib import Path
 from typing import Any
 
-from taco_bench.cards.files import UnknownNameError
-from taco_bench.cards.plan import plan_budget
-from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard, load_protocol
+from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard
 from taco_bench.cli import add_version_flag, one_line
-from taco_bench.methods.registry import get_method
-from taco_bench.records.evidence_files import submission_files
+from taco_bench.records.evidence_files import published_metrics, submission_files
 from taco_bench.records.types import ResultError, read_record, record_text
 from taco_bench.records.verification import SUBMIT, add_stamps
+from taco_bench.runner.admission import admission_problems, pinned_versions, seed_shortfall
 from taco_bench.runner.evidence import (
     folder_problems,
-    record_problems,
     run_folder_policies,
     stage_reevaluation_problems,
 )
@@ -46,21 +42,6 @@ from taco_bench.store.run_files import RESULT_FILE, folder_name
 from taco_bench.store.transaction import commit_files, recover
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-def pinned_versions() -> dict[str, str]:
-    """name -> version for every ``==`` requirement of taco-bench (from its metadata)."""
-    try:
-        lines = requires("taco-bench") or []
-    except PackageNotFoundError:
-        lines = []
-    pins = {}
-    for line in lines:
-        spec = line.split(";")[0].strip()
-        if "==" in spec:
-            name, version = (part.strip() for part in spec.split("==", 1))
-            pins[name] = version
-    return pins
 
 
 EXIT_INTERRUPTED = 130  # 128 + SIGINT
@@ -76,63 +57,6 @@ def smoke_refusal(path: Path, budget: str) -> str:
     return (f"{path}: budget: is '{budget}', and the leaderboard takes full-budget records "
             f"only: submit runs made with --budget full (submit --dry-run rehearses a "
             f"submission on {budget} runs)")
-
-
-def _protocol_problems(record: dict[str, Any]) -> tuple[ProtocolCard | None, list[Problem]]:
-    """The record's protocol card if it is the current one (else None), and why not."""
-    name = record["protocol"]["name"]
-    try:
-        card = load_protocol(name)
-    except UnknownNameError as err:
-        return None, [("protocol.name", f"{err}")]
-    if card.name != name:  # results/ files records by card name
-        return None, [("protocol.name", f"'{name}' is an alias of the protocol card "
-                       f"'{card.name}'; a record names its card (runs write it so): the "
-                       "record was edited, rerun it")]
-    if record["protocol"]["hash"] != card.hash:
-        return None, [("protocol.hash", f"differs from the current {card.name} card "
-                       f"({card.hash[:19]}): the card changed since; rerun under the "
-                       "current card")]
-    return card, []
-
-
-def _method_problems(record: dict[str, Any], card: ProtocolCard | None,
-                     budget: str) -> list[Problem]:
-    """The record's method card against the installed one: its version, and its hash
-    against the card the record's stage runs with (the stage's method_overrides
-    applied; without the protocol card those are unknown, so the hash is not compared)."""
-    try:
-        installed = get_method(record["method"]["name"]).card()
-    except UnknownNameError as err:
-        return [("method.name", f"{err} (install the plugin that provides it)")]
-    ran_card = record["method"].get("card")  # records before card versions: v1
-    ran = ran_card.get("version", 1) if isinstance(ran_card, dict) else 1
-    if isinstance(ran, int) and ran < installed.version:
-        return [("method.card.version", f"the run used {installed.name} card v{ran}; the "
-                 f"installed card is v{installed.version}, which changed "
-                 f"{installed.change_since(ran)}: rerun under the current card")]
-    if isinstance(ran, int) and ran > installed.version:
-        return [("method.card.version", f"the run used {installed.name} card v{ran}, newer "
-                 f"than the installed v{installed.version}: submit with the taco-bench "
-                 "version that has that card")]
-    if card is None:
-        return []
-    current = plan_budget(card, budget, installed).train.card.hash
-    if record["method"]["hash"] != current:
-        return [("method.hash", f"differs from the installed method's card as the {budget} "
-                 f"stage runs it ({current[:19]}): rerun with the current card")]
-    return []
-
-
-def _version_problems(record: dict[str, Any], pins: dict[str, str]) -> list[Problem]:
-    problems = []
-    for package, version in pins.items():
-        ran = record["versions"].get(package)
-        if ran != version:
-            used = "no recorded version" if ran is None else ran
-            problems.append((f"versions.{package}", f"the run used {used}, the benchmark "
-                             f"pins {version}; rerun with {package}=={version}"))
-    return problems
 
 
 def _verify_problems(record: dict[str, Any], path: Path, card: ProtocolCard,
@@ -157,16 +81,10 @@ def check_record(path: Path, record: dict[str, Any], pins: dict[str, str],
     budget = record["budget"]
     if budget != FULL_BUDGET and not dry_run:
         return [smoke_refusal(path, budget)]
-    problems: list[Problem] = []
-    if record["overridden"]:
-        changed = ", ".join(f"{key}={value}" for key, value in record["overrides"].items())
-        problems.append(("overridden", f"the run changed card values ({changed or 'by --set'}); "
-                         "rerun without --set so that it is comparable"))
-    card, found = _protocol_problems(record)
-    problems += found + _method_problems(record, card, budget) + _version_problems(record, pins)
-    if card is not None:  # the checks below compare against the card's budget
-        found = record_problems(record, card, budget) + folder_problems(record, path.parent)
-        if verify and not found:
+    card, problems = admission_problems(record, pins, budget)
+    if card is not None:  # the run folder's files, against the card's budget
+        found = folder_problems(record, path.parent)
+        if verify and not found and not problems:
             found = _verify_problems(record, path, card, budget)
         problems += found
     return [f"{path}: {field}: {reason}" for field, reason in problems]
@@ -182,15 +100,10 @@ def _seed_problems(run_dir: Path, groups: Groups, dry_run: bool
     so there the shortfall is a note, not a refusal."""
     problems, notes = [], []
     for (protocol, method), seeds in sorted(groups.items()):
-        try:
-            needed = load_protocol(protocol).seeds
-        except UnknownNameError:
-            continue  # already reported per record
-        if len(seeds) >= needed:
+        short = seed_shortfall(protocol, list(seeds))
+        if short is None:
             continue
-        line = (f"{run_dir}: {protocol}/{method}: {len(seeds)} seed(s) "
-                f"({', '.join(map(str, sorted(seeds)))}), the protocol needs {needed}; run "
-                f"the others with --seeds 0-{needed - 1}")
+        line = f"{run_dir}: {protocol}/{method}: {short}"
         full = any(record["budget"] == FULL_BUDGET for _, record in seeds.values())
         (notes if dry_run and not full else problems).append(line)
     return problems, notes
@@ -234,6 +147,7 @@ def _write(groups: Groups, results: Path, policies: Path, replace: bool, refuse:
     from taco_bench.store.reading import (
         CHECKPOINT_LIMIT,
         JSON_LIMIT,
+        METRICS_LIMIT,
         InputFileError,
         read_bytes_limited,
     )
@@ -253,13 +167,18 @@ def _write(groups: Groups, results: Path, policies: Path, replace: bool, refuse:
                 problems.append(f"{path}: seed: results already hold {target}, with other "
                                 "numbers; pass --replace to supersede it")
             writes.append((target, text.encode()))
+            # each stage's metrics.jsonl beside the record, so that every build of the
+            # leaderboard checks the record's evidence and curve against it again
+            published = [(target.with_suffix("") / name, source, METRICS_LIMIT, "metrics file")
+                         for name, source in published_metrics(record, path.parent).items()]
             folder = policies / protocol / folder_name(method) / f"seed-{seed}"
-            for name, source in submission_files(record, path.parent).items():
+            published += [(folder / name, source, CHECKPOINT_LIMIT, "policy")
+                          for name, source in submission_files(record, path.parent).items()]
+            for destination, source, limit, what in published:
                 if not source.exists():
                     continue
                 try:  # hashed as a regular file by the checks; read as one here too
-                    writes.append((folder / name,
-                                   read_bytes_limited(source, CHECKPOINT_LIMIT, "policy")))
+                    writes.append((destination, read_bytes_limited(source, limit, what)))
                 except InputFileError as err:
                     problems.append(str(err))
     if problems or refuse:

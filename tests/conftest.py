@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from pathlib import Path
@@ -122,3 +123,54 @@ class SmokeRuns:
 @pytest.fixture(scope="session")
 def smoke_runs(tmp_path_factory) -> SmokeRuns:
     return SmokeRuns(tmp_path_factory.mktemp("smoke-runs"))
+
+
+# -- a results/ folder as submit makes it, from real full-budget records -------------------
+def tiny_full_runs(cards: Path, out: Path, method: str) -> Path:
+    """``out`` holding three full-budget seeds of ``method`` on mtrl-mt10 of the tiny cards."""
+    from taco_bench.evaluate import main as evaluate_main
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("TACO_BENCH_CARDS", str(cards))
+        assert evaluate_main(["--method", method, "--protocol", "mtrl", "--budget", "full",
+                              "--seeds", "0-2", "--vector-mode", "sync", "--out",
+                              str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_mtsac_runs(tiny_cards, tmp_path_factory) -> Path:
+    return tiny_full_runs(tiny_cards, tmp_path_factory.mktemp("tiny-mtsac"), "mtsac")
+
+
+@pytest.fixture(scope="session")
+def tiny_results(tiny_cards, tiny_mtsac_runs, tmp_path_factory) -> Path:
+    """results/ as ``submit`` writes it (records, their metrics files) of mtsac and random,
+    three full-budget seeds each on the tiny cards: every leaderboard check passes on it.
+    Each record states uv.lock's versions (nox's), whatever this test's environment has,
+    so that no row carries a ≠ lock mark (the versions are checked against no file)."""
+    from taco_bench.records.locked_versions import locked_versions
+    from taco_bench.submit import main as submit_main
+
+    random_runs = tiny_full_runs(tiny_cards, tmp_path_factory.mktemp("tiny-random"), "random")
+    folder = tmp_path_factory.mktemp("tiny-board")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("TACO_BENCH_CARDS", str(tiny_cards))
+        for runs in (tiny_mtsac_runs, random_runs):
+            assert submit_main([str(runs), "--results", str(folder / "results"),
+                                "--policies", str(folder / "policies")]) == 0
+    locked = {name: min(versions) for name, versions in locked_versions().items()}
+    for path in (folder / "results").glob("*/*/seed-*.json"):
+        record = json.loads(path.read_text())
+        record["versions"].update(locked)
+        path.write_text(json.dumps(record, indent=2) + "\n")
+    return folder / "results"
+
+
+@pytest.fixture
+def board(tiny_results, tiny_cards, tmp_path, monkeypatch) -> Path:
+    """A copy of :func:`tiny_results` for a test to change, with the tiny cards current."""
+    monkeypatch.setenv("TACO_BENCH_CARDS", str(tiny_cards))
+    copy = tmp_path / "results"
+    shutil.copytree(tiny_results, copy)
+    return copy

@@ -17,15 +17,12 @@ import pytest
 from battery import (
     BAD_FILE_WORDS,
     BAD_FILES,
-    as_full,
     copy_run,
     no_hang,
     no_traceback,
     one_error_line,
     put_fifo,
     put_huge,
-    read_json,
-    results_with,
 )
 
 from taco_bench import leaderboard
@@ -131,12 +128,24 @@ def test_resume_names_a_run_json_that_is_no_regular_file(run_dir, capsys, kind):
 
 # -- results/ and the published policies, as the leaderboard meets them ----------------------------
 @pytest.fixture
-def results(run_dir, tmp_path):
-    """results/ holding the run's record (relabelled full), and a page built from it."""
-    folder = tmp_path / "results"
-    results_with(as_full(read_json(run_dir / RESULT_FILE)), folder)
-    assert leaderboard.main(["--results", str(folder), "--out", str(tmp_path / "lb.md")]) == 0
-    return folder
+def results(board, tmp_path):
+    """results/ as submit makes it, every check passing (conftest.board), and its page."""
+    assert leaderboard.main(["--results", str(board), "--out", str(tmp_path / "lb.md")]) == 0
+    return board
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_leaderboard_names_a_published_metrics_file_that_is_no_regular_file(
+        results, tmp_path, capsys, kind):
+    path = results / "mtrl-mt10" / "random" / "seed-0" / "final.metrics.jsonl"
+    BAD_FILES[kind](path)
+    with no_hang():
+        assert leaderboard.main(["--results", str(results), "--out", str(tmp_path / "lb.md"),
+                                 "--check"]) == 1
+    err = capsys.readouterr().err
+    assert f"refused {results / 'mtrl-mt10' / 'random' / 'seed-0.json'}: " \
+           f"evidence.final.metrics: {path}: {BAD_FILE_WORDS[kind]}" in err
+    assert "Traceback" not in err
 
 
 @pytest.mark.parametrize("kind", KINDS)

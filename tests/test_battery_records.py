@@ -195,9 +195,8 @@ def test_leaderboard_check_fails_on_a_record_of_a_protocol_with_no_card(run_dir,
     results = tmp_path / "results"
     path = results_with(record, results, protocol="nosuch")
     page = tmp_path / "leaderboard.md"
-    assert leaderboard.main(["--results", str(results), "--out", str(page)]) == 0
-    capsys.readouterr()
+    assert leaderboard.main(["--results", str(results), "--out", str(page)]) == 1
+    assert f"refused {path}: protocol.name: " in capsys.readouterr().err
     assert leaderboard.main(["--results", str(results), "--out", str(page), "--check"]) == 1
     err = capsys.readouterr().err
-    assert f"  - {path}: protocol 'nosuch' has no card in this taco-bench, so none of its " \
-           "checks can run" in err
+    assert f"  - refused {path}: protocol.name: " in err and "'nosuch'" in err

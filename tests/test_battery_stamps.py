@@ -13,12 +13,11 @@ import json
 import re
 
 import pytest
-from battery import as_full, copy_run, read_json, results_with
+from battery import read_json, results_with
 
 from taco_bench import leaderboard
 from taco_bench.records.markdown import cell_text
 from taco_bench.records.verification import LEADERBOARD, STAMP_FILE, record_digest
-from taco_bench.store.run_files import RESULT_FILE
 
 HOSTILE = "0.2.0 | 99.9 | <img src=x onerror=alert(1)>\n\n# [click](https://example.org) `x`"
 
@@ -29,8 +28,9 @@ def cells(row: str) -> list[str]:
 
 
 @pytest.fixture
-def record(smoke_runs, tmp_path):
-    return as_full(read_json(copy_run(smoke_runs, tmp_path / "runs") / RESULT_FILE))
+def record(board):
+    """random's seed-0 record of a results/ that passes every check (conftest.board)."""
+    return read_json(board / "mtrl-mt10" / "random" / "seed-0.json")
 
 
 def the_row(page: str, method: str) -> str:
@@ -43,14 +43,15 @@ def header(page: str) -> str:
     return next(line for line in page.splitlines() if line.startswith("| method |"))
 
 
-def test_a_stamps_version_text_is_escaped_on_the_page(record, tmp_path):
-    results = tmp_path / "results"
-    path = results_with(record, results)
-    stamp = {"seed-0": {"record": record_digest(json.loads(path.read_text())),
+def test_a_stamps_version_text_is_escaped_on_the_page(record, board):
+    path = board / "mtrl-mt10" / "random" / "seed-0.json"
+    stamp = {"seed-0": {"record": record_digest(record),
                         "command": LEADERBOARD, "taco-bench": HOSTILE,
                         "commit": "<b>|bold|</b>\nx", "checked": "2026-12-22T00:00:00+00:00"}}
+    stamp.update({f"seed-{seed}": {**stamp["seed-0"], "record": record_digest(read_json(
+        path.with_name(f"seed-{seed}.json")))} for seed in (1, 2)})  # the whole row stamped
     (path.parent / STAMP_FILE).write_text(json.dumps(stamp))
-    page = leaderboard.render(results)
+    page = leaderboard.render(board)
     row = the_row(page, "random")
     assert len(cells(row)) == len(cells(header(page)))  # no cell added
     mark = cells(row)[2]
@@ -60,15 +61,16 @@ def test_a_stamps_version_text_is_escaped_on_the_page(record, tmp_path):
     assert not re.search(r"(?<!\\)\]\(https://example.org\)", page)  # no link made
 
 
-def test_a_method_name_with_markup_is_escaped_on_the_page(record, tmp_path):
+def test_a_method_name_with_markup_never_reaches_the_page(record, board, tmp_path, capsys):
+    """A name no installed method has is refused (its card cannot be checked), so a
+    record cannot bring its own markup onto the page; names that can are escaped
+    (test_cell_text_makes_any_text_one_plain_cell)."""
     name = "evil|<img src=x onerror=alert(1)>:m"  # a folder name can hold all but /
     record["method"] = {**record["method"], "name": name}
-    results = tmp_path / "results"
-    results_with(record, results, method=name.replace(":", "__"))
-    page = leaderboard.render(results)
-    row = the_row(page, cell_text(name))
-    assert len(cells(row)) == len(cells(header(page)))
-    assert "<img" not in page
+    path = results_with(record, board, method=name.replace(":", "__"))
+    assert leaderboard.main(["--results", str(board), "--out", str(tmp_path / "lb.md")]) == 1
+    assert f"refused {path}: method.name: " in capsys.readouterr().err
+    assert "<img" not in (tmp_path / "lb.md").read_text()
 
 
 @pytest.mark.parametrize(("text", "shown"), [

@@ -97,30 +97,24 @@ def test_unreadable_files_are_reported(tmp_path):
 
 
 # -- the leaderboard -----------------------------------------------------------------------
-def results_tree(root: Path, smoke_records) -> Path:
-    base = smoke_records["mtrl-mt10"]
-    for seed in range(3):
-        for method, success in (("mtsac", 0.2 + 0.1 * seed), ("paco", 0.6 + 0.1 * seed)):
-            record = as_full(base, seed, method, success)
-            target = root / "mtrl-mt10" / method / f"seed-{seed}.json"
-            target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_text(json.dumps(record))
-    return root
+# Built on `board` (conftest): results/ as submit makes it from real full-budget records,
+# mtsac and random with three seeds each on the tiny cards, so every check passes.
+def row_of(page: str, method: str) -> str:
+    return next(line for line in page.splitlines() if line.startswith(f"| {method} |"))
 
 
-def test_leaderboard_rows_are_deterministic(tmp_path, smoke_records):
-    root = results_tree(tmp_path / "results", smoke_records)
-    page = leaderboard.render(root)
-    assert page == leaderboard.render(root)
-    row = next(line for line in page.splitlines() if line.startswith("| paco |"))
-    assert "| 3 | consistency-checked only | 70.0 ± 8.2 |" in row and "| 1.00 |" in row
+def test_leaderboard_rows_are_deterministic(board):
+    page = leaderboard.render(board)
+    assert page == leaderboard.render(board)
+    for method in ("random", "mtsac"):
+        assert row_of(page, method).startswith(f"| {method} | 3 | consistency-checked only | ")
     assert "TaCo — *reported (Meta-World v2), tab:MT10*" in page
     assert "no full-budget results yet" in page  # the other protocols
 
 
-def test_the_leaderboard_removes_only_what_it_made_and_follows_no_symlink(tmp_path,
-                                                                          smoke_records, capsys):
-    root = results_tree(tmp_path / "results", smoke_records)
+def test_the_leaderboard_removes_only_what_it_made_and_follows_no_symlink(board, tmp_path,
+                                                                          capsys):
+    root = board
     args = ["--results", str(root), "--out", str(tmp_path / "leaderboard.md")]
     folder = tmp_path / "leaderboard"
     folder.mkdir()
@@ -149,19 +143,53 @@ def test_the_leaderboard_removes_only_what_it_made_and_follows_no_symlink(tmp_pa
     assert (tmp_path / "leaderboard.md").read_text() == before
 
 
-def test_a_row_made_off_the_lock_says_which_versions_differ(tmp_path, smoke_records):
-    root = results_tree(tmp_path / "results", smoke_records)
-    (path,) = (root / "mtrl-mt10" / "paco").glob("seed-1.json")
+def test_a_row_made_off_the_lock_says_which_versions_differ(board):
+    path = board / "mtrl-mt10" / "mtsac" / "seed-1.json"
     record = json.loads(path.read_text())
     record["versions"].update(torch="9.9.9+cpu", mujoco="3.5.0")
     path.write_text(json.dumps(record))
-    page = leaderboard.render(root)
-    row = next(line for line in page.splitlines() if line.startswith("| paco |"))
+    page = leaderboard.render(board)
     (locked_torch,) = locked_versions()["torch"]
     assert (f"consistency-checked only **≠ lock:** mujoco 3.5.0 (lock: 3.3.0); torch "
-            f"9.9.9+cpu (lock: {locked_torch}) |") in row
-    assert "≠ lock" not in next(line for line in page.splitlines()
-                                if line.startswith("| mtsac |"))
+            f"9.9.9+cpu (lock: {locked_torch}) |") in row_of(page, "mtsac")
+    assert "≠ lock" not in row_of(page, "random")
+
+
+def _zero_method_hash(record):
+    record["method"]["hash"] = "sha256:" + "0" * 64
+
+
+def _curve_off_schedule(record):
+    record["curve"][-1]["env_steps"] += 1
+
+
+@pytest.mark.parametrize(("forge", "field"), [
+    (_zero_method_hash, "method.hash"),
+    (lambda record: record.update(evidence={}), "evidence"),
+    (_curve_off_schedule, None),  # the stage's schedule, and its metrics file, disagree
+    (None, "evidence.final.metrics"),  # placed without the metrics file submit publishes
+])
+def test_a_record_put_into_results_by_hand_is_refused_by_every_build(board, tmp_path, capsys,
+                                                                      forge, field):
+    """submit's checks run again at every build: a record that skipped submit (edited, or
+    placed by hand) is refused by name, its row counts only what passed (here too few
+    seeds, so it is not shown), and --check, which CI runs, fails."""
+    path = board / "mtrl-mt10" / "mtsac" / "seed-2.json"
+    if forge is None:
+        shutil.rmtree(path.with_suffix(""))
+    else:
+        record = json.loads(path.read_text())
+        forge(record)
+        path.write_text(json.dumps(record))
+    page = tmp_path / "lb.md"
+    args = ["--results", str(board), "--out", str(page)]
+    assert leaderboard.main(args) == 1
+    err = capsys.readouterr().err
+    assert f"refused {path}: {field or ''}" in err
+    assert "seed(s) (0, 1), the protocol needs 3" in err
+    assert "| mtsac |" not in page.read_text() and "| random | 3 |" in page.read_text()
+    assert leaderboard.main([*args, "--check"]) == 1
+    assert f"  - refused {path}: " in capsys.readouterr().err
 
 
 def test_a_build_label_is_the_same_release_and_a_missing_version_differs():
@@ -184,20 +212,19 @@ def test_leaderboard_refuses_smoke_and_misplaced_records(tmp_path, smoke_records
         leaderboard.render(root)
 
 
-def test_leaderboard_check_mode(tmp_path, smoke_records):
-    root = results_tree(tmp_path / "results", smoke_records)
+def test_leaderboard_check_mode(board, tmp_path):
+    root = board
     page = tmp_path / "leaderboard.md"
     assert leaderboard.main(["--results", str(root), "--out", str(page), "--check"]) == 1
     assert leaderboard.main(["--results", str(root), "--out", str(page)]) == 0
     assert leaderboard.main(["--results", str(root), "--out", str(page), "--check"]) == 0
 
 
-def test_each_section_with_records_has_its_figure_and_check_holds_it(tmp_path, smoke_records,
-                                                                      capsys):
+def test_each_section_with_records_has_its_figure_and_check_holds_it(board, tmp_path, capsys):
     from taco_bench.plot import draw_aggregate
     from taco_bench.records import stats
 
-    root = results_tree(tmp_path / "results", smoke_records)
+    root = board
     page = tmp_path / "leaderboard.md"
     args = ["--results", str(root), "--out", str(page)]
     assert leaderboard.main(args) == 0
@@ -209,12 +236,12 @@ def test_each_section_with_records_has_its_figure_and_check_holds_it(tmp_path, s
     assert leaderboard.png_digest(figure) == digest
     assert "](leaderboard/mtrl-mt10.png)" in page.read_text()
     assert f"figure data `{digest[:19]}`" in page.read_text()
-    assert [(x, y) for x, y, _ in figures["mtrl-mt10"].pairs] == [("paco", "mtsac")]
+    assert [(x, y) for x, y, _ in figures["mtrl-mt10"].pairs] == [("random", "mtsac")]
 
     figure.unlink()
     assert leaderboard.main([*args, "--check"]) == 1
     assert f"{figure} is missing" in capsys.readouterr().err
-    other = stats.aggregate(["reach"], {"paco": np.ones((2, 1))}, reps=10)
+    other = stats.aggregate(["reach"], {"random": np.ones((2, 1))}, reps=10)
     draw_aggregate("mtrl-mt10", other, figure)  # a figure, but of other numbers
     assert leaderboard.main([*args, "--check"]) == 1
     assert "was drawn from other numbers" in capsys.readouterr().err
@@ -229,7 +256,7 @@ def test_each_section_with_records_has_its_figure_and_check_holds_it(tmp_path, s
     assert leaderboard.main(args) == 0 and not left.exists()
     assert leaderboard.main([*args, "--check"]) == 0
     notes = tmp_path / "leaderboard" / "mtrl-mt10.md"
-    notes.write_text(notes.read_text().replace("| paco |", "| paco2 |"))  # a row edited by hand
+    notes.write_text(notes.read_text().replace("| random |", "| random2 |"))  # edited by hand
     assert leaderboard.main([*args, "--check"]) == 1
     assert f"{notes} is not what the records" in capsys.readouterr().err
     notes.unlink()
@@ -246,18 +273,9 @@ def test_the_committed_leaderboard_is_what_the_results_give():
 # -- submissions -----------------------------------------------------------------------------
 # Real full-budget records, made in seconds on the tiny cards (conftest.tiny_cards).
 @pytest.fixture(scope="module")
-def tiny(tiny_cards, tmp_path_factory):
+def tiny(tiny_cards, tiny_mtsac_runs):
     """(cards root, the --out of mtsac's three full-budget seeds on the tiny card)."""
-    from taco_bench.evaluate import main as evaluate_main
-
-    root = tiny_cards
-    runs = tmp_path_factory.mktemp("tiny-runs")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("TACO_BENCH_CARDS", str(root))
-        assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "full",
-                              "--seeds", "0-2", "--vector-mode", "sync", "--out",
-                              str(runs)]) == 0
-    return root, runs
+    return tiny_cards, tiny_mtsac_runs
 
 
 @pytest.fixture
@@ -439,16 +457,22 @@ def test_existing_results_are_not_overwritten_silently(tiny_runs, tmp_path, caps
     assert submit_to(tiny_runs, tmp_path, "--replace") == 0
 
 
-def test_the_leaderboard_names_a_plugin_by_its_name_not_its_folder(tmp_path, smoke_records):
-    results = tmp_path / "results"
-    for seed in range(10):
-        record = as_full(smoke_records["mtrl-mt10"], seed, None, 0.5)
+def test_the_leaderboard_names_a_plugin_by_its_name_not_its_folder(board, tmp_path, capsys):
+    """A plugin's records sit in a folder named without its ':'; the build knows them by
+    the name (here one that is not installed, so its records are refused by that name)."""
+    for path in sorted((board / "mtrl-mt10" / "random").glob("seed-*.json")):
+        record = json.loads(path.read_text())
         record["method"] = {**record["method"], "name": "mw_expert:expert"}
-        path = results / "mtrl-mt10" / "mw_expert__expert" / f"seed-{seed}.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(record))
-    page = leaderboard.render(results)
-    assert "| mw_expert:expert |" in page and "mw_expert__expert" not in page
+        moved = board / "mtrl-mt10" / "mw_expert__expert" / path.name
+        moved.parent.mkdir(exist_ok=True)
+        moved.write_text(json.dumps(record))
+        path.unlink()
+    assert set(leaderboard.load_results(board)["mtrl-mt10"]) == {"mtsac", "mw_expert:expert"}
+    assert leaderboard.main(["--results", str(board), "--out", str(tmp_path / "lb.md")]) == 1
+    err = capsys.readouterr().err
+    assert "mw_expert__expert/seed-0.json: method.name: " in err and "mw_expert:expert" in err
+    page = (tmp_path / "lb.md").read_text()
+    assert "mw_expert" not in page and "| mtsac |" in page  # the rest of the board stands
 
 
 def _late_n(record):

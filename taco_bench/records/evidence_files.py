@@ -19,6 +19,7 @@ from taco_bench.cards.protocols import snapshot_steps
 from taco_bench.records.types import STAGE_FILES, Curve, RecordLike, as_record
 from taco_bench.store.reading import CHECKPOINT_LIMIT, sha256_limited
 from taco_bench.store.run_files import (
+    metrics_file_name,
     policy_file_name,
     snapshot_file,
     snapshot_file_name,
@@ -50,6 +51,13 @@ def submission_files(record: RecordLike, run_dir: Path) -> dict[str, Path]:
         for step in steps:
             files[snapshot_file_name(stage, step)] = snapshot_file(folder, step)
     return files
+
+
+def published_metrics(record: RecordLike, run_dir: Path) -> dict[str, Path]:
+    """What a submission publishes in results/ of a record's run folder: each stage's
+    metrics.jsonl, by its name in the seed's folder there (beside ``seed-<n>.json``)."""
+    return {metrics_file_name(stage): stage_folder(run_dir, stage) / STAGE_FILES["metrics"]
+            for stage in as_record(record).stage_curves()}
 
 
 def file_sha256(path: Path) -> str | None:

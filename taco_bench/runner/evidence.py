@@ -27,14 +27,18 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard
 from taco_bench.cards.schema import to_plain
 from taco_bench.records.evidence_files import file_sha256, record_snapshot_steps
 from taco_bench.records.types import STAGE_FILES, Problem, Record, RecordLike, as_record
 from taco_bench.store.reading import InputFileError
-from taco_bench.store.run_files import snapshot_file, snapshot_file_name, stage_folder
+from taco_bench.store.run_files import (
+    metrics_file_name,
+    snapshot_file,
+    snapshot_file_name,
+    stage_folder,
+)
 
 
 def _learns(record: Record) -> bool:
@@ -63,11 +67,37 @@ def record_problems(record: RecordLike, protocol: ProtocolCard,
                  "an overridden budget)")]  # everything else rests on the stage
     return record.protocol_problems(protocol, budget, _learns(record))
 def folder_problems(record: RecordLike, run_dir: Path) -> list[Problem]:
-    """The record against the run folder it was read from: its evidence hashes, and the
-    eval lines of each stage's metrics.jsonl against its curve."""
+    """The record against the run folder it was read from: its evidence hashes (each
+    stage's metrics.jsonl, policy and snapshots), and each stage's curve against the
+    eval lines of its metrics.jsonl."""
+    record = as_record(record)
+    files = {}
+    for stage, steps in record_snapshot_steps(record).items():
+        folder = stage_folder(run_dir, stage)
+        files[stage] = {kind: folder / name for kind, name in STAGE_FILES.items()}
+        files[stage].update({f"snapshots.{step}": snapshot_file(folder, step)
+                             for step in steps})
+    return _evidence_problems(record, files)
+
+
+def published_problems(record: RecordLike, folder: Path) -> list[Problem]:
+    """The record against what its submission published in results/ (``folder``: the
+    seed's folder beside its record): each stage's metrics.jsonl against its hash and
+    the curve. The policies are not in results/ (nor in git); ``--verify`` checks them."""
+    record = as_record(record)
+    return _evidence_problems(record, {
+        stage: {"metrics": Path(folder) / metrics_file_name(stage)}
+        for stage in record.stage_curves()})
+
+
+def _evidence_problems(record: Record, files: Mapping[str, Mapping[str, Path]]
+                       ) -> list[Problem]:
+    """The record's evidence against ``files`` (stage -> evidence kind -> where the file
+    is: 'metrics', 'policy', 'snapshots.<env steps>'): each file there with the hash the
+    evidence names; the evidence names the record's stages and snapshot points; each
+    metrics file's header is the record's run and its eval lines are the curve."""
     from taco_bench.logs.metrics_file import MetricsFileError, read_metrics
 
-    record = as_record(record)
     evidence, version = record.evidence, record.schema_version
     if version < 2 or evidence is None:
         return [("evidence", f"missing: a record of schema {version} holds "
@@ -78,22 +108,20 @@ def folder_problems(record: RecordLike, run_dir: Path) -> list[Problem]:
                  "taco-bench")]
     problems: list[Problem] = []
     curves = record.stage_curves()
-    problems += _header_problems(record, run_dir, curves)
+    metrics_files = {stage: files[stage]["metrics"] for stage in curves}
+    problems += _header_problems(record, metrics_files)
     if set(evidence) != set(curves):
         problems.append(("evidence", "does not name the record's stages"))
     points = record_snapshot_steps(record)
     for stage, curve in curves.items():
-        hashes = evidence.get(stage, {})
-        files = {kind: stage_folder(run_dir, stage) / name for kind, name in STAGE_FILES.items()}
-        named = hashes.get("snapshots", {})
+        hashes = dict(evidence.get(stage, {}))
+        named = hashes.pop("snapshots", {})
         if sorted(named, key=int) != [str(step) for step in points[stage]]:
             problems.append((f"evidence.{stage}.snapshots", f"names the points "
                              f"{sorted(map(int, named))}; the stage keeps those at "
                              f"{points[stage]} env steps"))
-        for step in points[stage]:
-            files[f"snapshots.{step}"] = snapshot_file(stage_folder(run_dir, stage), step)
-            hashes = {**hashes, f"snapshots.{step}": named.get(str(step))}
-        for kind, path in files.items():
+        hashes.update({f"snapshots.{step}": named.get(str(step)) for step in points[stage]})
+        for kind, path in files[stage].items():
             try:
                 found = file_sha256(path)
             except InputFileError as err:  # a FIFO, /dev/zero, a file no run wrote
@@ -106,7 +134,7 @@ def folder_problems(record: RecordLike, run_dir: Path) -> list[Problem]:
             elif hashes.get(kind) != found:
                 problems.append((f"evidence.{stage}.{kind}", f"{path} is not the file the "
                                  "record was made from (its sha256 differs)"))
-        metrics = stage_folder(run_dir, stage) / STAGE_FILES["metrics"]
+        metrics = metrics_files[stage]
         if not metrics.exists():
             continue
         try:
@@ -125,15 +153,13 @@ def _rates(success: Mapping[str, float]) -> str:
     return ", ".join(f"{task} {rate:.2f}" for task, rate in success.items())
 
 
-def _header_problems(record: Record, run_dir: Path, curves: Mapping[str, Any]
-                     ) -> list[Problem]:
+def _header_problems(record: Record, metrics_files: Mapping[str, Path]) -> list[Problem]:
     """Each stage's metrics header says it ran this protocol card, budget, seed and
     method card: a record copied into another seed's name does not pass."""
     from taco_bench.logs.metrics_file import MetricsFileError, read_metrics
 
     problems: list[Problem] = []
-    for stage in curves:
-        path = stage_folder(run_dir, stage) / STAGE_FILES["metrics"]
+    for stage, path in metrics_files.items():
         if not path.exists():
             continue
         try:

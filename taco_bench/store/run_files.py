@@ -64,6 +64,13 @@ def policy_file_name(stage: str) -> str:
     return f"{stage}.pt"
 
 
+def metrics_file_name(stage: str) -> str:
+    """A stage's metrics.jsonl as a submission publishes it in results/, in the seed's
+    folder beside its record (``seed-<n>/final.metrics.jsonl`` or ``<task>.metrics.jsonl``):
+    what the leaderboard's build checks the record's evidence and curve against."""
+    return f"{stage}.{METRICS}"
+
+
 def snapshot_file_name(stage: str, env_steps: int) -> str:
     """A snapshot in a submission's policies folder, beside its stage's final policy."""
     return f"{stage}@{env_steps}.pt"

@@ -31,6 +31,13 @@ SLICE_FRACTIONS = (0.0, 1 / 7, 1 / 3, 1 / 2, 2 / 3, 1.0)  # where each tensor is
 
 # SAC-scratch learns one task at a time (the transfer protocols' baseline): MT10's first
 ONE_TASK_METHODS = frozenset({"sac"})
+# PCGrad projects only the task gradients that conflict, and at initial weights none do:
+# the entropy bonus (-alpha log pi, about -36 at mtrl's log-std bounds) outweighs Meta-
+# World's rewards, so every task's target pulls its Q the same way. Its batch scales the
+# rewards by ten and gives the odd tasks' the other sign, [0, 100] and [-100, 0], so that
+# from the first update the critics' task gradients conflict (each with half the tasks)
+# and its projection, and the order of it, are what the golden update checks.
+CONFLICTING_REWARD_METHODS = frozenset({"pcgrad"})
 
 
 def mt10_tasks() -> tuple[str, ...]:
@@ -59,7 +66,8 @@ def golden_agent(method: str, seed: int, **changes: Any):
 def golden_batch(agent: Any, seed: int) -> Batch:
     """A task-grouped batch of the card's size: ``T`` chunks of ``batch_size / T``, one per
     task in task order. Observations and actions in [-1, 1] (Meta-World's action box, its
-    observations' usual range), rewards in [0, 10] (Meta-World's), a few ended episodes."""
+    observations' usual range), rewards in [0, 10] (Meta-World's; but see
+    ``CONFLICTING_REWARD_METHODS``), a few ended episodes."""
     spec, size = agent.spec, agent.config.batch_size
     chunks = spec.num_tasks
     if size % chunks:
@@ -70,10 +78,14 @@ def golden_batch(agent: Any, seed: int) -> Batch:
     def uniform(*shape: int, low: float = -1.0, high: float = 1.0) -> torch.Tensor:
         return low + (high - low) * torch.rand(shape, generator=gen)
 
+    obs = uniform(chunks, per, spec.obs_dim)
+    action = uniform(chunks, per, spec.action_dim)
+    reward = uniform(chunks, per, low=0.0, high=10.0)
+    if agent.name in CONFLICTING_REWARD_METHODS:
+        odd = torch.arange(chunks) % 2 == 1
+        reward = torch.where(odd[:, None], -10.0, 10.0) * reward
     return Batch(
-        obs=uniform(chunks, per, spec.obs_dim),
-        action=uniform(chunks, per, spec.action_dim),
-        reward=uniform(chunks, per, low=0.0, high=10.0),
+        obs=obs, action=action, reward=reward,
         next_obs=uniform(chunks, per, spec.obs_dim),
         terminated=(torch.rand((chunks, per), generator=gen) < TERMINATED_SHARE).float(),
         chunk_task=torch.arange(chunks),

@@ -99,3 +99,27 @@ def parse_sinks(values: list[str]) -> tuple[str, ...]:
     sinks = tuple(dict.fromkeys(names))
     check_sinks(sinks)
     return sinks
+
+
+def add_signing_flags(parser: argparse.ArgumentParser) -> None:
+    """--sign-key and --signer: who signs the stamps a re-evaluation (--verify) writes."""
+    parser.add_argument("--sign-key", metavar="KEY", default=None,
+                        help="with --verify: sign each stamp with this SSH private key "
+                        "(Ed25519, ssh-keygen -Y sign); a stamp counts only where "
+                        "results/allowed_signers lists its key for --signer")
+    parser.add_argument("--signer", metavar="NAME", default=None,
+                        help="with --sign-key: your name as results/allowed_signers lists it")
+
+
+def signing_from(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """The Signing the flags name (taco_bench.records.verification), or None."""
+    from taco_bench.records.verification import Signing
+
+    if (args.sign_key is None) != (args.signer is None):
+        parser.error("--sign-key and --signer go together: the key signs, the name says whose")
+    if args.sign_key is None:
+        return None
+    if not Path(args.sign_key).is_file():
+        parser.error(f"--sign-key {args.sign_key}: no such file (an SSH private key: "
+                     "ssh-keygen -t ed25519 makes one)")
+    return Signing(args.signer, Path(args.sign_key))

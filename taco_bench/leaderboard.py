@@ -61,8 +61,16 @@ from taco_bench.records.protocol_metrics import (
     success_normalized_steps,
     transfer_cost,
 )
+from taco_bench.records.signatures import SignatureError, SigningError, read_allowed_signers
 from taco_bench.records.types import Record, ResultError, TargetResult, load_record, record_type
-from taco_bench.records.verification import LEADERBOARD, add_stamps, read_stamps, row_mark
+from taco_bench.records.verification import (
+    ALLOWED_SIGNERS,
+    LEADERBOARD,
+    Signing,
+    add_stamps,
+    counted_stamps,
+    row_mark,
+)
 from taco_bench.store.atomic import atomic_write_text
 from taco_bench.store.run_files import folder_name
 
@@ -80,7 +88,8 @@ CHECKED_LEGEND = (
     "and method cards, its own arithmetic and the metrics files published beside it in "
     "`results/` (their hashes and its curve); its numbers are self-reported. "
     "*re-evaluated*: its policies were evaluated again, by the command and taco-bench "
-    "version named, and gave the record's final success exactly and its curve's success "
+    "version named, as the verifier named signed (a stamp counts only signed with a key "
+    "`results/allowed_signers` lists for them), and gave the record's final success exactly and its curve's success "
     "at the evaluation points 1/5, 2/5, 3/5 and 4/5 of the way through each stage (those "
     "it reached) within sampling error (Fisher's exact test), so the curve came from "
     "policies that had those successes. No check proves the training budget "
@@ -431,7 +440,8 @@ FULL_INTRO = (
     "measured under, with the sources; **≠ card** marks a row measured under other env "
     "steps, episode length, evaluation episodes or goals than the card's, **uncited** one "
     "whose number has no source we could cite. Only records that pass every check this "
-    "build runs (a protocol card as it is now among them) are counted; IQM intervals are 95% stratified bootstrap intervals "
+    "build runs (a protocol card as it is now among them) are counted; IQM intervals are "
+    "95% stratified bootstrap intervals "
     f"({BOOTSTRAP_REPS} replicates, seed {BOOTSTRAP_SEED}).")
 
 
@@ -445,22 +455,26 @@ class Pages:
     notes: dict[str, str]  # protocol -> its notes page (leaderboard/<protocol>.md)
     figures: dict[str, stats.Aggregates]
     refused: list[str]  # the records left off the page, each "path: field: reason"
+    stamp_notes: list[str]  # the stamps that count as none, each naming why
 
 
 def build_pages(results_dir: Path) -> Pages:
     admission = admit(results_dir)
+    allowed = read_allowed_signers(Path(results_dir) / ALLOWED_SIGNERS)
     out = ["# taco-bench leaderboard", "", INTRO, "", *CHECKED_LEGEND, ""]
-    notes_pages, figures = {}, {}
+    notes_pages, figures, stamp_notes = {}, {}, []
     for name in protocol_names():
         card = load_protocol(name)
         records = admission.shown.get(name, {})
         head = [f"{card.description} Reproduces `{card.reported_in}`; card v{card.version}, "
                 f"`{card.hash[:19]}`; {card.seeds} seeds per method.", ""]
         section = _mtrl_section if card.kind == "mtrl" else _transfer_section
-        marks = {method: row_mark([r.to_json() for r in rs],
-                                  read_stamps(results_dir / name / folder_name(method)))
-                 + version_mark(r.to_json() for r in rs)
-                 for method, rs in records.items()}
+        marks = {}
+        for method, rs in records.items():
+            stamps, problems = counted_stamps(results_dir / name / folder_name(method), allowed)
+            stamp_notes += problems
+            marks[method] = (row_mark([r.to_json() for r in rs], stamps)
+                             + version_mark(r.to_json() for r in rs))
         table, (short, full) = section(card, records, marks)
         link = f"{FIGURES}/{name}.md"
         out += [f"## {name}", "", *head, *table, "", *short, *([""] if short else []),
@@ -478,7 +492,8 @@ def build_pages(results_dir: Path) -> Pages:
             out += _figure_lines(card, figures[name])
             notes += _figure_lines(card, figures[name], folder="")
         notes_pages[name] = "\n".join(notes).rstrip() + "\n"
-    return Pages("\n".join(out).rstrip() + "\n", notes_pages, figures, admission.refused)
+    return Pages("\n".join(out).rstrip() + "\n", notes_pages, figures, admission.refused,
+                 stamp_notes)
 
 
 def build(results_dir: Path) -> tuple[str, dict[str, stats.Aggregates]]:
@@ -623,7 +638,7 @@ def _verify_record(record: Record, card: ProtocolCard, folder: Path, name: str
     return True, problems
 
 
-def verify(results_dir: Path, policies: Path) -> int:
+def verify(results_dir: Path, policies: Path, signing: Signing | None = None) -> int:
     """Every record the page shows (those of ``results_dir`` made under a current card)
     against its policies in ``policies`` (``<protocol>/<method>/seed-<n>/final.pt`` or
     ``<target>.pt``, and their snapshots ``<stage>@<env_steps>.pt``), evaluated again;
@@ -644,8 +659,8 @@ def verify(results_dir: Path, policies: Path) -> int:
                 checked += evaluated
                 if evaluated and not found:
                     passed[results_dir / protocol / folder_name(method)].append(record)
-    for row, records in sorted(passed.items()):
-        add_stamps(row, [record.to_json() for record in records], LEADERBOARD)
+    for row, records in sorted(passed.items()) if signing is not None else ():
+        add_stamps(row, [record.to_json() for record in records], LEADERBOARD, signing)
     for line in admission.refused:
         print(f"refused {line}", file=sys.stderr)
     for line in problems:
@@ -655,7 +670,10 @@ def verify(results_dir: Path, policies: Path) -> int:
                                            "(not on the page)" if admission.refused else ""),
           file=sys.stderr if problems or admission.refused else sys.stdout)
     stamped = sum(map(len, passed.values()))
-    if stamped:
+    if stamped and signing is None:
+        print(f"{stamped} record(s) passed; no stamp written, as none would count unsigned: "
+              "pass --sign-key and --signer to stamp them (SUBMITTING.md, 'Verifiers')")
+    elif stamped:
         print(f"stamped the {stamped} record(s) that passed as re-evaluated (verified.json "
               f"in their rows' folders of {results_dir}): rebuild the page with `python -m "
               "taco_bench.leaderboard` and commit both", flush=True)
@@ -678,9 +696,14 @@ def main(argv: list[str] | None = None) -> int:
                         "and snapshots from this folder again (submit's --policies), stamp "
                         "those that pass as re-evaluated (results/<protocol>/<method>/"
                         "verified.json), and exit 1 on any difference")
+    from taco_bench.cli import add_signing_flags, signing_from
+
+    add_signing_flags(parser)
     args = parser.parse_args(argv)
     from taco_bench.cards.schema import CardError
     from taco_bench.cli import one_line
+
+    signing = signing_from(parser, args)
     from taco_bench.store.reading import PAGE_LIMIT, InputFileError, read_text_limited
 
     if not Path(args.results).is_dir():  # a typo must not give an empty page (and delete
@@ -716,13 +739,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.verify is not None:
             try:
-                return verify(Path(args.results), Path(args.verify))
+                return verify(Path(args.results), Path(args.verify), signing)
             except OSError as err:  # the stamps could not be written
                 print(os_error_line(err, Path(err.filename or args.results)), file=sys.stderr)
                 return 1
         pages = build_pages(Path(args.results))
         page, figures = pages.page, pages.figures
-    except (ResultError, CardError) as err:  # a record, or a card, that cannot be read
+    except (ResultError, CardError, SignatureError, SigningError) as err:  # a record, a
+        # card or the allowed signers that cannot be read, a stamp that cannot be signed
         print(f"error: {one_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C: --verify evaluates for minutes; nothing was
@@ -732,6 +756,8 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERRUPTED
     for line in pages.refused:  # on the page: only what passed; CI fails on these
         print(f"refused {line}", file=sys.stderr)
+    for line in pages.stamp_notes:  # the rows lose their mark; nothing else fails
+        print(f"stamp {line}", file=sys.stderr)
     if args.check:
         try:
             current = (read_text_limited(out, PAGE_LIMIT, "leaderboard page")

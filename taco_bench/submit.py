@@ -27,10 +27,11 @@ from pathlib import Path
 from typing import Any
 
 from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard
-from taco_bench.cli import add_version_flag, one_line
+from taco_bench.cli import add_signing_flags, add_version_flag, one_line, signing_from
 from taco_bench.records.evidence_files import published_metrics, submission_files
+from taco_bench.records.signatures import SigningError
 from taco_bench.records.types import ResultError, read_record, record_text
-from taco_bench.records.verification import SUBMIT, add_stamps
+from taco_bench.records.verification import SUBMIT, Signing, add_stamps
 from taco_bench.runner.admission import admission_problems, pinned_versions, seed_shortfall
 from taco_bench.runner.evidence import (
     folder_problems,
@@ -139,7 +140,7 @@ def collect(run_dir: Path, verify: bool = False, dry_run: bool = False
 
 
 def _write(groups: Groups, results: Path, policies: Path, replace: bool, refuse: bool,
-           verified: bool = False) -> list[str]:
+           stamp_with: Signing | None = None) -> list[str]:
     """Write the accepted records into ``results`` and their policies into ``policies``,
     unless a record would silently replace one with other numbers (without
     ``replace``) or ``refuse``; returns those problems (then nothing is written). Call
@@ -184,9 +185,9 @@ def _write(groups: Groups, results: Path, policies: Path, replace: bool, refuse:
     if problems or refuse:
         return problems
     commit_files(results, writes)  # every record and policy of the submission, or none
-    for (protocol, method), seeds in sorted(groups.items()) if verified else ():
+    for (protocol, method), seeds in sorted(groups.items()) if stamp_with else ():
         add_stamps(results / protocol / folder_name(method),
-                   [record for _, record in seeds.values()], SUBMIT)
+                   [record for _, record in seeds.values()], SUBMIT, stamp_with)
     return []
 
 
@@ -196,11 +197,16 @@ def _say_refused(head: str, problems: list[str]) -> None:
         print(f"  - {line}", file=sys.stderr)
 
 
-def _proof_line(verified: bool) -> str:
+def _proof_line(verified: bool, signed: bool = False) -> str:
     """What an accepted row proves: re-evaluated, or consistency-checked only."""
+    if verified and signed:
+        return ("re-evaluated: their final policies and snapshots gave their curves, and your "
+                "signed stamps say so (their rows are marked so where results/allowed_signers "
+                "lists your key); the training budget stays self-reported")
     if verified:
-        return ("re-evaluated: their final policies and snapshots gave their curves (their "
-                "rows are marked so); the training budget stays self-reported")
+        return ("re-evaluated here, but not stamped: a stamp counts only signed (--sign-key, "
+                "--signer), so their rows are marked consistency-checked only until a listed "
+                "verifier runs leaderboard --verify on the published policies")
     return ("self-reported: these records were checked against their protocol, their own "
             "arithmetic and their run's files, not re-evaluated (their rows are marked "
             "consistency-checked only); --verify evaluates their policies again")
@@ -265,7 +271,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="rehearse: every check (with --verify, the re-evaluation too), "
                         "on runs of any budget (smoke too, each held against its own "
                         "budget), and write nothing; exit 0 if it would be accepted")
+    add_signing_flags(parser)
     args = parser.parse_args(argv)
+    signing = signing_from(parser, args)
     from taco_bench.cards.schema import CardError
 
     try:
@@ -292,10 +300,15 @@ def main(argv: list[str] | None = None) -> int:
                 for line in recover(results, [results, policies]):  # a killed submit's
                     print(line, file=sys.stderr)
                 problems += _write(groups, results, policies, args.replace, refuse=False,
-                                   verified=args.verify)
+                                   stamp_with=signing if args.verify else None)
     except OSError as err:
         print(f"error: {one_line(err)} (--results {results}, --policies {policies}: "
               "folders this user can write to)", file=sys.stderr)
+        return 1
+    except SigningError as err:  # after the commit: the records are in, unstamped
+        print(f"error: {err}; the records are in {results}, not stamped: sign them with "
+              "`python -m taco_bench.leaderboard --verify POLICIES --sign-key KEY --signer "
+              "NAME`", file=sys.stderr)
         return 1
     except KeyboardInterrupt:  # all or nothing (store/transaction.py)
         print("stopped by Ctrl-C while writing: the submission is in place whole or not at "
@@ -309,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"accepted {records} record(s) into {args.results}, their policies into "
           f"{args.policies}; now run `python -m taco_bench.leaderboard`, commit results/ and "
           "leaderboard.md, and publish the policies folder (SUBMITTING.md)")
-    print(_proof_line(args.verify))
+    print(_proof_line(args.verify, signing is not None))
     return 0
 
 

@@ -174,3 +174,50 @@ def board(tiny_results, tiny_cards, tmp_path, monkeypatch) -> Path:
     copy = tmp_path / "results"
     shutil.copytree(tiny_results, copy)
     return copy
+
+
+# -- a verifier: an SSH key that signs re-evaluation stamps, and its allowed-signers line --
+class Verifier:
+    """An Ed25519 key made for the session (OpenSSH's format, unencrypted), its signer
+    name, and what a maintainer would add to results/allowed_signers for it."""
+
+    def __init__(self, folder: Path, name: str = "verifier@taco-bench.test") -> None:
+        from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+        from cryptography.hazmat.primitives.serialization import (
+            Encoding,
+            NoEncryption,
+            PrivateFormat,
+        )
+
+        from taco_bench.records.signatures import public_key_line
+
+        self.private = Ed25519PrivateKey.generate()
+        self.key = Path(folder) / "id_ed25519"
+        self.key.write_bytes(self.private.private_bytes(Encoding.PEM, PrivateFormat.OpenSSH,
+                                                        NoEncryption()))
+        self.key.chmod(0o600)  # ssh-keygen refuses a private key others can read
+        self.name = name
+        self.line = public_key_line(self.private, name)
+
+    def flags(self) -> list[str]:
+        return ["--sign-key", str(self.key), "--signer", self.name]
+
+    def trust(self, results: Path) -> None:
+        """List this verifier in ``results``' allowed signers (as a maintainer would)."""
+        from taco_bench.records.verification import ALLOWED_SIGNERS
+
+        Path(results).mkdir(parents=True, exist_ok=True)
+        (Path(results) / ALLOWED_SIGNERS).write_text(self.line + "\n")
+
+    def sign_entry(self, entry: dict) -> dict:
+        """``entry`` (a stamp without its signature) signed, as add_stamps signs one."""
+        from taco_bench.records.signatures import armored_signature
+        from taco_bench.records.verification import stamp_message
+
+        entry = {**entry, "signer": entry.get("signer", self.name)}
+        return {**entry, "signature": armored_signature(stamp_message(entry), self.private)}
+
+
+@pytest.fixture(scope="session")
+def verifier(tmp_path_factory) -> Verifier:
+    return Verifier(tmp_path_factory.mktemp("verifier"))

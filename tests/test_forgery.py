@@ -84,15 +84,22 @@ def run_dir(runs: Path) -> Path:
     return runs / "mtrl-mt10" / "mtsac" / "full" / "seed-0"
 
 
-def submit_to(runs: Path, *extra: str) -> int:
+def submit_to(runs: Path, *extra: str, verifier=None) -> int:
+    """submit; with ``verifier`` (and --verify), its stamps signed by the verifier, whom
+    results/allowed_signers then lists."""
     root = runs.parent
-    return submit.main([str(runs), "--results", str(root / "results"), "--policies",
-                        str(root / "policies"), *extra])
+    signing = verifier.flags() if verifier is not None else []
+    status = submit.main([str(runs), "--results", str(root / "results"), "--policies",
+                          str(root / "policies"), *extra, *signing])
+    if verifier is not None and status == 0:
+        verifier.trust(root / "results")
+    return status
 
 
-def lb_verify(root: Path) -> int:
+def lb_verify(root: Path, verifier) -> int:
+    verifier.trust(root / "results")
     return leaderboard.main(["--results", str(root / "results"), "--verify",
-                             str(root / "policies")])
+                             str(root / "policies"), *verifier.flags()])
 
 
 def mark(root: Path) -> str:
@@ -151,7 +158,7 @@ def test_fisher_refuses_an_honest_count_at_most_alpha_of_the_time():
 
 
 # -- an honest record ---------------------------------------------------------------------
-def test_a_record_keeps_its_snapshots_and_verify_stamps_its_row(runs, capsys):
+def test_a_record_keeps_its_snapshots_and_verify_stamps_its_row(runs, capsys, verifier):
     folder = run_dir(runs)
     record = json.loads((folder / "result.json").read_text())
     assert record["schema_version"] == 3
@@ -168,9 +175,10 @@ def test_a_record_keeps_its_snapshots_and_verify_stamps_its_row(runs, capsys):
         "final.pt", *(f"final@{step}.pt" for step in SNAPSHOTS)]
     assert mark(root) == "consistency-checked only"
 
-    assert lb_verify(root) == 0
+    assert lb_verify(root, verifier) == 0
     assert "stamped the 1 record(s)" in capsys.readouterr().out
     assert mark(root).startswith("re-evaluated: `leaderboard --verify`, taco-bench ")
+    assert mark(root).endswith(f", signed by {verifier.name}")
 
     path = root / "results" / "mtrl-mt10" / "mtsac" / "seed-0.json"
     edited = json.loads(path.read_text())
@@ -181,7 +189,7 @@ def test_a_record_keeps_its_snapshots_and_verify_stamps_its_row(runs, capsys):
 
 
 # -- the two forgeries ----------------------------------------------------------------------
-def test_a_better_curve_with_its_hashes_recomputed_is_refused_by_verify(runs, capsys):
+def test_a_better_curve_with_its_hashes_recomputed_is_refused_by_verify(runs, capsys, verifier):
     """Forgery 1: metrics.jsonl and the record say every task succeeded at every point
     before the end (the final point, whose policy --verify has always re-evaluated,
     is left true), and the record's hashes are recomputed."""
@@ -195,7 +203,7 @@ def test_a_better_curve_with_its_hashes_recomputed_is_refused_by_verify(runs, ca
     assert "self-reported" in capsys.readouterr().out
     root = runs.parent
     assert mark(root) == "consistency-checked only"
-    assert lb_verify(root) == 1  # the published snapshots are not that curve's
+    assert lb_verify(root, verifier) == 1  # the published snapshots are not that curve's
     err = capsys.readouterr().err
     assert "mtrl-mt10/mtsac/seed-0: curve (final) at 160 env steps: the curve says 20/20" in err
     assert "Fisher's exact test" in err and "the policy re-evaluated gives" not in err
@@ -203,7 +211,7 @@ def test_a_better_curve_with_its_hashes_recomputed_is_refused_by_verify(runs, ca
 
     shutil.rmtree(root / "results")
     shutil.rmtree(root / "policies")
-    assert submit_to(runs, "--verify") == 1
+    assert submit_to(runs, "--verify", verifier=verifier) == 1
     err = capsys.readouterr().err
     assert "nothing was written" in err and "curve (final) at 640 env steps" in err
     assert not (root / "results").exists()
@@ -252,12 +260,12 @@ def test_an_untrained_network_with_a_fake_curve_ending_at_its_success_is_refused
 
 
 def test_a_curve_its_snapshots_really_had_passes_and_the_board_says_what_that_proves(
-        runs, capsys):
+        runs, capsys, verifier):
     """What cannot be refused: snapshots of policies that really had the curve's
     successes, whatever trained them. Here the same run's policies, relabelled: its
     curve is theirs, so --verify passes; the board says what that does and does not
     prove (no check proves the training budget)."""
-    assert submit_to(runs, "--verify") == 0
+    assert submit_to(runs, "--verify", verifier=verifier) == 0
     assert "the training budget stays self-reported" in capsys.readouterr().out
     root = runs.parent
     assert mark(root).startswith("re-evaluated: `submit --verify`, taco-bench ")
@@ -266,7 +274,7 @@ def test_a_curve_its_snapshots_really_had_passes_and_the_board_says_what_that_pr
     assert "*consistency-checked only*:" in page and "*re-evaluated*:" in page
 
 
-def test_a_record_of_the_schema_before_snapshots_is_refused_and_marked(runs, capsys):
+def test_a_record_of_the_schema_before_snapshots_is_refused_and_marked(runs, capsys, verifier):
     """An old record (schema 2: no snapshots): submit refuses it in one line naming the
     reason; in results/ already, leaderboard --verify refuses it with why (no
     traceback) and its row stays consistency-checked only."""
@@ -287,9 +295,9 @@ def test_a_record_of_the_schema_before_snapshots_is_refused_and_marked(runs, cap
     published = root / "policies" / "mtrl-mt10" / "mtsac" / "seed-0"
     published.mkdir(parents=True)
     shutil.copy(folder / "policy.pt", published / "final.pt")
-    assert mark(root) == "consistency-checked only"
-    assert lb_verify(root) == 1
+    assert lb_verify(root, verifier) == 1  # refused by the checks every build runs
     err = capsys.readouterr().err
     assert "Traceback" not in err
-    assert ("mtrl-mt10/mtsac/seed-0: a record of schema 2 keeps no snapshot policies" in err)
+    assert (f"refused {results / 'seed-0.json'}: evidence: a record of schema 2 keeps no "
+            "snapshot policies" in err)
     assert not (results / "verified.json").exists()

@@ -143,16 +143,23 @@ def test_the_leaderboard_removes_only_what_it_made_and_follows_no_symlink(board,
     assert (tmp_path / "leaderboard.md").read_text() == before
 
 
-def test_a_row_made_off_the_lock_says_which_versions_differ(board):
+def test_a_row_made_off_the_lock_says_which_versions_differ(board, tmp_path, capsys):
     path = board / "mtrl-mt10" / "mtsac" / "seed-1.json"
     record = json.loads(path.read_text())
-    record["versions"].update(torch="9.9.9+cpu", mujoco="3.5.0")
+    record["versions"].update(torch="9.9.9+cpu", gymnasium="1.9.9")
     path.write_text(json.dumps(record))
     page = leaderboard.render(board)
     (locked_torch,) = locked_versions()["torch"]
-    assert (f"consistency-checked only **≠ lock:** mujoco 3.5.0 (lock: 3.3.0); torch "
-            f"9.9.9+cpu (lock: {locked_torch}) |") in row_of(page, "mtsac")
+    (locked_gym,) = locked_versions()["gymnasium"]
+    assert (f"consistency-checked only **≠ lock:** gymnasium 1.9.9 (lock: {locked_gym}); "
+            f"torch 9.9.9+cpu (lock: {locked_torch}) |") in row_of(page, "mtsac")
     assert "≠ lock" not in row_of(page, "random")
+    # a package the benchmark pins (==) at another version: refused, not only marked
+    record["versions"]["mujoco"] = "3.5.0"
+    path.write_text(json.dumps(record))
+    assert leaderboard.main(["--results", str(board), "--out", str(tmp_path / "lb.md")]) == 1
+    assert f"refused {path}: versions.mujoco: the run used 3.5.0, the benchmark pins " \
+           "3.3.0" in capsys.readouterr().err
 
 
 def _zero_method_hash(record):
@@ -305,10 +312,15 @@ def submit_to(runs: Path, tmp_path: Path, *extra: str) -> int:
                         str(tmp_path / "policies"), *extra])
 
 
-def test_a_complete_submission_is_accepted_with_its_policies(tiny_runs, tmp_path):
-    assert submit_to(tiny_runs, tmp_path, "--verify") == 0
-    written = sorted(p.name for p in (tmp_path / "results" / "mtrl-mt10" / "mtsac").iterdir())
-    assert written == [f"seed-{i}.json" for i in range(3)] + ["verified.json"]  # --verify's
+def test_a_complete_submission_is_accepted_with_its_policies(tiny_runs, tmp_path, verifier):
+    assert submit_to(tiny_runs, tmp_path, "--verify", *verifier.flags()) == 0
+    row = tmp_path / "results" / "mtrl-mt10" / "mtsac"
+    written = sorted(p.name for p in row.iterdir())
+    assert written == [*(f"seed-{i}{suffix}" for i in range(3) for suffix in ("", ".json")),
+                       "verified.json"]  # the records, their metrics, --verify's stamps
+    for seed in range(3):  # each stage's metrics.jsonl, which every build checks again
+        assert (row / f"seed-{seed}" / "final.metrics.jsonl").read_bytes() == (
+            seed_dir(tiny_runs, seed) / "metrics.jsonl").read_bytes()
     policy = tmp_path / "policies" / "mtrl-mt10" / "mtsac" / "seed-1" / "final.pt"
     assert policy.read_bytes() == (seed_dir(tiny_runs, 1) / "policy.pt").read_bytes()
     leaderboard.render(tmp_path / "results")  # and the leaderboard takes them

@@ -188,7 +188,8 @@ def test_a_run_that_fails_for_a_reason_of_its_own_fails_alone(tmp_path, capsys):
     assert (out / "mtrl-mt10" / "random" / "smoke" / "seed-0" / "result.json").exists()
 
 
-def test_a_sweeps_folder_is_what_submit_and_plot_take(tiny_cards, tmp_path, monkeypatch):
+def test_a_sweeps_folder_is_what_submit_and_plot_take(tiny_cards, tmp_path, monkeypatch,
+                                                      verifier):
     """Full-budget runs on the tiny cards (conftest), one of them a stack: the sweep's
     --out goes to submit --verify and to plot as it is."""
     from taco_bench import plot, submit
@@ -199,7 +200,7 @@ def test_a_sweeps_folder_is_what_submit_and_plot_take(tiny_cards, tmp_path, monk
                        "--budget", "full", "--stack", "--engine", "local", "--vector-mode",
                        "sync", "--out", str(out)]) == 0
     assert submit.main([str(out), "--results", str(tmp_path / "results"), "--policies",
-                        str(tmp_path / "policies"), "--verify"]) == 0
+                        str(tmp_path / "policies"), "--verify", *verifier.flags()]) == 0
     accepted = sorted(p.relative_to(tmp_path / "results").as_posix()
                       for p in (tmp_path / "results").glob("*/*/seed-*.json"))
     assert accepted == [f"mtrl-mt10/{m}/seed-{s}.json" for m in ("mtsac", "random")

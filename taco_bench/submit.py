@@ -30,7 +30,7 @@ from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard
 from taco_bench.cli import add_signing_flags, add_version_flag, one_line, signing_from
 from taco_bench.records.evidence_files import published_metrics, submission_files
 from taco_bench.records.signatures import SigningError
-from taco_bench.records.types import ResultError, read_record, record_text
+from taco_bench.records.types import ResultError, as_record, read_record, record_text
 from taco_bench.records.verification import SUBMIT, Signing, add_stamps
 from taco_bench.runner.admission import admission_problems, pinned_versions, seed_shortfall
 from taco_bench.runner.evidence import (
@@ -67,9 +67,17 @@ def _verify_problems(record: dict[str, Any], path: Path, card: ProtocolCard,
     what = (f"its final policies and {kept} curve snapshot(s)" if kept else
             "its final policies (its run kept no curve snapshots: a smoke budget keeps none)")
     print(f"verifying {path}: evaluating {what} again", flush=True)
-    return [problem for stage, policy in policies.items()  # a failure names its file
-            for problem in stage_reevaluation_problems(record, stage, policy, card,
-                                                       snapshots.get(stage, {}), budget)]
+    problems = [problem for stage, policy in policies.items()  # a failure names its file
+                for problem in stage_reevaluation_problems(record, stage, policy, card,
+                                                           snapshots.get(stage, {}), budget)]
+    if not problems:  # what it found, said (a failure says it as its problems)
+        how = ("exactly (a CPU run: evaluation is deterministic)"
+               if as_record(record).device.startswith("cpu") else
+               "the final exactly, the snapshots within sampling error (a GPU run)")
+        print("  re-evaluated: each stage's final success"
+              + (f" and the curve at its {kept} snapshot point(s)" if kept else "")
+              + f" as the record says, {how}", flush=True)
+    return problems
 
 
 def check_record(path: Path, record: dict[str, Any], pins: dict[str, str],

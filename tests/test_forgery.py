@@ -2,7 +2,9 @@
 
 A record keeps and hashes the policies of evenly spaced evaluation points of each stage
 (its snapshots), and --verify (submit's and the leaderboard's) evaluates them again
-against the curve, within the evaluation's sampling error (Fisher's exact test). The two
+against the curve: exactly for a run on the CPU (an evaluation there is deterministic,
+as the final policy's check has it), within the evaluation's sampling error (Fisher's
+exact test) for a run on a GPU. The two
 forgeries a hostile tester found, each with every hash recomputed, are refused by
 --verify: a better curve written into metrics.jsonl, and an untrained network with a
 fake curve that ends at that network's true success. submit without --verify says its
@@ -205,8 +207,10 @@ def test_a_better_curve_with_its_hashes_recomputed_is_refused_by_verify(runs, ca
     assert mark(root) == "consistency-checked only"
     assert lb_verify(root, verifier) == 1  # the published snapshots are not that curve's
     err = capsys.readouterr().err
-    assert "mtrl-mt10/mtsac/seed-0: curve (final) at 160 env steps: the curve says 20/20" in err
-    assert "Fisher's exact test" in err and "the policy re-evaluated gives" not in err
+    assert "mtrl-mt10/mtsac/seed-0: curve (final) at 160 env steps: the curve says reach " \
+           "1.00" in err
+    assert "an evaluation on the CPU is deterministic" in err
+    assert "the policy re-evaluated gives" not in err  # the final point is true
     assert mark(root) == "consistency-checked only"  # no stamp
 
     shutil.rmtree(root / "results")
@@ -254,9 +258,27 @@ def test_an_untrained_network_with_a_fake_curve_ending_at_its_success_is_refused
     assert submit_to(runs, "--verify") == 1
     err = capsys.readouterr().err
     assert "the policy re-evaluated gives" not in err  # the final policy is what it says
-    for step in (320, 480, 640):  # ...its snapshots are not the curve's (at 160 env
-        # steps, 10 of 20 against a few is within sampling error)
-        assert f"curve (final) at {step} env steps: the curve says 20/20" in err
+    for step in SNAPSHOTS:  # ...its snapshots are not the curve's (at 160 env steps too:
+        # 10 of 20 against a few, within sampling error, but not the same numbers)
+        assert f"curve (final) at {step} env steps: the curve says " in err
+
+
+def test_a_curve_one_episode_better_than_its_snapshot_is_refused(runs, capsys, verifier):
+    """The slack a sampling-error test leaves (one successful episode more than the
+    policy kept there has, at one point, with every hash recomputed) is refused: on the
+    CPU a snapshot re-evaluates to its curve point exactly."""
+    folder = run_dir(runs)
+    curve = curve_of(folder)
+    point = curve[2]  # a snapshot point (320 env steps)
+    task = min(point["success"], key=point["success"].get)
+    point["success"][task] += 0.5  # one of its 2 episodes
+    rewrite(folder, curve)
+    assert submit_to(runs) == 0  # self-reported, it passes
+    capsys.readouterr()
+    assert lb_verify(runs.parent, verifier) == 1
+    err = capsys.readouterr().err
+    assert f"curve (final) at {point['env_steps']} env steps: the curve says " in err
+    assert err.count("curve (final) at") == 1  # the other points are the policies' own
 
 
 def test_a_curve_its_snapshots_really_had_passes_and_the_board_says_what_that_proves(

@@ -569,7 +569,8 @@ def test_dry_run_rehearses_a_whole_submission_on_a_smoke_run(random_smoke, tmp_p
             in out)
     assert "note: " in out and "1 seed(s) (0), the protocol needs 10" in out  # not refused
     assert f"verifying {random_smoke / 'smoke' / 'seed-0' / 'result.json'}" in out
-    assert "re-evaluated:" in out
+    assert ("  re-evaluated: each stage's final success as the record says, exactly (a CPU "
+            "run: evaluation is deterministic)") in out  # what the re-evaluation found
     assert not (tmp_path / "results").exists() and not (tmp_path / "policies").exists()
 
 

@@ -15,8 +15,9 @@ Three levels, each a list of problems ``(field, reason)`` (empty: none):
   the CPU; a run made on a GPU may differ by an episode where float arithmetic tips a
   success, and the message says so. Each stage's snapshots (the policies of 4 evenly
   spaced evaluation points before its end, cards.protocols.snapshot_steps) are evaluated
-  again too, and must have had the curve's success there within sampling error
-  (:func:`fisher_p`), so that a curve has to come from policies that had it.
+  again too, and must give the curve's success there exactly for a CPU run, and within
+  sampling error (:func:`fisher_p`) for a GPU run, so that a curve has to come from
+  policies that had it.
 
 None of them proves the training budget: the policies could have been trained longer,
 or otherwise, than the record says. Only training again can show that.
@@ -233,10 +234,13 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
                           budget: str = FULL_BUDGET) -> list[Problem]:
     """Each stage's policy file (hash checked against the evidence), evaluated again on
     the CPU as the run evaluated it; its per-task success must be the record's. Each of
-    its ``snapshots`` (env steps -> file, hash checked too), evaluated again, must have
-    had the curve's success at that point within the evaluation's own sampling error:
-    Fisher's exact test of the two success counts (over all the stage's evaluation
-    episodes), at ALPHA shared by every snapshot of the record. ``budget``: the stage
+    its ``snapshots`` (env steps -> file, hash checked too), evaluated again, must give
+    the curve's per-task success at that point exactly where the run was on the CPU (an
+    evaluation is a function of the policy, the goals and the wave width: the same
+    numbers, as for the final policy). A run on a GPU may tip an episode either way, so
+    there the curve must be within the evaluation's own sampling error: Fisher's exact
+    test of the two success counts (over all the stage's evaluation episodes), at ALPHA
+    shared by every snapshot of the record. ``budget``: the stage
     the record ran (a submission's: full; ``submit --dry-run`` rehearses on others)."""
     import torch
 
@@ -296,6 +300,14 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
                 problems.append((field, f"the curve has no evaluation at {step} env steps"))
                 continue
             result = evaluated(name, snapshot)
+            if typed.device.startswith("cpu"):  # deterministic: the curve's own numbers
+                if result.per_task() != points[step]:
+                    problems.append((f"curve ({name}) at {step} env steps", (
+                        f"the curve says {_rates(points[step])}, and the policy kept there "
+                        f"({snapshot}) re-evaluated gives {_rates(result.per_task())}: an "
+                        "evaluation on the CPU is deterministic (the same goals, waves and "
+                        "kernels as the run's), so the curve is not that policy's")))
+                continue
             episodes = result.success.size
             found = int(result.success.sum())
             said = round(sum(points[step].values()) * plan.stage.eval_episodes_per_task)

@@ -112,8 +112,8 @@ def add_signing_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def signing_from(parser: argparse.ArgumentParser, args: argparse.Namespace):
-    """The Signing the flags name (taco_bench.records.verification), or None."""
-    from taco_bench.records.verification import Signing
+    """The Signing the flags name (taco_bench.records.stamps), or None."""
+    from taco_bench.records.stamps import Signing
 
     if (args.sign_key is None) != (args.signer is None):
         parser.error("--sign-key and --signer go together: the key signs, the name says whose")

@@ -17,7 +17,7 @@ that fails one is refused by name on stderr and left off the page, and the comma
 exits 1; a row's seeds and marks count only what passed. Smoke-budget and misplaced
 records stop the build (exit 2). The policies are not in the repository: their hashes
 and their numbers are what ``--verify`` checks.
-Each row says what was checked of its records (:mod:`taco_bench.records.verification`):
+Each row says what was checked of its records (:mod:`taco_bench.records.stamps`):
 re-evaluated (``--verify`` evaluates every record's final policies and snapshots from
 the published policies again and stamps those that pass, by command and version), or
 consistency-checked only.
@@ -62,8 +62,7 @@ from taco_bench.records.protocol_metrics import (
     transfer_cost,
 )
 from taco_bench.records.signatures import SignatureError, SigningError, read_allowed_signers
-from taco_bench.records.types import Record, ResultError, TargetResult, load_record, record_type
-from taco_bench.records.verification import (
+from taco_bench.records.stamps import (
     ALLOWED_SIGNERS,
     LEADERBOARD,
     Signing,
@@ -71,6 +70,7 @@ from taco_bench.records.verification import (
     counted_stamps,
     row_mark,
 )
+from taco_bench.records.types import Record, ResultError, TargetResult, load_record, record_type
 from taco_bench.store.atomic import atomic_write_text
 from taco_bench.store.run_files import folder_name
 
@@ -138,10 +138,10 @@ class Admission:
 
 def admit(results_dir: Path, results: Results | None = None) -> Admission:
     """Every record of ``results_dir`` checked (:func:`taco_bench.runner.admission.
-    admission_problems` and :func:`taco_bench.runner.evidence.published_problems`); a
+    admission_problems` and :func:`taco_bench.runner.verification.published_problems`); a
     row whose passing records are fewer than its protocol's seeds is refused whole."""
     from taco_bench.runner.admission import admission_problems, pinned_versions, seed_shortfall
-    from taco_bench.runner.evidence import published_problems
+    from taco_bench.runner.verification import published_problems
 
     results = load_results(results_dir) if results is None else results
     pins, refused = pinned_versions(), []
@@ -615,7 +615,7 @@ def _verify_record(record: Record, card: ProtocolCard, folder: Path, name: str
     problems against its policies in ``folder``, each stage's policy evaluated again."""
     from taco_bench.cards.files import UnknownNameError
     from taco_bench.methods.registry import get_method
-    from taco_bench.runner.evidence import published_policies, stage_reevaluation_problems
+    from taco_bench.runner.verification import published_policies, stage_reevaluation_problems
 
     method = record.method_name
     try:
@@ -644,7 +644,7 @@ def verify(results_dir: Path, policies: Path, signing: Signing | None = None) ->
     against its policies in ``policies`` (``<protocol>/<method>/seed-<n>/final.pt`` or
     ``<target>.pt``, and their snapshots ``<stage>@<env_steps>.pt``), evaluated again;
     the records it leaves out are listed, with why. Each record that passes is stamped
-    in its row's verified.json (:mod:`taco_bench.records.verification`)."""
+    in its row's verified.json (:mod:`taco_bench.records.stamps`)."""
     admission = admit(results_dir)
     problems, checked = [], 0
     passed: dict[Path, list[Record]] = defaultdict(list)

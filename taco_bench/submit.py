@@ -30,10 +30,10 @@ from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard
 from taco_bench.cli import add_signing_flags, add_version_flag, one_line, signing_from
 from taco_bench.records.evidence_files import published_metrics, submission_files
 from taco_bench.records.signatures import SigningError
+from taco_bench.records.stamps import SUBMIT, Signing, add_stamps
 from taco_bench.records.types import ResultError, as_record, read_record, record_text
-from taco_bench.records.verification import SUBMIT, Signing, add_stamps
 from taco_bench.runner.admission import admission_problems, pinned_versions, seed_shortfall
-from taco_bench.runner.evidence import (
+from taco_bench.runner.verification import (
     folder_problems,
     run_folder_policies,
     stage_reevaluation_problems,
@@ -48,7 +48,7 @@ REPO = Path(__file__).resolve().parent.parent
 EXIT_INTERRUPTED = 130  # 128 + SIGINT
 
 
-Problem = tuple[str, str]  # (field, reason), as taco_bench.runner.evidence gives them
+Problem = tuple[str, str]  # (field, reason), as taco_bench.runner.verification gives them
 
 
 def smoke_refusal(path: Path, budget: str) -> str:

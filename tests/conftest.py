@@ -204,7 +204,7 @@ class Verifier:
 
     def trust(self, results: Path) -> None:
         """List this verifier in ``results``' allowed signers (as a maintainer would)."""
-        from taco_bench.records.verification import ALLOWED_SIGNERS
+        from taco_bench.records.stamps import ALLOWED_SIGNERS
 
         Path(results).mkdir(parents=True, exist_ok=True)
         (Path(results) / ALLOWED_SIGNERS).write_text(self.line + "\n")
@@ -212,7 +212,7 @@ class Verifier:
     def sign_entry(self, entry: dict) -> dict:
         """``entry`` (a stamp without its signature) signed, as add_stamps signs one."""
         from taco_bench.records.signatures import armored_signature
-        from taco_bench.records.verification import stamp_message
+        from taco_bench.records.stamps import stamp_message
 
         entry = {**entry, "signer": entry.get("signer", self.name)}
         return {**entry, "signature": armored_signature(stamp_message(entry), self.private)}

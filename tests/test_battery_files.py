@@ -29,7 +29,7 @@ from taco_bench import leaderboard
 from taco_bench.cli import EXIT_RUN, EXIT_USAGE
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.export import main as export_main
-from taco_bench.records.verification import STAMP_FILE
+from taco_bench.records.stamps import STAMP_FILE
 from taco_bench.store import reading
 from taco_bench.store.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from taco_bench.store.reading import InputFileError

@@ -18,7 +18,7 @@ from battery import read_json, results_with
 
 from taco_bench import leaderboard
 from taco_bench.records.markdown import cell_text
-from taco_bench.records.verification import LEADERBOARD, STAMP_FILE, record_digest
+from taco_bench.records.stamps import LEADERBOARD, STAMP_FILE, record_digest
 
 HOSTILE = "0.2.0 | 99.9 | <img src=x onerror=alert(1)>\n\n# [click](https://example.org) `x`"
 

@@ -29,7 +29,7 @@ from conftest import tiny_stage
 from taco_bench import leaderboard, submit
 from taco_bench.cards.files import cards_root
 from taco_bench.records.evidence_files import file_sha256
-from taco_bench.runner.evidence import ALPHA, fisher_p
+from taco_bench.runner.verification import ALPHA, fisher_p
 from taco_bench.store.run_files import snapshot_file
 
 TINY_FULL = tiny_stage(total_env_steps=800, eval_interval=160, eval_episodes_per_task=2,

@@ -507,7 +507,7 @@ def _cost(record):
 def test_a_transfer_records_arithmetic_is_recomputed(smoke_records, edit, field):
     """The transfer branch of the checks, on a real (smoke) transfer record held
     against its own budget: as made it passes; each edit is named."""
-    from taco_bench.runner.evidence import record_problems
+    from taco_bench.runner.verification import record_problems
 
     card = load_protocol("transfer-3to1")
     record = copy.deepcopy(smoke_records["transfer-3to1"])

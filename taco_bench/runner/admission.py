@@ -9,10 +9,10 @@ problems ``(field, reason)``, the reason naming the fix:
 * its protocol card is the current one (name, hash), and its method card is the
   installed one (version, and hash as the record's stage runs it);
 * the packages taco-bench pins by ``==`` are at those versions;
-* the protocol's arithmetic holds (:func:`taco_bench.runner.evidence.record_problems`).
+* the protocol's arithmetic holds (:func:`taco_bench.runner.verification.record_problems`).
 
 What the run's files add (their hashes, the curve in metrics.jsonl) is
-:mod:`taco_bench.runner.evidence`'s; the seed count is a group's, :func:`seed_shortfall`.
+:mod:`taco_bench.runner.verification`'s; the seed count is a group's, :func:`seed_shortfall`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from taco_bench.cards.plan import plan_budget
 from taco_bench.cards.protocols import ProtocolCard, load_protocol
 from taco_bench.methods.registry import get_method
 from taco_bench.records.types import Problem
-from taco_bench.runner.evidence import record_problems
+from taco_bench.runner.verification import record_problems
 
 
 def pinned_versions() -> dict[str, str]:

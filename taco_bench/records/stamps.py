@@ -7,7 +7,7 @@ alone can show: it is self-reported.
 
 A re-evaluation goes further: ``submit --verify`` (from the run's own files) and
 ``leaderboard --verify POLICIES`` (from the published policies) evaluate each stage's
-final policy and its snapshots again (:func:`taco_bench.runner.evidence.reevaluation_problems`).
+final policy and its snapshots again (:func:`taco_bench.runner.verification.reevaluation_problems`).
 Whoever ran it stamps each record that passed, in its row's stamp file,
 ``results/<protocol>/<method>/verified.json``: the sha256 of the record, the command,
 the taco-bench version and commit that ran it, the verifier's name (``signer``) and

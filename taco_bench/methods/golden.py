@@ -38,6 +38,12 @@ ONE_TASK_METHODS = frozenset({"sac"})
 # from the first update the critics' task gradients conflict (each with half the tasks)
 # and its projection, and the order of it, are what the golden update checks.
 CONFLICTING_REWARD_METHODS = frozenset({"pcgrad"})
+# A transfer method's golden update is its target stage's (after exploration): the agent
+# its from_source makes for a new task after MT10 (transfer-mt10's first target), from a
+# source agent of its own card on MT10 as built from the next seed (so that the target's
+# fresh networks are not the source's), and a batch of the new task alone, one chunk,
+# as the target's replay holds it.
+TRANSFER_TARGETS = {"anil": "sweep"}
 
 
 def mt10_tasks() -> tuple[str, ...]:
@@ -60,16 +66,28 @@ def golden_agent(method: str, seed: int, **changes: Any):
     card = get_method(method).card()
     if changes:
         card = card.with_config(changes, "golden")
-    return build_agent(card, task_spec(golden_tasks(method)), CPU, seed)
+    if method not in TRANSFER_TARGETS:
+        return build_agent(card, task_spec(golden_tasks(method)), CPU, seed)
+    from taco_bench.cards.tasksets import task_descriptions_card
+    from taco_bench.methods.base import TransferSource
+
+    source = build_agent(card, task_spec(golden_tasks(method)), CPU, seed + 1)
+    target = TRANSFER_TARGETS[method]
+    spec = source.spec.with_task(target, task_descriptions_card().descriptions[target])
+    return build_agent(card, spec, CPU, seed,
+                       source=TransferSource(source.state_dict(), source.spec, "finetune"))
 
 
 def golden_batch(agent: Any, seed: int) -> Batch:
     """A task-grouped batch of the card's size: ``T`` chunks of ``batch_size / T``, one per
-    task in task order. Observations and actions in [-1, 1] (Meta-World's action box, its
+    task in task order (a transfer method's: one chunk, of its new task). Observations and actions in [-1, 1] (Meta-World's action box, its
     observations' usual range), rewards in [0, 10] (Meta-World's; but see
     ``CONFLICTING_REWARD_METHODS``), a few ended episodes."""
     spec, size = agent.spec, agent.config.batch_size
-    chunks = spec.num_tasks
+    # a transfer's target stage: the new task (its spec's last) alone
+    tasks = ([spec.num_tasks - 1] if agent.name in TRANSFER_TARGETS
+             else list(range(spec.num_tasks)))
+    chunks = len(tasks)
     if size % chunks:
         raise ValueError(f"batch {size} does not split into {chunks} equal task chunks")
     per = size // chunks
@@ -88,7 +106,7 @@ def golden_batch(agent: Any, seed: int) -> Batch:
         obs=obs, action=action, reward=reward,
         next_obs=uniform(chunks, per, spec.obs_dim),
         terminated=(torch.rand((chunks, per), generator=gen) < TERMINATED_SHARE).float(),
-        chunk_task=torch.arange(chunks),
+        chunk_task=torch.tensor(tasks),
         chunk_valid=torch.ones(chunks),
     )
 

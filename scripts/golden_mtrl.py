@@ -1,6 +1,6 @@
 """Golden updates from facebookresearch/mtrl's SAC ``Agent.update``, as test data.
 
-For each method named (``mhsac``, ``mtsac``, ``care``, ``sac``), our code builds the
+For each method named (``mhsac``, ``mtsac``, ``care``, ``sac``, ``pcgrad``), our code builds the
 agent's initial weights, a task-grouped MT10 batch (for SAC-scratch: of MT10's first
 task alone, as it learns one task) and every update's noise draws from seeds
 (``taco_bench/methods/golden.py``); this script loads those weights into mtrl's own
@@ -56,6 +56,16 @@ How mtrl is driven (the shims below are all the script adds; ``SHIMS`` holds the
   temporary folder; nothing else of CARE is changed (the moe encoder in attention mode,
   4 experts, the task encoder, its own optimiser and losses_to_train, baseline.rst).
   SAC-scratch is mtrl's MT-SAC run as documented, on one task: no shim beyond the first.
+* PCGrad: mtrl's own PCGrad agent (mtrl/agent/pcgrad.py, over its SAC agent as
+  config/agent/pcgrad_state_sac.yaml builds it) on the mtsac network above (our card:
+  multi-task SAC's network, with the one-hot; mtrl's documented run has none), with one
+  temperature per task (our card's; the documented run shares one, baseline.rst:132:
+  with per-task temperatures mtrl's third projection, of the temperature loss, has
+  nothing to remove). Its task order is drawn by ``np.random.default_rng()`` unseeded
+  (pcgrad.py:114): here seeded with ORDER_SEED, and every draw kept in the fixture
+  ("orders") for our update to be fed. The batch is ours with the rewards of
+  golden.CONFLICTING_REWARD_METHODS, so that the projection acts from the first
+  update. mtrl's update runs twice, in float32 as it is and in float64 (FLOAT64_SHIM).
 """
 
 from __future__ import annotations
@@ -70,10 +80,10 @@ from typing import Any
 
 MTRL_REPOSITORY = "facebookresearch/mtrl"
 MTRL_COMMIT = "e282c3f5a205970b4ad7d1c1ebae7aa9b4d56218"
-WEIGHT_SEED, BATCH_SEED, NOISE_SEED = 0, 1, 2
+WEIGHT_SEED, BATCH_SEED, NOISE_SEED, ORDER_SEED = 0, 1, 2, 3
 UPDATES = 10
 RECORDED = (1, 10)  # the updates after which every parameter is summarised
-METHODS = ("mhsac", "mtsac", "care", "sac")
+METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad")
 REPO = Path(__file__).resolve().parents[1]
 REGENERATE = ("python scripts/golden_mtrl.py --mtrl /work/scratch/mtrl "
               "--mtrl-python /work/scratch/mtrl-venv/bin/python --out tests/data/golden")
@@ -95,6 +105,20 @@ SHIMS: dict[str, str] = {
     "gym/spaces/box.py": "class Box:\n    pass\n",
     "termcolor.py": "def colored(text, *args, **kwargs):\n    return text\n",
 }
+# The methods whose reference numbers come from mtrl's update run in float64 as well.
+FLOAT64_METHODS = frozenset({"pcgrad"})
+FLOAT64_SHIM = """\
+PCGrad: mtrl's projection runs over the flattened per-task gradients in float32, one
+full-length dot product and update per turn (mtrl/agent/pcgrad.py:147-167), and its
+result, the mean of gradients that partly cancel, keeps that rounding: on the fixture's
+first critic gradient, mtrl's float32 projection lands 1.3e-5 (relative) from the same
+projection in float64 of the same per-task gradients, which our Gram-matrix projection
+meets to 7e-7. So mtrl's update runs twice: as it is (float32_run, kept for that floor),
+and with torch's default dtype float64 (its modules, the batch, the noise, log alpha
+made double; its per-task loss sums made in the loss's dtype, grad_manipulation.py:105,
+the one line that fixes float32). The reference numbers ("updates", "after") are the
+float64 run's: mtrl's update, its rounding taken out, which our float32 update must
+meet at the tolerances of every other fixture."""
 HYDRA_SHIM = """\
 Python 3.11's dataclasses refuse an unhashable dataclass instance as a field default,
 which hydra-core 1.0.5's hydra/conf declares (JobConf.override_dirname and others): while
@@ -177,8 +201,12 @@ def care_names(agent: Any) -> dict[str, tuple[str, str]]:
 NAME_MAPS = {"mhsac": lambda agent: mlp_names(agent, multi_head=True),
              "mtsac": lambda agent: mlp_names(agent, multi_head=False, one_hot=True),
              "sac": lambda agent: mlp_names(agent, multi_head=False),
-             "care": care_names}
-ONE_HOT_INPUT = {"mhsac": False, "mtsac": True, "care": False, "sac": False}  # in mtrl's obs
+             "care": care_names,
+             "pcgrad": lambda agent: mlp_names(agent, multi_head=False, one_hot=True)}
+# the one-hot task id fed to mtrl's networks as part of the observation
+ONE_HOT_INPUT = {"mhsac": False, "mtsac": True, "care": False, "sac": False, "pcgrad": True}
+# mtrl's config file of the run's SAC values (its builder, or the SAC agent it nests)
+SAC_CONFIG = {"pcgrad": "pcgrad_state_sac.yaml"}
 TIED = {"care": {  # mtrl names our named_parameters leave out: each is this one's tensor
     "actor.encoder.moe._model.{}": "critic.encoder.moe._model.{}"}}
 
@@ -242,6 +270,8 @@ def build_inputs(method: str) -> tuple[Any, Any, Any, dict[str, Any]]:
         },
         "noise": [flat(draw) for draw in noise.flatten(0, 1)],  # in the order drawn
         "updates": UPDATES,
+        "order_seed": ORDER_SEED,
+        "sac_config": SAC_CONFIG.get(method, "state_sac.yaml"),
         "multi_head": method == "mhsac",
         "metadata": ({"tasks": list(spec.task_names), "embeddings": agent.metadata.tolist()}
                      if method == "care" else None),
@@ -272,9 +302,24 @@ def fixture(method: str, spec: Any, names: dict[str, tuple[str, str]],
                        for name, (theirs, how) in sorted(names.items())},
             "temperatures": state["log_alpha"].exp().tolist(),
         }
+    pcgrad = method == "pcgrad"
+    agent_name = ("PCGrad Agent.update (mtrl/agent/pcgrad.py) over its SAC agent" if pcgrad
+                  else "SAC Agent.update")
+    draws = " and projection orders" if pcgrad else ""
+    float32 = result.get("float32")
+    extra = {}
+    if float32 is not None:
+        extra["float64"] = FLOAT64_SHIM
+        extra["float32_run"] = {  # mtrl's update as it is, for its own rounding floor
+            "updates": float32["updates"],
+            "after": {str(u): {"params": {name: golden.summarise(to_ours(st[theirs], how, spec))
+                                          for name, (theirs, how) in sorted(names.items())},
+                               "temperatures": st["log_alpha"].exp().tolist()}
+                      for u, st in float32["states"].items()}}
     return {
-        "what": f"mtrl's SAC Agent.update on {method}'s MT10 shapes, from our initial "
-                "weights, batch and noise (see scripts/golden_mtrl.py)",
+        **extra,
+        "what": f"mtrl's {agent_name} on {method}'s MT10 shapes, from our initial "
+                f"weights, batch{draws} and noise (see scripts/golden_mtrl.py)",
         "repository": MTRL_REPOSITORY,
         "commit": MTRL_COMMIT,
         "regenerate": REGENERATE,
@@ -283,7 +328,12 @@ def fixture(method: str, spec: Any, names: dict[str, tuple[str, str]],
         "driven": __doc__[__doc__.index("How mtrl is driven"):].strip(),
         "agent_config": result["agent_config"],
         "inputs": {"method": method, "weight_seed": WEIGHT_SEED, "batch_seed": BATCH_SEED,
-                   "noise_seed": NOISE_SEED, "updates": UPDATES, "digests": digests},
+                   "noise_seed": NOISE_SEED, "updates": UPDATES, "digests": digests,
+                   **({"order_seed": ORDER_SEED} if pcgrad else {})},
+        # PCGrad: each call of mtrl's get_shuffled_task_indices (pcgrad.py:170-178), three
+        # an update (critic, actor, temperature: sac.py:336,403,430), as it returns them:
+        # [T - 1, T], row k the task each task is projected against at its k-th turn
+        **({"orders": result["orders"]} if pcgrad else {}),
         "updates": result["updates"],
         "after": after,
         # mtrl's own draw of the initial weights: what init_scheme must match in law
@@ -317,13 +367,21 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     for method in args.methods:
         agent, names, inputs, digests = build_inputs(method)
-        with tempfile.TemporaryDirectory() as tmp:
-            inputs_path, result_path = Path(tmp) / "inputs.pt", Path(tmp) / "result.pt"
-            torch.save(inputs, inputs_path)
-            subprocess.run([args.mtrl_python, __file__, "--side", "mtrl", "--mtrl",
-                            str(args.mtrl), "--inputs", str(inputs_path), "--result",
-                            str(result_path)], check=True)
-            result = torch.load(result_path)
+        runs = {}
+        for float64 in (False, True) if method in FLOAT64_METHODS else (False,):
+            with tempfile.TemporaryDirectory() as tmp:
+                inputs_path, result_path = Path(tmp) / "inputs.pt", Path(tmp) / "result.pt"
+                torch.save({**inputs, "float64": float64}, inputs_path)
+                subprocess.run([args.mtrl_python, __file__, "--side", "mtrl", "--mtrl",
+                                str(args.mtrl), "--inputs", str(inputs_path), "--result",
+                                str(result_path)], check=True)
+                runs[float64] = torch.load(result_path)
+        result = runs[max(runs)]  # the float64 run where there is one
+        if True in runs:
+            if runs[True]["orders"] != runs[False]["orders"]:
+                raise SystemExit(f"{method}: the two runs drew other projection orders")
+            result["float32"] = {"updates": runs[False]["updates"],
+                                 "states": runs[False]["states"]}
         out = args.out / f"mtrl-{method}.json"
         text = json.dumps(fixture(method, agent.spec, names, digests, result), indent=1)
         out.write_text(text + "\n")
@@ -408,7 +466,8 @@ def care_config(mtrl: Path, tasks: int, embeddings: Path, task_names: list[str],
 
 
 def agent_config(mtrl: Path, shape: dict[str, Any], multi_head: bool,
-                 care: dict[str, Any] | None = None) -> dict[str, Any]:
+                 care: dict[str, Any] | None = None,
+                 sac_config: str = "state_sac.yaml") -> dict[str, Any]:
     """mtrl's MT10 multi-headed SAC run (docs baseline.rst:97-116), or (``multi_head``
     false) its MT-SAC run (baseline.rst:76-95), from its own config files: the
     optimisers (config/agent/optimizers/metaworld_*.yaml), the SAC values
@@ -418,7 +477,8 @@ def agent_config(mtrl: Path, shape: dict[str, Any], multi_head: bool,
     from omegaconf import OmegaConf
 
     conf = mtrl / "config" / "agent"
-    builder = OmegaConf.to_container(OmegaConf.load(conf / "state_sac.yaml"))["builder"]
+    builder = OmegaConf.to_container(OmegaConf.load(conf / sac_config))["builder"]
+    builder = builder.get("agent_cfg", builder)  # the PCGrad builder nests its SAC agent's
     actor = OmegaConf.to_container(OmegaConf.load(conf / "components" / "metaworld_actor.yaml"))
     optimizers = {part: OmegaConf.to_container(OmegaConf.load(
         conf / "optimizers" / f"metaworld_{part}.yaml")) for part in ("actor", "critic", "alpha")}
@@ -490,6 +550,7 @@ class KeptLog:
 
 def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
     """In mtrl's environment: their Agent from our weights, their update, its numbers."""
+    import numpy as np
     import torch
 
     inputs = torch.load(inputs_path)
@@ -509,18 +570,32 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
             meta = inputs["metadata"]
             path.write_text(json.dumps(dict(zip(meta["tasks"], meta["embeddings"]))))
             care = {"path": path, "tasks": meta["tasks"]}
-        config = agent_config(mtrl, shape, inputs["multi_head"], care)
+        config = agent_config(mtrl, shape, inputs["multi_head"], care, inputs["sac_config"])
         components = ("actor", "critic", "critic_target") + (
             ("task_encoder",) if care else ())
 
-        def make_agent() -> Any:
+        pcgrad = inputs["method"] == "pcgrad"
+
+        def make_agent() -> tuple[Any, Any]:
+            """(what ``update`` is called on, the SAC agent holding the networks): mtrl's
+            PCGrad agent wraps its SAC agent (pcgrad.py:85-116, wrapper.py:55-61) from
+            the SAC config as pcgrad_state_sac.yaml nests it under agent_cfg."""
             kwargs = {key: OmegaConf.create(value) if isinstance(value, dict) else value
                       for key, value in config.items()}
-            return Agent(env_obs_shape=[shape["obs"]], action_shape=[shape["action"]],
-                         action_range=(-1, 1), device=torch.device("cpu"), **kwargs)
+            common = {"env_obs_shape": [shape["obs"]], "action_shape": [shape["action"]],
+                      "action_range": (-1, 1), "device": torch.device("cpu")}
+            if not pcgrad:
+                core = Agent(**common, **kwargs)
+                return core, core
+            from mtrl.agent.pcgrad import Agent as PCGradAgent
+
+            wrapper = PCGradAgent(**common, multitask_cfg=kwargs["multitask_cfg"],
+                                  agent_cfg=OmegaConf.create(
+                                      {"_target_": "mtrl.agent.sac.Agent", **config}))
+            return wrapper, wrapper.agent
 
         torch.manual_seed(0)  # mtrl's own initialisation, for its statistics
-        fresh = make_agent()
+        _, fresh = make_agent()
         init = {f"{component}.{name}": {"std": tensor.std().item() if tensor.numel() > 1
                                         else 0.0,
                                         "max_abs": tensor.abs().max().item(),
@@ -528,7 +603,11 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
                 for component in components if component != "critic_target"
                 for name, tensor in getattr(fresh, component).state_dict().items()
                 if tensor.is_floating_point()}
-        agent = make_agent()
+        float64 = inputs.get("float64", False)
+        if float64:  # the same update in double precision (see FLOAT64_SHIM)
+            torch.set_default_dtype(torch.float64)
+            float64_task_losses()
+        updater, agent = make_agent()
         for component in components:
             prefix = component + "."
             getattr(agent, component).load_state_dict(
@@ -536,6 +615,8 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
                  if name.startswith(prefix)}, strict=True)
         with torch.no_grad():
             agent.log_alpha.copy_(inputs["state"]["log_alpha"])
+        if float64:  # made from a float32 numpy list (sac.py:73-80); the optimiser's own
+            agent.log_alpha.data = agent.log_alpha.data.double()
 
         norms: dict[str, float] = {}
         for part, optimizer in (("critic", agent.critic_optimizer),
@@ -550,15 +631,30 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
         def fed_randn_like(tensor, *args, **kwargs):
             draw = next(draws)
             assert draw.shape == tensor.shape, (draw.shape, tensor.shape)
-            return draw.clone()
+            return draw.to(tensor.dtype)
 
         torch.randn_like = fed_randn_like  # mtrl's actor draws its noise so (actor.py:429)
-        sample = ReplayBufferSample(**inputs["batch"], buffer_index=None)
+        orders: list[list[list[int]]] = []  # PCGrad's shuffles, in the order drawn
+        if pcgrad:
+            # a seeded generator where mtrl makes an unseeded one (pcgrad.py:114), and each
+            # call's draw kept: the fixture feeds them to our projection
+            updater._rng = np.random.default_rng(inputs["order_seed"])
+            shuffle = updater.get_shuffled_task_indices
+
+            def kept_shuffle(num_tasks: int) -> Any:
+                drawn = shuffle(num_tasks=num_tasks)
+                orders.append(drawn.tolist())
+                return drawn
+
+            updater.get_shuffled_task_indices = kept_shuffle
+        sample = ReplayBufferSample(**{
+            key: value.double() if float64 and value.is_floating_point() else value
+            for key, value in inputs["batch"].items()}, buffer_index=None)
         buffer = FixedBatchBuffer(sample)
         updates, states = [], {}
         for step in range(1, inputs["updates"] + 1):
             log = KeptLog()
-            agent.update(buffer, log, step)
+            updater.update(buffer, log, step)
             updates.append({"losses": {"critic": log.values["train/critic_loss"],
                                        "actor": log.values["train/actor_loss"],
                                        "alpha": log.values["train/alpha_loss"]},
@@ -574,7 +670,24 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
         # the config as the fixture keeps it: without this run's temporary folder
         stored = json.loads(json.dumps(config, default=str).replace(shims, "<temporary>"))
     torch.save({"updates": updates, "states": states, "init": init,
-                "agent_config": stored}, result_path)
+                "agent_config": stored, "orders": orders}, result_path)
+
+
+def float64_task_losses() -> None:
+    """For the double-precision run: mtrl's per-task mean losses (grad_manipulation.py:
+    89-110), their sums made in the loss's dtype where mtrl's are float32 zeros
+    (``dtype=torch.float``, line 105-107), which ``scatter_add_`` refuses to add a
+    float64 loss into. The same sums and means otherwise."""
+    import torch
+    from mtrl.agent import grad_manipulation
+
+    def task_loss(self, loss, env_metadata):
+        tasks = int(env_metadata.unique_env_index.max().item() + 1)
+        total = torch.zeros((tasks, 1), dtype=loss.dtype, device=loss.device).scatter_add_(
+            0, env_metadata.env_index, loss)[env_metadata.unique_env_index.squeeze(1)]
+        return total / env_metadata.env_index_count.to(loss.dtype).unsqueeze(1)
+
+    grad_manipulation.Agent._convert_loss_into_task_loss = task_loss
 
 
 def recording_step(optimizer: Any, part: str, norms: dict[str, float]) -> Any:

@@ -28,6 +28,19 @@ steps), slices within 3e-8 / 9.4e-7. A real difference between the two updates i
 above these: the same fixture replayed in our joint order (the actor on the pre-step
 critics) misses mtrl's first actor loss by 2.2e-3 relative
 (``test_the_fixture_tells_the_update_orders_apart``).
+
+PCGrad's reference is mtrl's update in float64 (the fixture's ``float64`` says how), and
+its float32 update is kept beside it: mtrl's projection sums float32 products over the
+flattened per-task gradients, turn after turn, and its result (the mean of gradients
+that partly cancel) keeps that rounding, 1.4e-5 on its first critic gradient norm,
+above the 1e-5 every other fixture meets; ours, from the Gram matrix, meets the float64
+update at 7e-7 there (measured). Over ten updates float32 rounding of either code grows
+through the projection and Adam's first steps (mtrl's float32 update is 2.3e-4 from its
+float64 one at update 4, measured; ours 1.5e-4 at update 9, and closer than mtrl's
+float32 at every update), so at that depth PCGrad's tolerance is the larger of the
+above and the distance of mtrl's own float32 update from its float64 one
+(``float32_floor``, ``float32_param_floor``): float32's rounding of this update,
+measured on the official code, not a number chosen to pass.
 """
 
 from __future__ import annotations
@@ -45,7 +58,7 @@ from taco_bench.methods.sac import SACAgent
 from taco_bench.nn.layers import xavier_zero_bias_
 
 FIXTURES = Path(__file__).parent / "data" / "golden"
-MTRL_METHODS = ("mhsac", "mtsac", "care", "sac")
+MTRL_METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad")
 LOSS_RTOL = {1: 1e-5, 10: 1e-4}
 PARAM_TOL = {1: (1e-5, 1e-6), 10: (1e-4, 1e-5)}  # (rtol, atol) by update
 
@@ -62,6 +75,8 @@ def replay(method: str, fixture: dict, **changes):
     batch = golden.golden_batch(agent, inputs["batch_seed"])
     noise = golden.golden_noise(batch, inputs["updates"], inputs["noise_seed"])
     updates, after = [], {}
+    if "orders" in fixture:
+        fed_orders(agent, fixture["orders"], inputs["updates"])
     with golden.fed_noise(agent, noise):
         for step in range(1, inputs["updates"] + 1):
             stats = agent.update(batch)
@@ -72,6 +87,19 @@ def replay(method: str, fixture: dict, **changes):
                     name: golden.summarise(t) for name, t in golden.agent_tensors(agent).items()},
                     "temperatures": agent.temperatures()}
     return agent, batch, noise, updates, after
+
+
+def fed_orders(agent, orders: list, updates: int) -> None:
+    """PCGrad's projection orders from the fixture: mtrl draws one [T - 1, T] shuffle per
+    projected loss (pcgrad.py:158,170-178), the critic's, the actor's and the
+    temperature's in each update; ours projects the critic's and the actor's (the
+    temperatures are per task, so mtrl's third projection has nothing to remove: each
+    task's gradient has its own entry alone). Row k of mtrl's is each task's k-th other
+    task; our ``[T, S]`` order is its transpose."""
+    assert len(orders) == 3 * updates, "three shuffles an update"
+    by_part = {part: iter([torch.tensor(orders[3 * u + k]).T for u in range(updates)])
+               for k, part in enumerate(("critic", "actor"))}
+    agent.projection_order = lambda part: next(by_part[part])
 
 
 @pytest.fixture(scope="module", params=MTRL_METHODS)
@@ -99,11 +127,24 @@ def test_the_fixture_names_its_source(replayed):
     assert "gym/__init__.py" in fixture["shims"]
 
 
+def float32_floor(fixture: dict, update: int) -> float:
+    """Where the reference is mtrl's update in float64 (PCGrad: FLOAT64_SHIM in the
+    fixture), the relative distance of mtrl's own float32 update from it at ``update``
+    (0-based), the largest over its losses and gradient norms: float32's rounding of
+    this update, measured on the official code. 0 for a fixture without that run."""
+    if "float32_run" not in fixture:
+        return 0.0
+    ref, f32 = fixture["updates"][update], fixture["float32_run"]["updates"][update]
+    return max(abs(f32[kind][key] / value - 1.0) for kind in ("losses", "grad_norms")
+               for key, value in ref[kind].items())
+
+
 @pytest.mark.parametrize("step", [1, 10])
 def test_losses_and_gradient_norms_match_the_official_update(replayed, step):
     _, fixture, (_, _, _, ours, _) = replayed
     for update in range(step):  # every update up to ``step``, each at that depth's tolerance
-        rtol = LOSS_RTOL[1 if update == 0 else 10]
+        # PCGrad: or no farther from mtrl's float64 update than its float32 update is
+        rtol = max(LOSS_RTOL[1 if update == 0 else 10], float32_floor(fixture, update))
         theirs, mine = fixture["updates"][update], ours[update]
         for kind in ("losses", "grad_norms"):
             for key, value in theirs[kind].items():
@@ -112,10 +153,31 @@ def test_losses_and_gradient_norms_match_the_official_update(replayed, step):
                     f"mtrl {value!r}")
 
 
+def float32_param_floor(fixture: dict, step: str) -> tuple[float, float]:
+    """As :func:`float32_floor`, for the parameters after ``step``: how far mtrl's float32
+    update's summaries lie from its float64 update's, the largest over every tensor
+    (sums relative to |sum| + norm, the scale the sum tolerance has; norms relative;
+    slices absolute); (0, 0) for a fixture without that run."""
+    if "float32_run" not in fixture:
+        return 0.0, 0.0
+    ref, f32 = fixture["after"][step]["params"], fixture["float32_run"]["after"][step]["params"]
+    relative, absolute = 0.0, 0.0
+    for name, summary in ref.items():
+        other = f32[name]
+        relative = max(relative,
+                       abs(other["sum"] - summary["sum"]) / (abs(summary["sum"]) + summary["norm"]),
+                       abs(other["norm"] / summary["norm"] - 1.0) if summary["norm"] else 0.0)
+        absolute = max([absolute] + [abs(other["slice"][k] - v)
+                                     for k, v in summary["slice"].items()])
+    return relative, absolute
+
+
 @pytest.mark.parametrize("step", ["1", "10"])
 def test_parameters_and_temperatures_match_the_official_update(replayed, step):
     _, fixture, (_, _, _, _, after) = replayed
     rtol, atol = PARAM_TOL[int(step)]
+    floor_rtol, floor_atol = float32_param_floor(fixture, step)  # PCGrad's: see there
+    rtol, atol = max(rtol, floor_rtol), max(atol, floor_atol)
     theirs, mine = fixture["after"][step], after[step]
     assert set(mine["params"]) == set(theirs["params"])
     for name, summary in theirs["params"].items():
@@ -181,10 +243,11 @@ def test_the_clamped_tanh_correction_is_mtrls_where_actions_saturate():
     assert (exact - logp).abs().max() > 10.0  # the floor: up to 13.8 a dimension apart
 
 
-@pytest.mark.parametrize("method", ["paco", "pcgrad", "soft-module"])
+@pytest.mark.parametrize("method", ["paco", "soft-module"])
 def test_critic_first_is_refused_where_a_method_needs_one_pass(method):
-    """PaCo's maskout, PCGrad's projection and Soft-Module's reweighting see every loss
-    of one pass: a critic-first card for them is refused by name, not trained."""
+    """PaCo's maskout and Soft-Module's reweighting see every loss of one pass: a
+    critic-first card for them is refused by name, not trained. (PCGrad defines it: a
+    projection per phase, as mtrl's pcgrad.py projects each loss it is given.)"""
     with pytest.raises(CardError, match="'critic_first' is not defined for a method"):
         golden.golden_agent(method, 0, update_order="critic_first", batch_size=20,
                             hidden_sizes=[8, 8])
@@ -199,3 +262,44 @@ def test_xavier_refuses_a_layer_it_does_not_know():
 
     with pytest.raises(ValueError, match="does not know the layer Odd"):
         xavier_zero_bias_(torch.nn.Sequential(torch.nn.Linear(2, 3), Odd()))
+
+
+def first_critic_grad_norm(fixture: dict, order=None) -> float:
+    """Our first update's critic gradient norm from the fixture's inputs, its critic
+    projected in ``order`` (a function of the fixture's ``[T, T - 1]`` order) or, where
+    ``order`` gives None, not projected."""
+    inputs = fixture["inputs"]
+    agent = golden.golden_agent("pcgrad", inputs["weight_seed"])
+    batch = golden.golden_batch(agent, inputs["batch_seed"])
+    noise = golden.golden_noise(batch, 1, inputs["noise_seed"])
+    fed_orders(agent, fixture["orders"][:3], 1)
+    fed = agent.projection_order
+    tasks = agent.spec.num_tasks
+
+    def projection_order(part):
+        drawn = fed(part)
+        if part != "critic" or order is None:
+            return drawn
+        chosen = order(drawn)
+        return torch.empty((tasks, 0), dtype=torch.long) if chosen is None else chosen
+
+    agent.projection_order = projection_order
+    with golden.fed_noise(agent, noise):
+        agent.update(batch)
+    return golden.network_grad_norms(agent)["critic"]
+
+
+def test_the_pcgrad_fixture_sees_the_projection_and_its_order():
+    """The fixture's batch makes the tasks' critic gradients conflict from the first
+    update (golden.CONFLICTING_REWARD_METHODS), each task with several others, so both
+    the projection and the order of it show far above the tolerance: no projection,
+    or every task's order reversed, misses mtrl's first critic gradient norm by far."""
+    fixture = load("pcgrad")
+    theirs = fixture["updates"][0]["grad_norms"]["critic"]
+    unprojected = first_critic_grad_norm(fixture, lambda drawn: None)
+    reversed_order = first_critic_grad_norm(fixture, lambda drawn: drawn.flip(1))
+    assert abs(unprojected / theirs - 1.0) > 1.0  # 2.7 times mtrl's
+    assert abs(reversed_order / theirs - 1.0) > 100 * LOSS_RTOL[1]
+    # and mtrl's own float32 rounding of its projection is what the float64 run removes
+    floor = float32_floor(fixture, 0)
+    assert LOSS_RTOL[1] < floor < 100 * LOSS_RTOL[1]

@@ -7,7 +7,11 @@ normal plane of every other task's gradient it conflicts with (negative inner
 product), the other tasks in a random order drawn per task and per update; the sum of
 the projected gradients is the step's gradient. Actor and critics are projected
 separately, each over all of its parameters flattened (both critics are one
-vector); the temperatures are per task already and are left as they are.
+vector); the temperatures are per task already and are left as they are. The card's
+``update_order`` says when: ``critic_first`` (mtrl's PCGrad agent, mtrl/agent/pcgrad.py,
+shown by tests/data/golden/mtrl-pcgrad.json) projects the critic loss's gradients and
+steps the critics, then the actor loss's on the updated critics; ``joint`` projects
+both parts' gradients of one pass.
 
 Summed, not averaged: the per-task gradients are those of the core's own loss (the
 mean over chunks) split by task, so they add up to multi-task SAC's gradient, and
@@ -16,6 +20,7 @@ without conflicts (or with one task) this is multi-task SAC exactly.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import torch
@@ -23,6 +28,7 @@ from torch import nn
 
 from taco_bench.methods.base import Batch
 from taco_bench.methods.sac import SACAgent
+from taco_bench.methods.stacking import ACTOR_PHASE, CRITIC_PHASE
 from taco_bench.nn.layers import TaskContext
 from taco_bench.nn.mlp import Family
 from taco_bench.nn.probed import PROBED_ONE_HOT
@@ -93,21 +99,43 @@ class PCGrad(SACAgent):
         return {"actor": list(self.actor.parameters()),
                 "critic": list(self.critics.parameters())}
 
-    def loss_and_backward(self, batch: Batch, noise: torch.Tensor
-                          ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    def refuse_unsupported_order(self) -> None:
+        """PCGrad defines two orders: ``joint`` projects each
+        part's per-task gradients of the one pass; ``critic_first`` projects the
+        critics' per-task gradients of the critic loss before the critics' step, then
+        the actor's of the actor loss on the updated critics, as mtrl's PCGrad agent
+        projects each loss it is given on its own (mtrl/agent/pcgrad.py:118-168, called
+        by sac.py:336-346 for the critic and sac.py:403-413 for the actor). Any other
+        order is the core's, whose passes would skip the projection: refused there."""
+        if self.config.update_order not in ("joint", "critic_first"):
+            super().refuse_unsupported_order()
+
+    def projection_order(self, part: str) -> torch.Tensor:
+        """``[T, S]``: the order in which each task is projected against the others, for
+        ``part`` in this update (hook: the golden test feeds mtrl's draws)."""
+        return random_orders(self.spec.num_tasks, self.generator, self.device)
+
+    def probed_pass(self, batch: Batch, noise: torch.Tensor, parts: Sequence[str]
+                    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """The losses among ``parts`` in one forward pass through the probes, one backward
+        pass, and each projected part that the pass reached given its projected gradient
+        (the other parts' probes get no gradient and are left alone)."""
         tasks = self.spec.num_tasks
-        parts = self.projected_parts()
+        groups = self.projected_parts()
         # sinks for each task's gradient of each parameter (nn/probed.py); never read
         probes = {p: torch.empty((tasks, *p.shape), device=p.device, requires_grad=True)
-                  for params in parts.values() for p in params}
+                  for params in groups.values() for p in params}
         self._probes = probes
         try:
-            loss, losses, weights = self.objective(batch, noise)
+            loss, losses, weights = self.objective(batch, noise, parts)
         finally:
             self._probes = None
-        loss.backward()  # per-task gradients in the probes; log_alpha's as usual
+        if loss.requires_grad:
+            loss.backward()  # per-task gradients in the probes; log_alpha's as usual
         pairs = max(tasks * (tasks - 1), 1)
-        for index, params in enumerate(parts.values()):
+        for index, (part, params) in enumerate(groups.items()):
+            if any(probes[p].grad is None for p in params):
+                continue  # this pass's losses do not reach this part
             # per task, the flattened gradients of this part: [T, P] without copying them
             # into one tensor; the projection needs only their Gram matrix, then one
             # combination per param. The inner products are float32 as the gradients
@@ -118,12 +146,37 @@ class PCGrad(SACAgent):
             flat = [probes[p].grad.reshape(tasks, -1) for p in params]
             gram = sum(g @ g.T for g in flat).double()
             self.conflicts[index] += (gram < 0).sum() / pairs
-            order = random_orders(tasks, self.generator, self.device)
-            weights = projection_coefficients(gram, order).sum(0).float()  # [T]
+            coefficients = projection_coefficients(gram, self.projection_order(part))
+            combination = coefficients.sum(0).float()  # [T]
             for p, g in zip(params, flat):
-                p.grad = (weights @ g).view_as(p)
+                p.grad = (combination @ g).view_as(p)
+        return losses, weights
+
+    def loss_and_backward(self, batch: Batch, noise: torch.Tensor
+                          ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """The joint order: every loss in one pass, actor and critics each projected."""
+        losses, weights = self.probed_pass(batch, noise, (*CRITIC_PHASE, *ACTOR_PHASE))
         self.conflict_updates += 1
         return losses, weights
+
+    def critic_first_steps(self, batch: Batch, noise: torch.Tensor
+                           ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """mtrl's order (sac.py:580-599) with a projection per phase (its pcgrad.py
+        replaces each phase's backward): the critic loss, the critics' per-task
+        gradients projected, their step; then the actor and temperature losses on the
+        updated critics, the actor's per-task gradients projected (the temperatures are
+        per task: nothing to project), the other optimisers' steps."""
+        critic_part, actor_part = self.phase_optimizers()
+        losses, weights = self.probed_pass(batch, noise, CRITIC_PHASE)
+        self.clip_gradients(*self.critics)
+        for optimizer in critic_part:
+            optimizer.step()
+        actor_losses, _ = self.probed_pass(batch, noise, ACTOR_PHASE)
+        self.clip_gradients(self.actor)
+        for optimizer in actor_part:
+            optimizer.step()
+        self.conflict_updates += 1
+        return {**losses, **actor_losses}, weights
 
     def compile_update(self, mode: str) -> bool:
         return False  # the probes are fresh tensors keyed by parameter every update

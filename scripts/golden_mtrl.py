@@ -66,6 +66,13 @@ How mtrl is driven (the shims below are all the script adds; ``SHIMS`` holds the
   ("orders") for our update to be fed. The batch is ours with the rewards of
   golden.CONFLICTING_REWARD_METHODS, so that the projection acts from the first
   update. mtrl's update runs twice, in float32 as it is and in float64 (FLOAT64_SHIM).
+* ANIL: its target stage (the transfer after exploration, golden.TRANSFER_TARGETS): the
+  mhsac network above with 11 heads (MT10's and the new task's), fed a batch of the new
+  task alone, its actor's trunk frozen by ``requires_grad_(False)`` on mtrl's actor trunk
+  (``actor.model.0``: ANIL's head-only adaptation; mtrl has no ANIL, and its actor
+  optimiser, built over the whole actor, skips parameters without a gradient). The
+  heads of MT10's tasks, the trunk and every other part are our from_source's weights;
+  the critics and temperatures are fresh, as ours.
 """
 
 from __future__ import annotations
@@ -83,7 +90,7 @@ MTRL_COMMIT = "e282c3f5a205970b4ad7d1c1ebae7aa9b4d56218"
 WEIGHT_SEED, BATCH_SEED, NOISE_SEED, ORDER_SEED = 0, 1, 2, 3
 UPDATES = 10
 RECORDED = (1, 10)  # the updates after which every parameter is summarised
-METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad")
+METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad", "anil")
 REPO = Path(__file__).resolve().parents[1]
 REGENERATE = ("python scripts/golden_mtrl.py --mtrl /work/scratch/mtrl "
               "--mtrl-python /work/scratch/mtrl-venv/bin/python --out tests/data/golden")
@@ -202,9 +209,14 @@ NAME_MAPS = {"mhsac": lambda agent: mlp_names(agent, multi_head=True),
              "mtsac": lambda agent: mlp_names(agent, multi_head=False, one_hot=True),
              "sac": lambda agent: mlp_names(agent, multi_head=False),
              "care": care_names,
-             "pcgrad": lambda agent: mlp_names(agent, multi_head=False, one_hot=True)}
+             "pcgrad": lambda agent: mlp_names(agent, multi_head=False, one_hot=True),
+             "anil": lambda agent: mlp_names(agent, multi_head=True)}
 # the one-hot task id fed to mtrl's networks as part of the observation
-ONE_HOT_INPUT = {"mhsac": False, "mtsac": True, "care": False, "sac": False, "pcgrad": True}
+ONE_HOT_INPUT = {"mhsac": False, "mtsac": True, "care": False, "sac": False, "pcgrad": True,
+                 "anil": False}
+MULTI_HEAD = frozenset({"mhsac", "anil"})  # mtrl's multi-headed Actor and QFunction
+# ANIL's target stage: mtrl's actor trunk (its Sequential's first part) frozen
+FROZEN = {"anil": ("actor.model.0.",)}
 # mtrl's config file of the run's SAC values (its builder, or the SAC agent it nests)
 SAC_CONFIG = {"pcgrad": "pcgrad_state_sac.yaml"}
 TIED = {"care": {  # mtrl names our named_parameters leave out: each is this one's tensor
@@ -272,7 +284,8 @@ def build_inputs(method: str) -> tuple[Any, Any, Any, dict[str, Any]]:
         "updates": UPDATES,
         "order_seed": ORDER_SEED,
         "sac_config": SAC_CONFIG.get(method, "state_sac.yaml"),
-        "multi_head": method == "mhsac",
+        "multi_head": method in MULTI_HEAD,
+        "frozen": list(FROZEN.get(method, ())),
         "metadata": ({"tasks": list(spec.task_names), "embeddings": agent.metadata.tolist()}
                      if method == "care" else None),
         "shape": {"obs": spec.obs_dim + ONE_HOT_INPUT[method] * spec.num_tasks,
@@ -617,6 +630,10 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
             agent.log_alpha.copy_(inputs["state"]["log_alpha"])
         if float64:  # made from a float32 numpy list (sac.py:73-80); the optimiser's own
             agent.log_alpha.data = agent.log_alpha.data.double()
+        for component in components:  # ANIL: the trunk gets no gradient, so Adam skips it
+            for name, param in getattr(agent, component).named_parameters():
+                if any(f"{component}.{name}".startswith(f) for f in inputs["frozen"]):
+                    param.requires_grad_(False)
 
         norms: dict[str, float] = {}
         for part, optimizer in (("critic", agent.critic_optimizer),

@@ -58,7 +58,7 @@ from taco_bench.methods.sac import SACAgent
 from taco_bench.nn.layers import xavier_zero_bias_
 
 FIXTURES = Path(__file__).parent / "data" / "golden"
-MTRL_METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad")
+MTRL_METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad", "anil")
 LOSS_RTOL = {1: 1e-5, 10: 1e-4}
 PARAM_TOL = {1: (1e-5, 1e-6), 10: (1e-4, 1e-5)}  # (rtol, atol) by update
 

@@ -8,7 +8,7 @@ update runs from the same inputs, by the replay and the comparisons of
 ``tests/test_golden_updates.py``, at its tolerances (rtol 1e-5 after one update, 1e-4
 after ten; its docstring says why).
 
-Measured (this fixture, our card v3): losses and gradient norms within 1.9e-8 / 5.1e-7
+Measured (this fixture, our card v3): losses and gradient norms within 5.7e-8 / 5.1e-7
 relative after 1 / 10 updates (the latter the actor's gradient norm at update 6);
 parameter sums within 3.1e-7 / 2.6e-5 of max(|sum|, norm), norms within 2.8e-8 / 1.8e-7,
 slices within 3e-8 / 3.9e-7, temperatures equal. The fixture tells the card's choices

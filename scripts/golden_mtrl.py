@@ -73,6 +73,16 @@ How mtrl is driven (the shims below are all the script adds; ``SHIMS`` holds the
   optimiser, built over the whole actor, skips parameters without a gradient). The
   heads of MT10's tasks, the trunk and every other part are our from_source's weights;
   the critics and temperatures are fresh, as ours.
+* SAC+FiLM: mtrl's SAC + FiLM run modulates another network (a 50-wide state encoder,
+  one scalar scale and shift per layer from a RoBERTa task encoding: encoder.py:238-279,
+  baseline.rst:167-186), which ours is not (the film card's differences), so no mtrl
+  update computes ours. What mtrl can show is the SAC update of the card's network at
+  FiLM's start: our FiLM generators start at zero, so each network is the plain MLP;
+  held there (HELD_AT_START: the generators and embeddings get no gradient in our
+  replay), our update is mtrl's MT-SAC Agent.update on that MLP (no task id, 4 Linear
+  layers, per-task temperatures), driven as for sac with MT10's ten tasks: the card's
+  init of the MLP layers, its order, tanh correction, optimisers and Polyak. The FiLM
+  layer itself (scale and shift per chunk's task) is pinned by tests/test_table_methods.py.
 """
 
 from __future__ import annotations
@@ -90,7 +100,7 @@ MTRL_COMMIT = "e282c3f5a205970b4ad7d1c1ebae7aa9b4d56218"
 WEIGHT_SEED, BATCH_SEED, NOISE_SEED, ORDER_SEED = 0, 1, 2, 3
 UPDATES = 10
 RECORDED = (1, 10)  # the updates after which every parameter is summarised
-METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad", "anil")
+METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad", "anil", "film")
 REPO = Path(__file__).resolve().parents[1]
 REGENERATE = ("python scripts/golden_mtrl.py --mtrl /work/scratch/mtrl "
               "--mtrl-python /work/scratch/mtrl-venv/bin/python --out tests/data/golden")
@@ -210,13 +220,17 @@ NAME_MAPS = {"mhsac": lambda agent: mlp_names(agent, multi_head=True),
              "sac": lambda agent: mlp_names(agent, multi_head=False),
              "care": care_names,
              "pcgrad": lambda agent: mlp_names(agent, multi_head=False, one_hot=True),
-             "anil": lambda agent: mlp_names(agent, multi_head=True)}
+             "anil": lambda agent: mlp_names(agent, multi_head=True),
+             "film": lambda agent: mlp_names(agent, multi_head=False)}
 # the one-hot task id fed to mtrl's networks as part of the observation
 ONE_HOT_INPUT = {"mhsac": False, "mtsac": True, "care": False, "sac": False, "pcgrad": True,
-                 "anil": False}
+                 "anil": False, "film": False}
 MULTI_HEAD = frozenset({"mhsac", "anil"})  # mtrl's multi-headed Actor and QFunction
 # ANIL's target stage: mtrl's actor trunk (its Sequential's first part) frozen
 FROZEN = {"anil": ("actor.model.0.",)}
+# SAC+FiLM: our tensors held at their start in the replay (the FiLM generators, zero,
+# and the task embeddings), so that each network stays the plain MLP mtrl's runs
+HELD_AT_START = {"film": (".embedding.", ".film.")}
 # mtrl's config file of the run's SAC values (its builder, or the SAC agent it nests)
 SAC_CONFIG = {"pcgrad": "pcgrad_state_sac.yaml"}
 TIED = {"care": {  # mtrl names our named_parameters leave out: each is this one's tensor
@@ -258,7 +272,8 @@ def build_inputs(method: str) -> tuple[Any, Any, Any, dict[str, Any]]:
     noise = golden.golden_noise(batch, UPDATES, NOISE_SEED)
     names = NAME_MAPS[method](agent)
     ours = golden.agent_tensors(agent)
-    if set(names) != set(ours):
+    held = HELD_AT_START.get(method, ())
+    if set(names) != {name for name in ours if not any(h in name for h in held)}:
         raise SystemExit(f"{method}: the name map misses {sorted(set(ours) - set(names))}")
     cfg, spec = agent.config, agent.spec
     flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731 - [C, c, ...] -> [C c, ...]
@@ -343,6 +358,7 @@ def fixture(method: str, spec: Any, names: dict[str, tuple[str, str]],
         "inputs": {"method": method, "weight_seed": WEIGHT_SEED, "batch_seed": BATCH_SEED,
                    "noise_seed": NOISE_SEED, "updates": UPDATES, "digests": digests,
                    **({"order_seed": ORDER_SEED} if pcgrad else {})},
+        **({"held_at_start": list(HELD_AT_START[method])} if method in HELD_AT_START else {}),
         # PCGrad: each call of mtrl's get_shuffled_task_indices (pcgrad.py:170-178), three
         # an update (critic, actor, temperature: sac.py:336,403,430), as it returns them:
         # [T - 1, T], row k the task each task is projected against at its k-th turn

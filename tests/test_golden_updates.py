@@ -58,7 +58,7 @@ from taco_bench.methods.sac import SACAgent
 from taco_bench.nn.layers import xavier_zero_bias_
 
 FIXTURES = Path(__file__).parent / "data" / "golden"
-MTRL_METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad", "anil")
+MTRL_METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad", "anil", "film")
 LOSS_RTOL = {1: 1e-5, 10: 1e-4}
 PARAM_TOL = {1: (1e-5, 1e-6), 10: (1e-4, 1e-5)}  # (rtol, atol) by update
 
@@ -75,6 +75,7 @@ def replay(method: str, fixture: dict, **changes):
     batch = golden.golden_batch(agent, inputs["batch_seed"])
     noise = golden.golden_noise(batch, inputs["updates"], inputs["noise_seed"])
     updates, after = [], {}
+    held = hold_at_start(agent, fixture.get("held_at_start", ()))
     if "orders" in fixture:
         fed_orders(agent, fixture["orders"], inputs["updates"])
     with golden.fed_noise(agent, noise):
@@ -84,9 +85,25 @@ def replay(method: str, fixture: dict, **changes):
                             "grad_norms": golden.network_grad_norms(agent)})
             if str(step) in fixture["after"]:
                 after[str(step)] = {"params": {
-                    name: golden.summarise(t) for name, t in golden.agent_tensors(agent).items()},
-                    "temperatures": agent.temperatures()}
+                    name: golden.summarise(t) for name, t in golden.agent_tensors(agent).items()
+                    if name not in held}, "temperatures": agent.temperatures()}
+    for name, start in held.items():  # held: where the fixture's network stays mtrl's
+        assert torch.equal(golden.agent_tensors(agent)[name], start), name
     return agent, batch, noise, updates, after
+
+
+def hold_at_start(agent, held) -> dict[str, torch.Tensor]:
+    """SAC+FiLM: the tensors named by ``held`` (FiLM's generators and task embeddings)
+    get no gradient and no optimiser, so that each network stays the plain MLP that
+    mtrl's update runs (the fixture's ``driven``); returns them by name, as they start."""
+    kept = {}
+    for name, param in agent.nets.named_parameters():
+        if any(part in name for part in held):
+            param.requires_grad_(False)
+            kept[name] = param.detach().clone()
+    if kept:
+        agent.optimizers = agent.make_optimizers()
+    return kept
 
 
 def fed_orders(agent, orders: list, updates: int) -> None:

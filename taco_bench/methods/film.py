@@ -10,6 +10,7 @@ from torch import nn
 from taco_bench.cards.schema import CardError, param
 from taco_bench.methods.sac import SACAgent, SACConfig
 from taco_bench.nn.film import FiLMMLP
+from taco_bench.nn.layers import xavier_zero_bias_
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -34,3 +35,13 @@ class FiLMSAC(SACAgent):
     def make_network(self, in_dim: int, out_dim: int, name: str) -> nn.Module:
         return FiLMMLP(in_dim, self.config.hidden_sizes, out_dim, self.spec.num_tasks,
                        self.config.task_embedding_dim)
+
+    def reinitialise_networks(self) -> None:
+        """``init_scheme = "xavier_uniform_zero_bias"``: each network's MLP layers as mtrl
+        starts every nn.Linear (mtrl/agent/utils.py:67-71, weight_init), its FiLM
+        generators left at zero and its task embedding at nn.Embedding's N(0, 1), FiLM's
+        own start (a fresh network is the plain MLP; mtrl's FiLM encoder has no such
+        generators to follow: see the card's differences); then the targets copied."""
+        for network in (self.actor, *self.critics):
+            xavier_zero_bias_(network.layers)
+        self.targets.load_state_dict(self.critics.state_dict())

@@ -50,6 +50,14 @@ NOT_RUN = {
     "python -m taco_bench.evaluate --method mypkg:mymethod --protocol mtrl --budget smoke":
         "a placeholder plugin; tests/test_plugins.py runs the example plugin so",
     "git add results/ leaderboard.md": "git",
+    # a verifier's own key, and a maintainer's line for it: tests/test_battery_stamps.py and
+    # tests/test_forgery.py sign stamps with a key made for the session and list it so
+    "python -m taco_bench.leaderboard --verify policies/ --sign-key ~/.ssh/id_ed25519 "
+    "--signer you@example.org": "needs the verifier's own SSH key; the tests sign with one "
+    "made for the session",
+    'echo "you@example.org namespaces=\\"taco-bench-stamp\\" $(cut -d\' \' -f1,2 '
+    '~/.ssh/id_ed25519.pub)" >> results/allowed_signers': "a maintainer's edit of the trust "
+    "file; the tests list the session's verifier so (conftest.Verifier.trust)",
     # the JAX example: tests/test_jax_plugin.py installs it as a user would and runs it
     "pip install ./examples/taco-bench-jax-mtsac": "an install; tests/test_jax_plugin.py "
     "installs the JAX example so",

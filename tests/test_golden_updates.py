@@ -13,8 +13,10 @@ against its for-loop Adam, Polyak as lerp against tau p + (1 - tau) p', log pi's
 Gaussian term summed in another order), so float32 rounding (2^-24 ~ 6e-8 relative per
 operation) separates them, never more. After one update the losses and gradient norms
 agree within rtol 1e-5 (a few hundred roundings deep; measured over mhsac, mtsac, care
-and sac: at most 6.3e-7, sac's temperature gradient); after ten, each update feeding
-the next, within 1e-4 (measured: at most 7.1e-6, mhsac's actor gradient norm).
+and sac: at most 6.3e-7, sac's temperature gradient; anil 1.5e-7, film 1.4e-7, pcgrad
+against mtrl's float64 update 7.0e-7); after ten, each update feeding the next, within
+1e-4 (measured: at most 7.1e-6, mhsac's actor gradient norm; anil 8.1e-7, film 3.0e-6;
+pcgrad: see below).
 Parameters: an element's Adam step is lr * m / (sqrt(v) + eps), about lr = 3e-4 in size
 whatever its gradient, so a gradient within rounding of zero can step either way, and
 a tensor's sum moves by a few lr where a few such elements do. Every summarised value

@@ -15,7 +15,9 @@ losses in one pass and sums them into one backward pass, the actor seeing the
 critics as they were before this step; ``critic_first`` (mtrl's sac.py) steps the
 critics on their loss, then the actor and temperature on the updated critics;
 ``actor_first`` (MushroomRL's SAC, MOORE's MTSAC) steps the actor and the temperature
-first, then the critics on targets from the updated actor and temperature. Either
+first, then the critics on targets from the updated actor and temperature;
+``temperature_first`` (Soft-Module's MTSAC) steps the temperatures first, then the
+critics and the actor in one pass that reads the updated temperatures. Either
 way the actor loss evaluates the critics on detached parameters, so each loss
 reaches only its own network.
 
@@ -40,14 +42,20 @@ from taco_bench.cards.schema import CardError, param
 from taco_bench.methods.base import Batch, Method, TaskSpec
 from taco_bench.methods.clipping import clip_grad_norms
 from taco_bench.methods.compiled import compile_step
-from taco_bench.methods.stacking import ACTOR_PHASE, CRITIC_PHASE, StackedSAC
+from taco_bench.methods.stacking import (
+    ACTOR_PHASE,
+    AFTER_TEMPERATURE_PHASE,
+    CRITIC_PHASE,
+    TEMPERATURE_PHASE,
+    StackedSAC,
+)
 from taco_bench.nn.layers import INIT_SCHEMES, TaskContext, xavier_zero_bias_
 from taco_bench.nn.mlp import PLAIN, Family, TaskMLP
 
 LOG_2 = math.log(2.0)
 LOG_STD_TRANSFORMS = ("tanh", "clamp")
 TEMPERATURE_LOSSES = ("log_alpha", "alpha")
-UPDATE_ORDERS = ("joint", "critic_first", "actor_first")
+UPDATE_ORDERS = ("joint", "critic_first", "actor_first", "temperature_first")
 TANH_LOG_PROBS = ("exact", "clamped")
 CLAMPED_TANH_EPS = 1e-6  # pytorch_sac's and mtrl's floor under 1 - tanh(u)^2 (actor.py:66)
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -105,7 +113,9 @@ class SACConfig:
         "'critic_first', the critics stepped on their loss, then the actor and temperature "
         "on the updated critics (mtrl's sac.py, pytorch_sac), or 'actor_first', the actor "
         "and temperature stepped first, then the critics on targets from the updated actor "
-        "and temperature (MushroomRL's SAC, MOORE's MTSAC)")
+        "and temperature (MushroomRL's SAC, MOORE's MTSAC), or 'temperature_first', the "
+        "temperatures stepped first, then the critics and the actor in one pass that reads "
+        "the updated temperatures (Soft-Module's MTSAC)")
     # the init_scheme values a method's config accepts: a method whose code starts its
     # networks otherwise adds its own (and overrides SACAgent.reinitialise_networks)
     init_schemes: ClassVar[tuple[str, ...]] = INIT_SCHEMES
@@ -218,6 +228,8 @@ class SACAgent(Method):
     # losses at once.
     JOINT_ONLY_HOOKS: ClassVar[tuple[str, ...]] = ("objective", "loss_and_backward",
                                                    "chunk_weights")
+    # the orders other than 'joint' that a method's own hooks are written for
+    ORDERS_WITH_OWN_HOOKS: ClassVar[tuple[str, ...]] = ()
 
     def refuse_unsupported_order(self) -> None:
         """A method whose own hooks need all losses from one pass (PaCo's maskout reads
@@ -225,7 +237,7 @@ class SACAgent(Method):
         ``update_order = "critic_first"`` (or ``"actor_first"``) by name rather than training
         something else."""
         order = self.config.update_order
-        if order == "joint":
+        if order == "joint" or order in self.ORDERS_WITH_OWN_HOOKS:
             return
         own = [name for name in self.JOINT_ONLY_HOOKS
                if getattr(type(self), name) is not getattr(SACAgent, name)]
@@ -384,19 +396,25 @@ class SACAgent(Method):
             q1, q2 = self.q_values(self.critics, batch.obs, batch.action, critic_ctx)
             out["critic"] = ((q1 - target).pow(2) + (q2 - target).pow(2)).mean(1)
             out["q"] = q1.detach().mean(1)
+        if "actor" in parts or "alpha" in parts:
+            # the temperature's loss alone (a temperature-first update's first pass) reads
+            # log pi detached: no graph through the actor for it
+            with torch.set_grad_enabled(torch.is_grad_enabled() and "actor" in parts):
+                mean, log_std = self.policy(batch.obs, actor_ctx)
+                action, logp = self.squashed_sample(mean, log_std, noise[1],
+                                                    cfg.tanh_log_prob)
         if "actor" in parts:
-            mean, log_std = self.policy(batch.obs, actor_ctx)
-            action, logp = self.squashed_sample(mean, log_std, noise[1], cfg.tanh_log_prob)
             q_pi = torch.min(*self.q_values(self.critics, batch.obs, action, critic_ctx,
                                             detach=True))
             out["actor"] = (alpha.detach() * logp - q_pi).mean(1)
+            out.update(self.action_terms(batch, action.detach(), critic_ctx))
+        if "alpha" in parts:
             log_alpha = self.bounded_log_alpha()[batch.chunk_task]
             if cfg.temperature_loss == "alpha":
                 out["alpha"] = -(log_alpha.exp() * (logp.detach().mean(1) + self.target_entropy))
             else:
                 out["alpha"] = -(log_alpha * (logp.detach().mean(1) + self.target_entropy))
             out["entropy"] = -logp.detach().mean(1)
-            out.update(self.action_terms(batch, action.detach(), critic_ctx))
         return out
 
     def action_terms(self, batch: Batch, action: torch.Tensor, critic_ctx: TaskContext
@@ -481,6 +499,8 @@ class SACAgent(Method):
             losses, weights = self.critic_first_steps(batch, noise)
         elif self.config.update_order == "actor_first":
             losses, weights = self.actor_first_steps(batch, noise)
+        elif self.config.update_order == "temperature_first":
+            losses, weights = self.temperature_first_steps(batch, noise)
         else:
             losses, weights = self.loss_and_backward(batch, noise)
             self.clip_gradients(self.actor, *self.critics)
@@ -536,12 +556,35 @@ class SACAgent(Method):
             optimizer.step()
         return {**losses, **actor_losses}, weights
 
-    def phase_optimizers(self) -> tuple[list[Any], list[Any]]:
+    def temperature_first_steps(self, batch: Batch, noise: torch.Tensor
+                                ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Soft-Module's order (RchalYang/Soft-Module torchrl/algo/off_policy/mt_sac.py:
+        99-228): the temperature loss from log pi of the step's starting actor, backward,
+        the temperatures' step; then the critic and actor losses in one pass that reads
+        the updated temperatures (the targets' alpha, the actor's, a method's reweighting),
+        the actor's next actions and the critics as the step started, backward, the
+        gradients clipped, the other optimisers' steps."""
+        first, rest = self.phase_optimizers("alpha")
+        loss, losses, _ = self.objective(batch, noise, TEMPERATURE_PHASE)
+        if loss.requires_grad:  # not in a transfer's exploration stage (critic only)
+            loss.backward()
+        for optimizer in first:
+            optimizer.step()
+        self.bound_temperature(self.log_alpha)  # before the losses read it
+        loss, rest_losses, weights = self.objective(batch, noise, AFTER_TEMPERATURE_PHASE)
+        if loss.requires_grad:
+            loss.backward()
+        self.clip_gradients(self.actor, *self.critics)
+        for optimizer in rest:
+            optimizer.step()
+        return {**losses, **rest_losses}, weights
+
+    def phase_optimizers(self, part: str = "critic") -> tuple[list[Any], list[Any]]:
         """The stepped optimisers of a two-phase update: the critics' (the part named
-        "critic"), and every other, stepped after the actor's loss. CARE's task
-        encoder is among the others: mtrl steps it last (sac.py:646-658, 507), so the
-        actor's pass reads the encoding the critics' did."""
-        first = [opt for name, opt in self.optimizers.items() if name == "critic"]
+        "critic"; a temperature-first update's: "alpha"), and every other, stepped after
+        the actor's loss. CARE's task encoder is among the others: mtrl steps it last
+        (sac.py:646-658, 507), so the actor's pass reads the encoding the critics' did."""
+        first = [opt for name, opt in self.optimizers.items() if name == part]
         return first, [opt for opt in self.stepped_optimizers()
                        if all(opt is not other for other in first)]
 

@@ -10,7 +10,8 @@ so each seed's gradient is its own), and steps one fused Adam per part over the
 stacked parameters (Adam is elementwise: S independent Adams). A critic-first card
 (``update_order``) does that twice, as a lone agent does: the critics' objective and
 step, then the actor's and temperature's on the updated critics (an actor-first card:
-the other way round). Each seed keeps its
+the other way round; a temperature-first card: the temperatures' objective and step,
+then the critics' and actor's on the updated temperatures). Each seed keeps its
 own generator, hence its own noise, and its own after-update hook (PaCo's w-reset).
 
 The optimiser state in a seed's checkpoint is its slice of the stacked state, in the
@@ -34,6 +35,8 @@ from taco_bench.methods.compiled import compile_step
 # critics' and then the actor's and temperature's: defined here, beneath methods/sac.py,
 # which imports them.
 CRITIC_PHASE, ACTOR_PHASE = ("critic",), ("actor", "alpha")
+# A temperature-first update's two: the temperature's, then the critics' and the actor's.
+TEMPERATURE_PHASE, AFTER_TEMPERATURE_PHASE = ("alpha",), ("critic", "actor")
 
 BATCH_FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "chunk_task",
                 "chunk_valid")
@@ -202,6 +205,15 @@ class StackedSAC:
             losses, weights = self._phase(fields, noise, mask, live, CRITIC_PHASE,
                                           ("nets.critics.0.", "nets.critics.1."), critic_part)
             losses = {**losses, **actor_losses}
+        elif agent.config.update_order == "temperature_first":
+            alpha_part, rest = agent.phase_optimizers("alpha")
+            losses, _ = self._phase(fields, noise, mask, live, TEMPERATURE_PHASE, (),
+                                    alpha_part)
+            agent.bound_temperature(self.stacked["nets.log_alpha"])  # before the losses
+            rest_losses, weights = self._phase(
+                fields, noise, mask, live, AFTER_TEMPERATURE_PHASE,
+                ("nets.actor.", "nets.critics.0.", "nets.critics.1."), rest)
+            losses = {**losses, **rest_losses}
         else:
             losses, weights = self._phase(
                 fields, noise, mask, live, None,

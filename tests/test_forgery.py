@@ -207,8 +207,8 @@ def test_a_better_curve_with_its_hashes_recomputed_is_refused_by_verify(runs, ca
     assert mark(root) == "consistency-checked only"
     assert lb_verify(root, verifier) == 1  # the published snapshots are not that curve's
     err = capsys.readouterr().err
-    assert "mtrl-mt10/mtsac/seed-0: curve (final) at 160 env steps: the curve says reach " \
-           "1.00" in err
+    assert "mtrl-mt10/mtsac/seed-0: curve (final) at 160 env steps: the curve says " \
+           "button-press-topdown 1.00" in err
     assert "an evaluation on the CPU is deterministic" in err
     assert "the policy re-evaluated gives" not in err  # the final point is true
     assert mark(root) == "consistency-checked only"  # no stamp

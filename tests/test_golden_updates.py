@@ -322,3 +322,12 @@ def test_the_pcgrad_fixture_sees_the_projection_and_its_order():
     # and mtrl's own float32 rounding of its projection is what the float64 run removes
     floor = float32_floor(fixture, 0)
     assert LOSS_RTOL[1] < floor < 100 * LOSS_RTOL[1]
+
+
+@pytest.mark.parametrize("order", ["actor_first", "temperature_first"])
+def test_pcgrad_refuses_an_order_it_has_no_projection_for(order):
+    """PCGrad projects in the joint and the critic-first order only (mtrl's); the core's
+    other orders would step unprojected gradients, so they are refused by name."""
+    with pytest.raises(CardError, match=f"'{order}' is not defined for a method"):
+        golden.golden_agent("pcgrad", 0, update_order=order, batch_size=20,
+                            hidden_sizes=[8, 8])

@@ -82,6 +82,13 @@ class PCGrad(SACAgent):
     # The update writes gradients by hand between backward and the optimisers, which
     # the stacked (vmapped) update has no place for.
     stackable: ClassVar[bool] = False
+    # Its own loss_and_backward is the joint order's; the critic-first order it defines
+    # itself (critic_first_steps): the critic loss's per-task gradients projected before
+    # the critics' step, then the actor loss's on the updated critics, as mtrl's PCGrad
+    # agent projects each loss it is given on its own (mtrl/agent/pcgrad.py:118-168,
+    # called by sac.py:336-346 for the critic, 403-413 for the actor). Any other order
+    # would run the core's passes without the projection: refused by the core.
+    ORDERS_WITH_OWN_HOOKS: ClassVar[tuple[str, ...]] = ("critic_first",)
 
     def __init__(self, *args, **kwargs):
         self._probes: dict | None = None  # set for the length of one objective
@@ -98,17 +105,6 @@ class PCGrad(SACAgent):
         """The parameter groups projected on their own: the actor's, the critics'."""
         return {"actor": list(self.actor.parameters()),
                 "critic": list(self.critics.parameters())}
-
-    def refuse_unsupported_order(self) -> None:
-        """PCGrad defines two orders: ``joint`` projects each
-        part's per-task gradients of the one pass; ``critic_first`` projects the
-        critics' per-task gradients of the critic loss before the critics' step, then
-        the actor's of the actor loss on the updated critics, as mtrl's PCGrad agent
-        projects each loss it is given on its own (mtrl/agent/pcgrad.py:118-168, called
-        by sac.py:336-346 for the critic and sac.py:403-413 for the actor). Any other
-        order is the core's, whose passes would skip the projection: refused there."""
-        if self.config.update_order not in ("joint", "critic_first"):
-            super().refuse_unsupported_order()
 
     def projection_order(self, part: str) -> torch.Tensor:
         """``[T, S]``: the order in which each task is projected against the others, for

@@ -2,7 +2,7 @@
 
 Our code builds the moore card's initial weights, a task-grouped MT10 batch (128
 transitions of each of the 10 tasks: the card's 1280) and every update's noise draws
-from seeds (``taco_bench/methods/golden.py``). This script converts those weights into
+from seeds (``taco_bench/runner/golden.py``). This script converts those weights into
 MOORE's parameter layout, loads them into MOORE's own ``MTSAC`` agent and its MOORE
 networks (``MetaworldSACMixtureMHActorNetwork`` / ``...CriticNetwork`` with
 ``orthogonal``: k experts, Gram-Schmidt, task weights, tanh, a head per task), built
@@ -138,7 +138,7 @@ def to_ours(states: dict[str, dict[str, Any]], experts: int, tasks: int) -> dict
 # -- our side: inputs from our code, the fixture from MOORE's numbers --------------------
 def build_inputs() -> tuple[Any, dict[str, Any], dict[str, str]]:
     """Our agent, the child's input file contents (MOORE's layout) and the digests."""
-    from taco_bench.methods import golden
+    from taco_bench.runner import golden
 
     agent = golden.golden_agent(METHOD, WEIGHT_SEED)
     batch = golden.golden_batch(agent, BATCH_SEED)
@@ -176,7 +176,7 @@ def build_inputs() -> tuple[Any, dict[str, Any], dict[str, str]]:
 
 def fixture(agent: Any, digests: dict[str, str], result: dict[str, Any]) -> dict[str, Any]:
     """The JSON fixture: MOORE's numbers, our layout's names, and where they came from."""
-    from taco_bench.methods import golden
+    from taco_bench.runner import golden
 
     experts, tasks = agent.config.num_experts, agent.spec.num_tasks
     after = {}

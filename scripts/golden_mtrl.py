@@ -3,7 +3,7 @@
 For each method named (``mhsac``, ``mtsac``, ``care``, ``sac``, ``pcgrad``), our code builds the
 agent's initial weights, a task-grouped MT10 batch (for SAC-scratch: of MT10's first
 task alone, as it learns one task) and every update's noise draws from seeds
-(``taco_bench/methods/golden.py``); this script loads those weights into mtrl's own
+(``taco_bench/runner/golden.py``); this script loads those weights into mtrl's own
 ``Agent`` (mtrl/agent/sac.py), feeds it the batch through a stub replay buffer and the
 noise through ``torch.randn_like``, runs its ``update`` 10 times, and writes what it
 produced to ``tests/data/golden/mtrl-<method>.json``: each update's losses (critic, actor,
@@ -265,7 +265,7 @@ def build_inputs(method: str) -> tuple[Any, Any, Any, dict[str, Any]]:
     """Our agent, batch and noise, and the child's input file contents (mtrl layout)."""
     import torch
 
-    from taco_bench.methods import golden
+    from taco_bench.runner import golden
 
     agent = golden.golden_agent(method, WEIGHT_SEED)
     batch = golden.golden_batch(agent, BATCH_SEED)
@@ -321,7 +321,7 @@ def build_inputs(method: str) -> tuple[Any, Any, Any, dict[str, Any]]:
 def fixture(method: str, spec: Any, names: dict[str, tuple[str, str]],
             digests: dict[str, str], result: dict[str, Any]) -> dict[str, Any]:
     """The JSON fixture: mtrl's numbers, our layout's names, and where they came from."""
-    from taco_bench.methods import golden
+    from taco_bench.runner import golden
 
     after = {}
     for update, state in result["states"].items():

@@ -2,7 +2,7 @@
 
 Our code builds PaCo's initial weights (its card: K = 5 parameter sets, one W shared by
 actor and critics), a task-grouped MT10 batch and every update's draws from seeds
-(``taco_bench/methods/golden.py``); this script loads those weights into the official
+(``taco_bench/runner/golden.py``); this script loads those weights into the official
 ``PaCoMTSacAlgorithm`` (paco-mtrl ``paco/algorithms/paco_mtsac.py``, on ALF's PaCo_ALF
 branch), built with the networks, optimisers and values of its MT10 config
 (``paco/examples/metaworld_mt10_paco_conf.py:126-263``), and runs ALF's own update on
@@ -111,7 +111,7 @@ def paco_batch(agent: Any, seed: int):
 
     import torch
 
-    from taco_bench.methods import golden
+    from taco_bench.runner import golden
 
     batch = golden.golden_batch(agent, seed)
     reward = batch.reward.clone()
@@ -189,7 +189,7 @@ def to_ours(state: dict[str, Any], name: str, how: str):
 def build_inputs() -> tuple[Any, dict[str, Any], dict[str, str]]:
     import torch
 
-    from taco_bench.methods import golden
+    from taco_bench.runner import golden
 
     agent = golden.golden_agent("paco", WEIGHT_SEED)
     batch = paco_batch(agent, BATCH_SEED)
@@ -227,7 +227,7 @@ def build_inputs() -> tuple[Any, dict[str, Any], dict[str, str]]:
 
 def fixture(names: dict[str, tuple[str, str]], digests: dict[str, str],
             result: dict[str, Any]) -> dict[str, Any]:
-    from taco_bench.methods import golden
+    from taco_bench.runner import golden
 
     after = {}
     for update, state in result["states"].items():

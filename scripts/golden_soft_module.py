@@ -2,7 +2,7 @@
 
 Our code builds the soft-module agent's initial weights, a task-grouped MT10 batch of
 the card's 1280 (128 per task) and every update's noise draws from seeds
-(``taco_bench/methods/golden.py``); this script loads those weights into the official
+(``taco_bench/runner/golden.py``); this script loads those weights into the official
 code's own networks (``torchrl/networks/nets.py`` ``ModularGatedCascadeCondNet``, the
 policy ``torchrl/policies/continuous_policy.py``
 ``ModularGuassianGatedCascadeCondContPolicy``), built as its MT10 starter builds them
@@ -167,7 +167,7 @@ def golden_inputs(agent: Any) -> tuple[Any, Any]:
     both updates see."""
     import torch
 
-    from taco_bench.methods import golden
+    from taco_bench.runner import golden
 
     batch = golden.golden_batch(agent, BATCH_SEED)
     batch = dataclasses.replace(batch, terminated=torch.zeros_like(batch.terminated))
@@ -179,7 +179,7 @@ def build_inputs() -> tuple[Any, dict, dict[str, Any], dict[str, str]]:
     the inputs' digests."""
     import torch
 
-    from taco_bench.methods import golden
+    from taco_bench.runner import golden
 
     agent = golden.golden_agent(METHOD, WEIGHT_SEED)
     batch, noise = golden_inputs(agent)
@@ -225,7 +225,7 @@ def build_inputs() -> tuple[Any, dict, dict[str, Any], dict[str, str]]:
 
 def fixture(names: dict, digests: dict[str, str], result: dict[str, Any]) -> dict[str, Any]:
     """The JSON fixture: the code's numbers, our layout's names, and where they came from."""
-    from taco_bench.methods import golden
+    from taco_bench.runner import golden
 
     after = {}
     for update, state in result["states"].items():

@@ -28,8 +28,8 @@ import pytest
 import test_golden_updates as shared
 
 from taco_bench.cards.schema import CardError
-from taco_bench.methods import golden
 from taco_bench.methods.moore import MOORE
+from taco_bench.runner import golden
 
 FIXTURE = Path(__file__).parent / "data" / "golden" / "moore.json"
 

@@ -46,8 +46,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from taco_bench.methods import golden
 from taco_bench.methods.paco import AdamTF, PaCo, alf_mix_weights
+from taco_bench.runner import golden
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "data" / "golden" / "paco.json"

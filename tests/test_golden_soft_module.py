@@ -49,8 +49,8 @@ import pytest
 import torch
 from test_golden_updates import LOSS_RTOL, PARAM_TOL
 
-from taco_bench.methods import golden
 from taco_bench.methods.soft_module import TORCHRL_LAST
+from taco_bench.runner import golden
 
 FIXTURE = Path(__file__).parent / "data" / "golden" / "soft-module.json"
 METHOD = "soft-module"

@@ -2,7 +2,7 @@
 
 Each fixture under ``tests/data/golden/`` holds what an official implementation's update
 produced from initial weights, a batch and noise draws that our code builds from seeds
-(``taco_bench/methods/golden.py``; the fixture keeps their SHA-256, checked here first),
+(``taco_bench/runner/golden.py``; the fixture keeps their SHA-256, checked here first),
 written by ``scripts/golden_mtrl.py`` (its docstring: how to fetch the official code and
 regenerate). Here our update runs from the same inputs and must give the same losses,
 gradient norms, parameters and temperatures.
@@ -55,9 +55,9 @@ import pytest
 import torch
 
 from taco_bench.cards.schema import CardError
-from taco_bench.methods import golden
 from taco_bench.methods.sac import SACAgent
 from taco_bench.nn.layers import xavier_zero_bias_
+from taco_bench.runner import golden
 
 FIXTURES = Path(__file__).parent / "data" / "golden"
 MTRL_METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad", "anil", "film")

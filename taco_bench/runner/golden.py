@@ -59,9 +59,7 @@ def golden_tasks(method: str) -> tuple[str, ...]:
 def golden_agent(method: str, seed: int, **changes: Any):
     """The method's agent for its golden tasks as its card builds it (``changes``: values set
     otherwise, for a test that shows the fixture tells them apart)."""
-    # runner.agents is the one place an agent is built; imported here, not above, so that
-    # methods/ imports nothing of the runner at import time
-    from taco_bench.runner.agents import build_agent, task_spec
+    from taco_bench.runner.agents import build_agent, task_spec  # the one place agents are built
 
     card = get_method(method).card()
     if changes:
@@ -80,8 +78,9 @@ def golden_agent(method: str, seed: int, **changes: Any):
 
 def golden_batch(agent: Any, seed: int) -> Batch:
     """A task-grouped batch of the card's size: ``T`` chunks of ``batch_size / T``, one per
-    task in task order (a transfer method's: one chunk, of its new task). Observations and actions in [-1, 1] (Meta-World's action box, its
-    observations' usual range), rewards in [0, 10] (Meta-World's; but see
+    task in task order (a transfer method's: one chunk, of its new task). Observations
+    and actions in [-1, 1] (Meta-World's action box, its observations' usual range),
+    rewards in [0, 10] (Meta-World's; but see
     ``CONFLICTING_REWARD_METHODS``), a few ended episodes."""
     spec, size = agent.spec, agent.config.batch_size
     # a transfer's target stage: the new task (its spec's last) alone

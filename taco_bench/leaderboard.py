@@ -667,8 +667,9 @@ def verify(results_dir: Path, policies: Path, signing: Signing | None = None) ->
     for line in problems:
         print(f"  - {line}", file=sys.stderr)
     print(f"verified {checked} record(s) against their policies in {policies}: "
-          f"{len(problems)} problem(s)" + (f", {len(admission.refused)} record(s) refused "
-                                           "(not on the page)" if admission.refused else ""),
+          f"{len(problems)} problem(s)" + (f", {len(admission.refused)} refusal(s) (their "
+                                           "records are not on the page)"
+                                           if admission.refused else ""),
           file=sys.stderr if problems or admission.refused else sys.stdout)
     stamped = sum(map(len, passed.values()))
     if stamped and signing is None:

@@ -30,7 +30,7 @@ from taco_bench.cli import EXIT_METHOD, EXIT_OS
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.export import main as export_main
 from taco_bench.plot import main as plot_main
-from taco_bench.records.evidence_files import file_sha256, submission_files
+from taco_bench.records.evidence_files import file_sha256
 from taco_bench.store.checkpoint import load_checkpoint, save_checkpoint
 
 
@@ -111,32 +111,41 @@ def test_leaderboard_out_it_cannot_write_is_one_line(tmp_path, capsys, case):
 
 # -- leaderboard --verify ---------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def tiny_record(tiny_cards, tmp_path_factory):
-    """A real full-budget record of mtsac on the tiny mtrl-mt10 card and its policy. Its
-    exploration is the whole budget (no update: seconds, not a minute); --verify
-    re-evaluates its policy as it would any."""
+def verify_cards(tiny_cards, tmp_path_factory) -> Path:
+    """The tiny cards with mtrl-mt10's full budget asking one seed and exploring the whole
+    budget (no update: seconds, not a minute): a record every check passes, which
+    --verify re-evaluates as it would any."""
+    cards = tmp_path_factory.mktemp("verify-cards")
+    shutil.copytree(tiny_cards, cards, dirs_exist_ok=True)
+    card = cards / "protocols" / "mtrl-mt10.toml"
+    text = card.read_text().replace("seeds = 3", "seeds = 1")
+    full = text.index("[full.train]")
+    card.write_text(text[:full] + text[full:].replace("exploration_env_steps = 80",
+                                                      "exploration_env_steps = 400", 1))
+    return cards
+
+
+@pytest.fixture(scope="module")
+def tiny_record(verify_cards, tmp_path_factory) -> Path:
+    """The --out of a real full-budget mtsac record on those cards, with its policies."""
     runs = tmp_path_factory.mktemp("tiny-record")
     with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("TACO_BENCH_CARDS", str(tiny_cards))
+        patch.setenv("TACO_BENCH_CARDS", str(verify_cards))
         assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "full",
-                              "--seeds", "0", "--vector-mode", "sync", "--out", str(runs),
-                              "--set", "exploration_env_steps=400"]) == 0
-    run = runs / "mtrl-mt10" / "mtsac" / "full" / "seed-0"
-    record = json.loads((run / "result.json").read_text())
-    return record, {name: path.read_bytes()  # final.pt and its snapshot, final@200.pt
-                    for name, path in submission_files(record, run).items()}
+                              "--seeds", "0", "--vector-mode", "sync", "--out",
+                              str(runs)]) == 0
+    return runs
 
 
 @pytest.fixture
-def submitted(tiny_record, tiny_cards, tmp_path, monkeypatch):
-    """(results/, policies/) holding the tiny record as submit files one."""
-    monkeypatch.setenv("TACO_BENCH_CARDS", str(tiny_cards))
-    record, files = tiny_record
+def submitted(tiny_record, verify_cards, tmp_path, monkeypatch):
+    """(results/, policies/) holding the tiny record as submit puts it there."""
+    from taco_bench.submit import main as submit_main
+
+    monkeypatch.setenv("TACO_BENCH_CARDS", str(verify_cards))
     results, policies = tmp_path / "results", tmp_path / "policies"
-    put(results, "mtrl-mt10", "mtsac", record)
-    (policies / "mtrl-mt10" / "mtsac" / "seed-0").mkdir(parents=True)
-    for name, data in files.items():
-        (policies / "mtrl-mt10" / "mtsac" / "seed-0" / name).write_bytes(data)
+    assert submit_main([str(tiny_record), "--results", str(results), "--policies",
+                        str(policies)]) == 0
     return results, policies
 
 
@@ -190,21 +199,20 @@ def test_records_it_cannot_check_are_refused_or_skipped_with_why_and_listed_by_t
     assert verify(results, policies) == 1
     captured = capsys.readouterr()
     assert "Traceback" not in captured.err
-    assert ("mtrl-mt10/gone_plugin:m/seed-0: method 'gone_plugin:m' is not installed, so "
-            "its policies cannot be evaluated: install the plugin" in captured.err)
-    why = f"skipped {unknown_path}: protocol 'mtrl-mt99' has no card in this taco-bench"
-    assert why in captured.err
+    plugin_path = results / "mtrl-mt10" / "gone_plugin__m" / "seed-0.json"
+    gone = f"refused {plugin_path}: method.name: "  # its card cannot be checked
+    why = f"refused {unknown_path}: protocol.name: "  # no card: none of its checks can run
+    assert gone in captured.err and "gone_plugin:m" in captured.err and why in captured.err
     assert "verifying mtrl-mt10/mtsac/seed-0" in captured.out  # the others are checked
-    assert "verified 1 record(s)" in captured.err and "1 problem(s)" in captured.err
+    assert "verified 1 record(s)" in captured.err and "refusal(s)" in captured.err
 
     page = tmp_path / "leaderboard.md"
-    assert leaderboard.main(["--results", str(results), "--out", str(page)]) == 0
+    assert leaderboard.main(["--results", str(results), "--out", str(page)]) == 1
     assert why in capsys.readouterr().err
-    # --check fails on it, naming it (issue 35: none of its checks can run, and CI passed)
+    # --check fails on them, naming them (issue 35: a build shows only what it checked)
     assert leaderboard.main(["--results", str(results), "--out", str(page), "--check"]) == 1
     err = capsys.readouterr().err
-    assert why in err
-    assert f"  - {unknown_path}: protocol 'mtrl-mt99' has no card in this taco-bench" in err
+    assert f"  - {why}" in err and f"  - {gone}" in err
 
 
 def as_from_a_terminal() -> None:

@@ -27,7 +27,12 @@ theme:
     - content.code.copy
 
 plugins:
-  - search
+  # Material's recommended separator: words split at punctuation too. With whitespace and
+  # hyphens only, citations such as paco_mtsac.py:980 became whole words, and lunr's
+  # prefix search for "PaCo" then failed in the browser ("reading '_index'": its token
+  # set held a word its index did not), so the search box found nothing.
+  - search:
+      separator: '[\s\-,:!=\[\]()"`/]+|\.(?!\d)|&[lg]t;|(?!\b)(?=[A-Z][a-z])'
   - mkdocstrings:
       default_handler: python
       handlers:

@@ -34,6 +34,7 @@ from taco_bench.records.stamps import SUBMIT, Signing, add_stamps
 from taco_bench.records.types import ResultError, as_record, read_record, record_text
 from taco_bench.runner.admission import admission_problems, pinned_versions, seed_shortfall
 from taco_bench.runner.verification import (
+    GPU_RECHECK_FACTOR,
     folder_problems,
     run_folder_policies,
     stage_reevaluation_problems,
@@ -73,7 +74,8 @@ def _verify_problems(record: dict[str, Any], path: Path, card: ProtocolCard,
     if not problems:  # what it found, said (a failure says it as its problems)
         how = ("exactly (a CPU run: evaluation is deterministic)"
                if as_record(record).device.startswith("cpu") else
-               "the final exactly, the snapshots within sampling error (a GPU run)")
+               "the final exactly, the snapshots within sampling error of an evaluation "
+               f"on {GPU_RECHECK_FACTOR}x as many goals the run did not use (a GPU run)")
         print("  re-evaluated: each stage's final success"
               + (f" and the curve at its {kept} snapshot point(s)" if kept else "")
               + f" as the record says, {how}", flush=True)

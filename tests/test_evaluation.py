@@ -10,7 +10,7 @@ import pytest
 from taco_bench.cards.tasksets import load_task_set
 from taco_bench.envs.vector import make_vector_env
 from taco_bench.experts import evaluate_experts
-from taco_bench.loop.evaluation import evaluate, evaluation_goals
+from taco_bench.loop.evaluation import evaluate, evaluation_goals, unseen_goals
 
 EXPERTS = {
     "reach": experts.SawyerReachV3Policy,
@@ -27,6 +27,23 @@ def test_evaluation_goals_are_distinct_per_task_and_seeded():
     assert sorted(evaluation_goals(1, 50, seed=0)[0]) == list(range(50))
     with pytest.raises(ValueError, match="distinct goal"):
         evaluation_goals(1, 51, seed=0)
+    # the goals of the seed's order (fixed since the first records: the first 5 of
+    # task 0 under seed 0 are these, or every record's evaluation would change)
+    assert evaluation_goals(1, 5, seed=0)[0].tolist() == [
+        int(goal) for goal in np.random.default_rng(0).permutation(50)[:5]]
+
+
+def test_unseen_goals_follow_the_evaluation_goals_and_never_repeat_them():
+    """--verify's recheck of a GPU run's snapshot: goals the run never evaluated on,
+    as many as asked where the task has that many left."""
+    shown, unseen = evaluation_goals(10, 5, seed=3), unseen_goals(10, 5, 20, seed=3)
+    assert unseen.shape == (10, 20)
+    assert all(not set(a) & set(b) for a, b in zip(shown, unseen))
+    np.testing.assert_array_equal(np.concatenate([shown, unseen], axis=1),
+                                  evaluation_goals(10, 25, seed=3))
+    assert unseen_goals(1, 10, 40, seed=0).shape == (1, 40)  # a target's 10: 40 left
+    assert unseen_goals(1, 30, 120, seed=0).shape == (1, 20)  # as many as are left
+    assert unseen_goals(1, 50, 200, seed=0).shape == (1, 0)
 
 
 @pytest.mark.slow

@@ -29,7 +29,7 @@ from conftest import tiny_stage
 from taco_bench import leaderboard, submit
 from taco_bench.cards.files import cards_root
 from taco_bench.records.evidence_files import file_sha256
-from taco_bench.runner.verification import ALPHA, fisher_p
+from taco_bench.runner.verification import ALPHA, GPU_RECHECK_FACTOR, fisher_p
 from taco_bench.store.run_files import snapshot_file
 
 TINY_FULL = tiny_stage(total_env_steps=800, eval_interval=160, eval_episodes_per_task=2,
@@ -159,6 +159,32 @@ def test_fisher_refuses_an_honest_count_at_most_alpha_of_the_time():
     assert fisher_p(EPISODES, 3, EPISODES) < ALPHA / len(SNAPSHOTS)  # 20/20 against 3/20
 
 
+def test_fisher_on_a_gpu_runs_recheck_refuses_an_honest_count_at_most_alpha_of_the_time():
+    """A GPU run's snapshot is held against an evaluation on GPU_RECHECK_FACTOR times as
+    many goals the run never used: two independent evaluations of one policy (the goals of
+    a task are exchangeable, drawn by the seed's permutation), of n and 4n episodes. Its
+    false-refusal rate, exactly, for any success probability, is at most alpha; and the
+    larger recheck refuses claims the equal-sized one let through."""
+    n, m = EPISODES, GPU_RECHECK_FACTOR * EPISODES
+    assert fisher_p(3, 4, 10, 10) == fisher_p(3, 4, 10)  # the equal-sized case, unchanged
+    assert fisher_p(2, 0, 2, 8) == pytest.approx(1 / math.comb(10, 2))  # both successes in the 2
+    for p in (0.02, 0.1, 0.3, 0.5, 0.8, 0.97):
+        first = [math.comb(n, k) * p**k * (1 - p) ** (n - k) for k in range(n + 1)]
+        second = [math.comb(m, k) * p**k * (1 - p) ** (m - k) for k in range(m + 1)]
+        refused = sum(first[a] * second[b] for a in range(n + 1) for b in range(m + 1)
+                      if fisher_p(a, b, n, m) < ALPHA)
+        assert refused <= ALPHA, p
+    alpha = ALPHA / 4  # an MT10 record's 4 snapshots
+    # SUBMITTING.md's bounds: a policy at 20/50, claims of 50 episodes accepted up to
+    # 38 against 50 episodes, up to 34 against 200 (MT10's 5 goals a task, x4)
+    assert max(s for s in range(51) if fisher_p(s, 20, 50) >= alpha) == 38
+    assert max(s for s in range(51) if fisher_p(s, 80, 50, 200) >= alpha) == 34
+    # a transfer target (10 episodes, 16 snapshots) whose policy has none: 9, then 5
+    alpha = ALPHA / 16
+    assert max(s for s in range(11) if fisher_p(s, 0, 10) >= alpha) == 9
+    assert max(s for s in range(11) if fisher_p(s, 0, 10, 40) >= alpha) == 5
+
+
 # -- an honest record ---------------------------------------------------------------------
 def test_a_record_keeps_its_snapshots_and_verify_stamps_its_row(runs, capsys, verifier):
     folder = run_dir(runs)
@@ -279,6 +305,46 @@ def test_a_curve_one_episode_better_than_its_snapshot_is_refused(runs, capsys, v
     err = capsys.readouterr().err
     assert f"curve (final) at {point['env_steps']} env steps: the curve says " in err
     assert err.count("curve (final) at") == 1  # the other points are the policies' own
+
+
+def label_as_gpu(folder: Path) -> None:
+    """The record and its metrics header say the run was on a GPU (every hash
+    recomputed): what a GPU run's record says, and what a forger may claim for slack."""
+    metrics = folder / "metrics.jsonl"
+    lines = [json.loads(line) for line in metrics.read_text().splitlines()]
+    for line in lines:
+        if "device" in line:
+            line["device"] = "cuda:0"
+    metrics.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    path = folder / "result.json"
+    record = json.loads(path.read_text())
+    record["device"] = "cuda:0"
+    record["evidence"]["final"]["metrics"] = file_sha256(metrics)
+    path.write_text(json.dumps(record))
+
+
+def test_a_gpu_runs_curve_is_held_against_goals_it_never_saw(runs, capsys, verifier):
+    """A GPU run's snapshots are evaluated on 4x as many goals the run did not evaluate on
+    (SUBMITTING.md: an evaluation there may tip an episode): its honest curve passes, and
+    a curve claiming every episode where the policy has few is refused, naming the
+    evaluation it was held against."""
+    folder = run_dir(runs)
+    label_as_gpu(folder)
+    assert submit_to(runs, "--dry-run", "--verify") == 0
+    out = capsys.readouterr().out
+    assert ("the snapshots within sampling error of an evaluation on 4x as many goals the "
+            "run did not use (a GPU run)") in out
+
+    curve = curve_of(folder)
+    point = curve[2]  # a snapshot point (320 env steps)
+    point["success"] = {task: 1.0 for task in point["success"]}
+    rewrite(folder, curve)
+    assert submit_to(runs, "--dry-run", "--verify") == 1
+    err = capsys.readouterr().err
+    assert f"curve (final) at {point['env_steps']} env steps: the curve says 20/20 " in err
+    assert (f"evaluated on {GPU_RECHECK_FACTOR * EPISODES} goals the run did not evaluate "
+            "on, has ") in err
+    assert err.count("curve (final) at") == 1
 
 
 def test_a_curve_its_snapshots_really_had_passes_and_the_board_says_what_that_proves(

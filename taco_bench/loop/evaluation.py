@@ -45,6 +45,13 @@ class EvalResult:
         return {task: float(rate) for task, rate in zip(self.tasks, self.success_rate)}
 
 
+def goal_orders(num_tasks: int, seed: int) -> np.ndarray:
+    """[num_tasks, NUM_GOALS]: each task's goals in the order ``seed`` draws them. A run
+    evaluates on the first goals of each order; the rest are goals it never saw."""
+    rng = np.random.default_rng(seed)
+    return np.stack([rng.permutation(NUM_GOALS) for _ in range(num_tasks)])
+
+
 def evaluation_goals(num_tasks: int, episodes_per_task: int, seed: int) -> np.ndarray:
     """[num_tasks, episodes_per_task] distinct goal indices per task, fixed by ``seed``."""
     if not 0 < episodes_per_task <= NUM_GOALS:
@@ -52,8 +59,13 @@ def evaluation_goals(num_tasks: int, episodes_per_task: int, seed: int) -> np.nd
             f"episodes_per_task must be in [1, {NUM_GOALS}] (each on a distinct goal), "
             f"got {episodes_per_task}"
         )
-    rng = np.random.default_rng(seed)
-    return np.stack([rng.permutation(NUM_GOALS)[:episodes_per_task] for _ in range(num_tasks)])
+    return goal_orders(num_tasks, seed)[:, :episodes_per_task]
+
+
+def unseen_goals(num_tasks: int, episodes_per_task: int, count: int, seed: int) -> np.ndarray:
+    """[num_tasks, up to ``count``]: the goals that follow, in each task's order, the
+    ``episodes_per_task`` a run with ``seed`` evaluates on (none of them evaluated)."""
+    return goal_orders(num_tasks, seed)[:, episodes_per_task:episodes_per_task + count]
 
 
 # Called after each reset and step of a wave with the sub-envs whose episode is live

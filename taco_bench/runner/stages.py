@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import torch
 
 from taco_bench.cards.plan import BudgetPlan, StagePlan
@@ -198,18 +199,21 @@ def stage_lock(stage_dir: Path):
 
 def evaluate_agent(agent: Method, plan: StagePlan, vector_mode: str, device,
                    failed: Callable[[str], MethodFailed] | None = None,
-                   before_wave: Callable[[], None] | None = None) -> EvalResult:
+                   before_wave: Callable[[], None] | None = None,
+                   goals: np.ndarray | None = None) -> EvalResult:
     """One evaluation of ``agent`` as the stage of ``plan`` (a seed's, on its env) makes
     it: the same envs, goals and waves, deterministic actions (what --verify repeats).
     ``failed``: the method's own failure (it raised, or acted NaN) is said as that
-    error; ``before_wave``: called before each wave of episodes (it may raise to stop)."""
+    error; ``before_wave``: called before each wave of episodes (it may raise to stop);
+    ``goals``: other goals than the stage's ([tasks, episodes], --verify's extra ones)."""
     stage, seeds = plan.stage, plan.seeds
     policy = _evaluation_policy(agent, device, failed)
     envs = make_vector_env(plan.env_id, stage.num_envs, mode=vector_mode,
                            episode_length=stage.episode_length, goal_seed=seeds.goal_seed,
                            autoreset=gym.vector.AutoresetMode.DISABLED, **plan.env_kwargs)
     try:
-        return evaluate(policy, envs, plan.tasks, _evaluation_goals(plan), before_wave)
+        return evaluate(policy, envs, plan.tasks,
+                        _evaluation_goals(plan) if goals is None else goals, before_wave)
     finally:
         envs.close()
 

@@ -16,8 +16,9 @@ Three levels, each a list of problems ``(field, reason)`` (empty: none):
   success, and the message says so. Each stage's snapshots (the policies of 4 evenly
   spaced evaluation points before its end, cards.protocols.snapshot_steps) are evaluated
   again too, and must give the curve's success there exactly for a CPU run, and within
-  sampling error (:func:`fisher_p`) for a GPU run, so that a curve has to come from
-  policies that had it.
+  sampling error for a GPU run (:func:`fisher_p`, against an evaluation on
+  ``GPU_RECHECK_FACTOR`` times as many goals the run never evaluated on), so that a
+  curve has to come from policies that had it.
 
 None of them proves the training budget: the policies could have been trained longer,
 or otherwise, than the record says. Only training again can show that.
@@ -29,7 +30,7 @@ import math
 from collections.abc import Mapping
 from pathlib import Path
 
-from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard
+from taco_bench.cards.protocols import FULL_BUDGET, METAWORLD_NUM_GOALS, ProtocolCard
 from taco_bench.cards.schema import to_plain
 from taco_bench.records.evidence_files import file_sha256, record_snapshot_steps
 from taco_bench.records.types import STAGE_FILES, Problem, Record, RecordLike, as_record
@@ -188,26 +189,35 @@ def final_success(record: RecordLike) -> dict[str, Mapping[str, float]]:
 
 # --verify's test of a snapshot against the curve (SUBMITTING.md: "What a row proves")
 ALPHA = 1e-3  # the most a record of an honest run is refused, shared by its snapshots
+# A GPU run's snapshot is evaluated on this many times the curve's goals per task, goals
+# the run never evaluated on (as many as a task has left): the curve's count is then held
+# against a tighter estimate of the policy's success. 4: the claims it lets through fall
+# from 38 to 34 of 50 for a policy at 20/50 (MT10), and from 9 to 5 of 10 for one at 0
+# (a transfer target); all 45 goals left would gain one episode more at over twice the
+# evaluations (SUBMITTING.md gives the bounds).
+GPU_RECHECK_FACTOR = 4
 
 
 def _log_comb(n: int, k: int) -> float:
     return math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1)
 
 
-def fisher_p(stated: int, found: int, episodes: int) -> float:
-    """Two-sided p-value of Fisher's exact test that two evaluations of ``episodes``
-    episodes each, with ``stated`` and ``found`` successes, have one success probability:
-    the chance, under that, of a split of their ``stated + found`` successes at least as
-    uneven (hypergeometric, conditional on the total)."""
+def fisher_p(stated: int, found: int, episodes: int, found_episodes: int | None = None
+             ) -> float:
+    """Two-sided p-value of Fisher's exact test that two evaluations, of ``episodes``
+    episodes with ``stated`` successes and of ``found_episodes`` (default: as many) with
+    ``found``, have one success probability: the chance, under that, of a split of their
+    ``stated + found`` successes at least as uneven (hypergeometric, given the total)."""
+    other = episodes if found_episodes is None else found_episodes
     total = stated + found
 
-    def log_p(x: int) -> float:
-        return (_log_comb(episodes, x) + _log_comb(episodes, total - x)
-                - _log_comb(2 * episodes, total))
+    def log_p(x: int) -> float:  # x of the total among the first evaluation's episodes
+        return (_log_comb(episodes, x) + _log_comb(other, total - x)
+                - _log_comb(episodes + other, total))
 
-    observed = log_p(found)
+    observed = log_p(stated)
     return min(1.0, sum(math.exp(log_p(x))
-                        for x in range(max(0, total - episodes), min(total, episodes) + 1)
+                        for x in range(max(0, total - other), min(total, episodes) + 1)
                         if log_p(x) <= observed + 1e-9))
 
 
@@ -248,6 +258,7 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
     record = typed.data  # the JSON, for the lines below that read it by key
 
     from taco_bench.cards.plan import plan_budget
+    from taco_bench.loop.evaluation import unseen_goals
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.agents import build_agent, task_spec
     from taco_bench.runner.stages import evaluate_agent
@@ -261,14 +272,23 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
     snapshots = snapshots or {}
     alpha = ALPHA / max(1, sum(map(len, record_snapshot_steps(record).values())))
 
-    def evaluated(name: str, path: Path):
+    def evaluated(name: str, path: Path, unseen: bool = False):
+        """The policy in ``path`` evaluated as the run evaluated stage ``name``; with
+        ``unseen``, on GPU_RECHECK_FACTOR times as many goals the run never used
+        (on the run's own, where its tasks have no others)."""
         setup = typed.stage_env(name)  # MTRL's task set, or a target (after its source's)
         env, tasks, kwargs = setup.env, setup.tasks, setup.kwargs
         spec = task_spec(setup.agent_tasks)
         agent = build_agent(plan.card, spec, torch.device("cpu"), record["seed"])
         agent.load_policy_state(load_checkpoint(path)["policy"])
-        return evaluate_agent(agent, plan.on_env(setup.role, env["id"], tasks, kwargs), "sync",
-                              torch.device("cpu"))
+        stage_plan = plan.on_env(setup.role, env["id"], tasks, kwargs)
+        goals = None
+        if unseen:
+            per_task = stage_plan.stage.eval_episodes_per_task
+            goals = unseen_goals(len(tasks), per_task, GPU_RECHECK_FACTOR * per_task,
+                                 stage_plan.seeds.eval_goals)
+            goals = goals if goals.shape[1] else None
+        return evaluate_agent(agent, stage_plan, "sync", torch.device("cpu"), goals=goals)
 
     for name, path in policies.items():
         digest = typed.evidence[name]["policy"]
@@ -299,8 +319,9 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
             if step not in points:
                 problems.append((field, f"the curve has no evaluation at {step} env steps"))
                 continue
-            result = evaluated(name, snapshot)
-            if typed.device.startswith("cpu"):  # deterministic: the curve's own numbers
+            on_cpu = typed.device.startswith("cpu")
+            result = evaluated(name, snapshot, unseen=not on_cpu)
+            if on_cpu:  # deterministic: the curve's own numbers
                 if result.per_task() != points[step]:
                     problems.append((f"curve ({name}) at {step} env steps", (
                         f"the curve says {_rates(points[step])}, and the policy kept there "
@@ -308,17 +329,20 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
                         "evaluation on the CPU is deterministic (the same goals, waves and "
                         "kernels as the run's), so the curve is not that policy's")))
                 continue
-            episodes = result.success.size
-            found = int(result.success.sum())
-            said = round(sum(points[step].values()) * plan.stage.eval_episodes_per_task)
-            p = fisher_p(said, found, episodes)
+            per_task = plan.stage.eval_episodes_per_task
+            episodes = len(points[step]) * per_task
+            said = round(sum(points[step].values()) * per_task)
+            tried, found = result.success.size, int(result.success.sum())
+            which = ("goals the run did not evaluate on" if per_task < METAWORLD_NUM_GOALS else
+                     "the run's goals (its tasks have no others)")
+            p = fisher_p(said, found, episodes, tried)
             if p < alpha:
                 problems.append((f"curve ({name}) at {step} env steps", (
                     f"the curve says {said}/{episodes} successful evaluation episodes, and "
-                    f"the policy kept there ({snapshot}) re-evaluated has {found}/{episodes}: "
-                    f"two evaluations of one policy differ so much with probability {p:.1e} "
-                    f"(Fisher's exact test; refused below {alpha:.1e}), so the curve is not "
-                    "that policy's")))
+                    f"the policy kept there ({snapshot}), evaluated on {tried} {which}, has "
+                    f"{found}/{tried}: two evaluations of one policy differ so much with "
+                    f"probability {p:.1e} (Fisher's exact test; refused "
+                    f"below {alpha:.1e}), so the curve is not that policy's")))
     return problems
 
 

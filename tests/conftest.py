@@ -37,6 +37,13 @@ compiles_on_cpu = pytest.mark.skipif(compile_unavailable("cpu") is not None,
                                      reason=str(compile_unavailable("cpu")))
 
 
+def pytest_collection_modifyitems(config, items):
+    """The slow tests first (a stable sort, the rest in their order): the suite runs one
+    worker a core, work-stealing, and a two-minute test that started last kept one
+    worker busy while the other, its queue empty, idled (CI's wall time is the sum)."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 @pytest.fixture
 def clean_registry():
     """Remove any gymnasium ids a test registers, so tests cannot leak into each other."""

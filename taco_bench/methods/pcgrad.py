@@ -155,24 +155,19 @@ class PCGrad(SACAgent):
         self.conflict_updates += 1
         return losses, weights
 
+    def phase_pass(self, batch: Batch, noise: torch.Tensor, parts: Sequence[str]
+                   ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """mtrl's critic-first order (sac.py:580-599) with a projection per phase (its
+        pcgrad.py replaces each phase's backward): the critics' per-task gradients
+        projected in the critic phase, the actor's in the actor and temperature phase
+        (the temperatures are per task: nothing to project)."""
+        return self.probed_pass(batch, noise, tuple(parts))
+
     def critic_first_steps(self, batch: Batch, noise: torch.Tensor
                            ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """mtrl's order (sac.py:580-599) with a projection per phase (its pcgrad.py
-        replaces each phase's backward): the critic loss, the critics' per-task
-        gradients projected, their step; then the actor and temperature losses on the
-        updated critics, the actor's per-task gradients projected (the temperatures are
-        per task: nothing to project), the other optimisers' steps."""
-        critic_part, actor_part = self.phase_optimizers()
-        losses, weights = self.probed_pass(batch, noise, CRITIC_PHASE)
-        self.clip_gradients(*self.critics)
-        for optimizer in critic_part:
-            optimizer.step()
-        actor_losses, _ = self.probed_pass(batch, noise, ACTOR_PHASE)
-        self.clip_gradients(self.actor)
-        for optimizer in actor_part:
-            optimizer.step()
+        stepped = super().critic_first_steps(batch, noise)
         self.conflict_updates += 1
-        return {**losses, **actor_losses}, weights
+        return stepped
 
     def compile_update(self, mode: str) -> bool:
         return False  # the probes are fresh tensors keyed by parameter every update

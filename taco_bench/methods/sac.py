@@ -519,18 +519,8 @@ class SACAgent(Method):
         other optimisers' steps (the temperature's loss reads log pi from the same pass,
         and alpha as it was before its own step, as mtrl's does: sac.py:373-437)."""
         critic_part, actor_part = self.phase_optimizers()
-        loss, losses, weights = self.objective(batch, noise, CRITIC_PHASE)
-        if loss.requires_grad:
-            loss.backward()
-        self.clip_gradients(*self.critics)
-        for optimizer in critic_part:
-            optimizer.step()
-        loss, actor_losses, _ = self.objective(batch, noise, ACTOR_PHASE)
-        if loss.requires_grad:  # not in a transfer's exploration stage (critic only)
-            loss.backward()
-        self.clip_gradients(self.actor)
-        for optimizer in actor_part:
-            optimizer.step()
+        losses, weights = self.phase_step(batch, noise, CRITIC_PHASE, critic_part, self.critics)
+        actor_losses, _ = self.phase_step(batch, noise, ACTOR_PHASE, actor_part, [self.actor])
         return {**losses, **actor_losses}, weights
 
     def actor_first_steps(self, batch: Batch, noise: torch.Tensor
@@ -541,43 +531,47 @@ class SACAgent(Method):
         steps; then the critic loss, its targets' next actions drawn from the updated
         actor and weighed by the updated alpha, backward, the critics' step."""
         critic_part, actor_part = self.phase_optimizers()
-        loss, actor_losses, _ = self.objective(batch, noise, ACTOR_PHASE)
-        if loss.requires_grad:  # not in a transfer's exploration stage (critic only)
-            loss.backward()
-        self.clip_gradients(self.actor)
-        for optimizer in actor_part:
-            optimizer.step()
+        actor_losses, _ = self.phase_step(batch, noise, ACTOR_PHASE, actor_part, [self.actor])
         self.bound_temperature(self.log_alpha)  # before the targets read it
-        loss, losses, weights = self.objective(batch, noise, CRITIC_PHASE)
-        if loss.requires_grad:
-            loss.backward()
-        self.clip_gradients(*self.critics)
-        for optimizer in critic_part:
-            optimizer.step()
+        losses, weights = self.phase_step(batch, noise, CRITIC_PHASE, critic_part, self.critics)
         return {**losses, **actor_losses}, weights
 
     def temperature_first_steps(self, batch: Batch, noise: torch.Tensor
                                 ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """Soft-Module's order (RchalYang/Soft-Module torchrl/algo/off_policy/mt_sac.py:
         99-228): the temperature loss from log pi of the step's starting actor, backward,
-        the temperatures' step; then the critic and actor losses in one pass that reads
-        the updated temperatures (the targets' alpha, the actor's, a method's reweighting),
-        the actor's next actions and the critics as the step started, backward, the
-        gradients clipped, the other optimisers' steps."""
+        the temperatures' step (unclipped); then the critic and actor losses in one pass
+        that reads the updated temperatures (the targets' alpha, the actor's, a method's
+        reweighting), the actor's next actions and the critics as the step started,
+        backward, the gradients clipped, the other optimisers' steps."""
         first, rest = self.phase_optimizers("alpha")
-        loss, losses, _ = self.objective(batch, noise, TEMPERATURE_PHASE)
-        if loss.requires_grad:  # not in a transfer's exploration stage (critic only)
-            loss.backward()
-        for optimizer in first:
-            optimizer.step()
+        losses, _ = self.phase_step(batch, noise, TEMPERATURE_PHASE, first, [])
         self.bound_temperature(self.log_alpha)  # before the losses read it
-        loss, rest_losses, weights = self.objective(batch, noise, AFTER_TEMPERATURE_PHASE)
+        rest_losses, weights = self.phase_step(batch, noise, AFTER_TEMPERATURE_PHASE, rest,
+                                               [self.actor, *self.critics])
+        return {**losses, **rest_losses}, weights
+
+    def phase_step(self, batch: Batch, noise: torch.Tensor, parts: Sequence[str],
+                   optimizers: Sequence[Any], clipped: Sequence[nn.Module]
+                   ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """One phase of a two-phase update: its losses and backward (:meth:`phase_pass`),
+        the gradients of ``clipped`` clipped, ``optimizers`` stepped; (losses, weights)."""
+        losses, weights = self.phase_pass(batch, noise, parts)
+        if clipped:
+            self.clip_gradients(*clipped)
+        for optimizer in optimizers:
+            optimizer.step()
+        return losses, weights
+
+    def phase_pass(self, batch: Batch, noise: torch.Tensor, parts: Sequence[str]
+                   ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """The losses among ``parts`` and the backward of their weighted total, where it
+        has a gradient (a transfer's exploration stage trains the critics alone, so its
+        actor phase has none). PCGrad projects here."""
+        loss, losses, weights = self.objective(batch, noise, parts)
         if loss.requires_grad:
             loss.backward()
-        self.clip_gradients(self.actor, *self.critics)
-        for optimizer in rest:
-            optimizer.step()
-        return {**losses, **rest_losses}, weights
+        return losses, weights
 
     def phase_optimizers(self, part: str = "critic") -> tuple[list[Any], list[Any]]:
         """The stepped optimisers of a two-phase update: the critics' (the part named

@@ -40,9 +40,14 @@ def test_each_bench_runs_at_quick_size(tmp_path, what, key, field):
 
 
 def test_cost_gives_the_flop_and_time_ratios_and_their_efficiency(tmp_path):
-    cost = quick(tmp_path, "cost")["cost_mtsac"]["over_mhsac"]
+    figure = quick(tmp_path, "cost")["cost_mtsac"]
+    cost = figure["over_mhsac"]
     assert all(positive(cost[key]) for key in ("flop_ratio", "time_ratio", "efficiency"))
     assert cost["efficiency"] == pytest.approx(cost["flop_ratio"] / cost["time_ratio"])
+    # the update's rate beside this machine's matmul peak, measured in the same run
+    assert positive(figure["peak_matmul_gflops"]) and figure["peak_matmul_size"] == 128
+    assert figure["fraction_of_peak"] == pytest.approx(
+        figure["update_gflops"] / figure["peak_matmul_gflops"])
 
 
 def test_learn_mtrl_and_its_evaluation_run_at_quick_size(tmp_path):

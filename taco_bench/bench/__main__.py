@@ -18,12 +18,15 @@ from taco_bench.bench.update import bench_update, bench_update_ratio, cost_over_
 
 def cost_table(figures: dict[str, dict]) -> str:
     """The cost figures as a Markdown table, one row per method."""
-    rows = ["| method | FLOPs / mhsac's | time / mhsac's | efficiency |", "|---|---|---|---|"]
+    rows = ["| method | FLOPs / mhsac's | time / mhsac's | efficiency | GFLOP/update | "
+            "GFLOP/s | matmul peak GFLOP/s | of peak |", "|---|---|---|---|---|---|---|---|"]
     for key, figure in figures.items():
         if key.startswith("cost_"):
             cost = figure["over_mhsac"]
             rows.append(f"| {cost['method']} | {cost['flop_ratio']:.2f} | "
-                        f"{cost['time_ratio']:.2f} | {cost['efficiency']:.2f} |")
+                        f"{cost['time_ratio']:.2f} | {cost['efficiency']:.2f} | "
+                        f"{figure['gflop_per_update']:.2f} | {figure['update_gflops']:.1f} | "
+                        f"{figure['peak_matmul_gflops']:.1f} | {figure['fraction_of_peak']:.2f} |")
     return "\n".join(rows)
 
 
@@ -90,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     if "update" in args.what:
         for method in args.methods.split(","):
             key = f"update_{method}"
-            figures[key] = bench_update(method, batch, width, 10, args.rounds, args.device)
+            figures[key] = bench_update(method, batch, width, 10, args.rounds, args.device,
+                                        size.peak_matmul_size)
             print(json.dumps(figures[key], indent=2), flush=True)
     if "paco-cost" in args.what:
         figures["paco_over_mhsac"] = bench_update_ratio("paco", "mhsac", 2 * args.rounds,
@@ -99,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     if "cost" in args.what:  # each method's update beside mhsac's, interleaved
         for method in args.methods.split(","):
             figures[f"cost_{method}"] = {
-                **bench_update(method, batch, width, 10, args.rounds, args.device),
+                **bench_update(method, batch, width, 10, args.rounds, args.device,
+                               size.peak_matmul_size),
                 "over_mhsac": cost_over_reference(method, "mhsac", 2 * args.rounds, batch,
                                                   width)}
             print(json.dumps(figures[f"cost_{method}"], indent=2), flush=True)

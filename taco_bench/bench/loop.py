@@ -138,7 +138,8 @@ def bench_collection(method: str, collect_steps: int, loop_steps: int, out: str,
     ratios = [c / r for c, r in zip(collect_rates, raw_rates)]
     collect = collects[int(np.argsort(ratios)[len(ratios) // 2])]
     whole = _loop_run(method, loop_steps, updates=True, out=out, size=size)
-    update = bench_update(method, size.batch_size, size.width, 10, rounds=rounds)
+    update = bench_update(method, size.batch_size, size.width, 10, rounds=rounds,
+                          peak_matmul_size=size.peak_matmul_size)
     parts = collect["loop"] / collect["env_steps"] * whole["env_steps"] + (
         whole["updates"] * update["update_ms"] / 1e3)
     return {

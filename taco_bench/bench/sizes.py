@@ -39,6 +39,9 @@ class BenchSize:
     # depth). Quick: the smoke budget's, so that the update it compiles is the graph the
     # tests compile (tests/test_accelerator.py), found in torch's on-disk cache.
     hidden_sizes: tuple[int, ...] | None = None
+    # 'update', 'cost': the side of the square float32 matmul that measures this machine's
+    # peak (2048: 17 GFLOP, long enough to leave the caches and the threads' start-up)
+    peak_matmul_size: int = 2048
 
     @property
     def exploration_env_steps(self) -> int:
@@ -55,7 +58,7 @@ QUICK = BenchSize(name="quick", batch_size=40, width=32, rounds=1, env_steps=150
                   update_calls=2, vector_steps=10, act_calls=10, collect_steps=20,
                   loop_steps=20, stacks="1,2", real_steps=200, real_stack=1, learn_steps=400,
                   goals=1,
-                  prebuild=False, hidden_sizes=(32, 32),
+                  prebuild=False, hidden_sizes=(32, 32), peak_matmul_size=128,
                   settings=("num_envs=2", "batch_size=40", "hidden_sizes=[32, 32]",
                             "exploration_env_steps=40", "episode_length=20",
                             "checkpoint_interval=200", "eval_episodes_per_task=1",

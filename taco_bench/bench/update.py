@@ -119,9 +119,31 @@ def cost_over_reference(method: str, reference: str, rounds: int, batch_size: in
             "time_ratio": time_ratio, "efficiency": flop_ratio / time_ratio}
 
 
+def matmul_peak_gflops(device, size: int, rounds: int) -> float:
+    """This machine's float32 matmul rate, GFLOP/s: a ``size`` x ``size`` product on
+    torch's threads as they are set (the update's), the median of ``rounds`` timed
+    rounds. The physical ceiling that an update's achieved rate is a fraction of."""
+    import torch
+
+    a, b = (torch.randn(size, size, device=device) for _ in range(2))
+    rounds_s = []
+    for _ in range(rounds + 1):  # the first round warms the allocator and the threads
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        for _ in range(3):
+            a @ b
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        rounds_s.append((time.perf_counter() - start) / 3)
+    return 2 * size**3 / statistics.median(rounds_s[1:]) / 1e9
+
+
 def bench_update(method: str, batch_size: int, width: int, num_tasks: int, rounds: int,
-                 device_name: str = "cpu", **config: object) -> dict:
-    """One gradient step of ``method`` against torch's matmul rate at the same shapes."""
+                 device_name: str = "cpu", peak_matmul_size: int = 2048,
+                 **config: object) -> dict:
+    """One gradient step of ``method`` against torch's matmul rate at the same shapes,
+    and against this machine's float32 matmul peak (:func:`matmul_peak_gflops`)."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -160,14 +182,19 @@ def bench_update(method: str, batch_size: int, width: int, num_tasks: int, round
         update_s.append(timed(update, 5))
         matmul_s.append(timed(replay_fn, 5))
     ratios = [m / u for m, u in zip(matmul_s, update_s)]
+    peak = matmul_peak_gflops(device, peak_matmul_size, rounds)
+    achieved = flops / statistics.median(update_s) / 1e9
     return {
         "method": method, "batch_size": batch_size, "width": width, "num_tasks": num_tasks,
         "device": device_name, "threads": torch.get_num_threads(),
         "update_ms": 1e3 * statistics.median(update_s),
         "gflop_per_update": flops / 1e9,
-        "update_gflops": flops / statistics.median(update_s) / 1e9,
+        "update_gflops": achieved,
         "matmul_gflops_same_shapes": flops / statistics.median(matmul_s) / 1e9,
         "fraction_of_matmul_rate": statistics.median(ratios),
+        "peak_matmul_gflops": peak,
+        "peak_matmul_size": peak_matmul_size,
+        "fraction_of_peak": achieved / peak,
     }
 
 

@@ -146,3 +146,19 @@ def test_state_dict_round_trip_restores_behaviour():
 def test_target_entropy_is_minus_action_dim(cls):
     assert cls(SMALL, SPEC, torch.device("cpu"), 0).target_entropy == -4.0
     assert math.isclose(SMALL.discount, 0.99)
+
+
+def test_the_sampling_stream_is_its_own_and_no_other_seeds_initialisation():
+    """Issue 36: a method's noise comes from the seed plan (cards.seeding.sampling_seed),
+    not ``seed + 1``, which was the initialisation stream of the next method seed."""
+    from taco_bench.cards.seeding import sampling_seed
+
+    seed = 7
+    agent = MTSAC(SMALL, SPEC, torch.device("cpu"), seed)
+    drawn = agent.noise(torch.Size([64]))
+    ours = torch.randn(64, generator=torch.Generator().manual_seed(sampling_seed(seed)))
+    torch.testing.assert_close(drawn, ours, rtol=0, atol=0)
+    for other in (seed, seed + 1):  # neither its own nor the next seed's init stream
+        assert not torch.equal(drawn, torch.randn(64, generator=torch.Generator().manual_seed(
+            other)))
+    assert not {sampling_seed(s) for s in range(1000)} & set(range(1001))  # no small seed

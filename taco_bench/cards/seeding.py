@@ -43,3 +43,11 @@ def derive_seeds(seed: int, num_envs: int) -> RunSeeds:
         replay=int(replay.generate_state(1)[0]),
         explore=int(explore.generate_state(1)[0]),
     )
+
+
+def sampling_seed(method_seed: int) -> int:
+    """The seed of a method's own sampling (SAC's reparameterised noise, PaCo's reset
+    mixes, PCGrad's orders), from the seed it is built with (:attr:`RunSeeds.method`,
+    which seeds its initialisation): a SeedSequence child, so that no run's sampling
+    is another's initialisation, as ``method_seed + 1`` was for the next method seed."""
+    return int(np.random.SeedSequence(method_seed).spawn(1)[0].generate_state(1)[0])

@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from taco_bench.cards.schema import CardError, param
+from taco_bench.cards.seeding import sampling_seed
 from taco_bench.methods.base import Batch, Method, TaskSpec
 from taco_bench.methods.clipping import clip_grad_norms
 from taco_bench.methods.compiled import compile_step
@@ -217,7 +218,7 @@ class SACAgent(Method):
             self.build_networks()
             if config.init_scheme != "torch_default":
                 self.reinitialise_networks()
-        self.generator = torch.Generator(device=device).manual_seed(seed + 1)
+        self.generator = torch.Generator(device=device).manual_seed(sampling_seed(seed))
         self.optimizers = self.make_optimizers()
         self.updates = 0
         self._compiled_step: Any = None  # set by compile_update

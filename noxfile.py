@@ -24,18 +24,11 @@ nox.options.default_venv_backend = "uv|virtualenv"
 sys.path.insert(0, str(Path(__file__).resolve().parent / "scripts"))
 import torch_build  # noqa: E402
 
-# uv does not read pip's configuration, and command 1 installs with pip: the sessions hand
-# pip's settings to uv, so that both resolve from the same places under the same caps (a
+# uv does not read pip's configuration: the sessions hand pip's settings to uv (as command
+# 1's install does), so that both resolve from the same places under the same caps (a
 # machine whose pip config names local wheels, extra indexes or constraints gets the same
-# torch in both). pip weighs every index alike, which uv does with unsafe-best-match.
-for pip_name, uv_name, joiner in (("find-links", "UV_FIND_LINKS", ","),
-                                  ("index-url", "UV_INDEX_URL", " "),
-                                  ("extra-index-url", "UV_EXTRA_INDEX_URL", " "),
-                                  ("constraint", "UV_CONSTRAINT", " ")):
-    if uv_name not in os.environ and (values := torch_build.pip_setting(pip_name)):
-        os.environ[uv_name] = joiner.join(values)
-if "UV_EXTRA_INDEX_URL" in os.environ or "UV_INDEX_URL" in os.environ:
-    os.environ.setdefault("UV_INDEX_STRATEGY", "unsafe-best-match")
+# torch in both).
+torch_build.hand_pip_settings_to_uv(os.environ)
 
 # Bytecode: pip compiles a package's as it installs it, uv only when asked, and asked
 # (UV_COMPILE_BYTECODE) it compiled all of torch and its neighbours into every session's
@@ -70,13 +63,9 @@ def lock_constraints(session: nox.Session) -> str:
     # virtualenv for every command after it, and Ray's workers refuse a temp dir there
     # (the tests' Ray sweeps then hung until their timeouts).
     path = Path(session.virtualenv.location) / "uv-lock-constraints.txt"
-    skip = ["--no-emit-package", "torch"] if TORCH.build == "as named" else []
-    done = subprocess.run([*uv_command(), "export", "--frozen", "--format", "requirements-txt",
-                           "--no-hashes", "--no-header", "--no-annotate", "--all-extras",
-                           "--all-groups", "--no-emit-project", *skip, "-o", str(path)],
-                          capture_output=True, text=True, check=False)
-    if done.returncode != 0:
-        session.error(f"uv export of uv.lock failed: {done.stderr.strip()}")
+    problem = torch_build.export_lock(uv_command(), path, TORCH.build == "as named")
+    if problem:
+        session.error(f"uv export of uv.lock failed: {problem}")
     return str(path)
 
 

@@ -1,7 +1,13 @@
 """Which build of torch this machine installs, said in one line: one rule for the README's
-command 1 (``python scripts/torch_build.py --install`` in its venv) and for every nox
-session (the noxfile asks :func:`choose`), so that both get the same torch: the release
-uv.lock pins (the reference runs'), in the build this machine can use.
+command 1 (``python scripts/torch_build.py --install --project`` in its venv) and for
+every nox session (the noxfile asks :func:`choose`), so that both get the same torch: the
+release uv.lock pins (the reference runs'), in the build this machine can use.
+
+``--install`` installs it, and ``--project`` then the project (editable) at uv.lock's
+versions, with uv where the venv has it (command 1 installs it first): uv hard-links
+each package from its cache, which the nox sessions of command 2 link from too, so torch
+and the rest sit on disk once for both commands (pip copies them; measured in
+docs/EVIDENCE.md). Without uv, pip, and the project unlocked (the line says so).
 
 PyPI's Linux wheels of torch are CUDA builds of several GB. On a machine without an
 NVIDIA GPU the CPU build does the same work in a tenth of the disk, so, in this order:
@@ -124,18 +130,84 @@ def choose() -> TorchBuild:
                       f"torch {release or ''}, so the package index's build, several GB")
 
 
+# pip settings uv reads under its own names (uv does not read pip's configuration)
+UV_NAMES = (("find-links", "UV_FIND_LINKS", ","), ("index-url", "UV_INDEX_URL", " "),
+            ("extra-index-url", "UV_EXTRA_INDEX_URL", " "), ("constraint", "UV_CONSTRAINT", " "))
+
+
+def hand_pip_settings_to_uv(env: dict[str, str]) -> None:
+    """Put pip's settings (find-links, indexes, constraints) into ``env`` as uv's, where
+    ``env`` does not set them already, so that uv resolves from the places pip would,
+    under the same caps; pip weighs every index alike, which uv does with
+    unsafe-best-match."""
+    for pip_name, uv_name, joiner in UV_NAMES:
+        if uv_name not in env and (values := pip_setting(pip_name)):
+            env[uv_name] = joiner.join(values)
+    if "UV_EXTRA_INDEX_URL" in env or "UV_INDEX_URL" in env:
+        env.setdefault("UV_INDEX_STRATEGY", "unsafe-best-match")
+
+
+def uv_command() -> list[str] | None:
+    """How to run uv: beside this Python (a venv's, pip-installed), else on PATH."""
+    beside = shutil.which("uv", path=str(Path(sys.executable).parent))
+    found = beside or shutil.which("uv")
+    return [found] if found else None
+
+
+def export_lock(uv: list[str], out: Path, without_torch: bool = False) -> str | None:
+    """uv.lock's versions as a constraints file at ``out`` (torch left out where another is
+    named); None if it worked, else uv's error."""
+    skip = ["--no-emit-package", "torch"] if without_torch else []
+    done = subprocess.run([*uv, "export", "--frozen", "--format", "requirements-txt",
+                           "--no-hashes", "--no-header", "--no-annotate", "--all-extras",
+                           "--all-groups", "--no-emit-project", *skip, "-o", str(out)],
+                          cwd=LOCK.parent, capture_output=True, text=True, check=False)
+    return None if done.returncode == 0 else done.stderr.strip()
+
+
+def install(build: TorchBuild, project: bool) -> int:
+    """Install ``build``'s torch into this Python, and with ``project`` the project too:
+    with uv at the lock's versions where uv is here, else with pip."""
+    uv = uv_command()
+    if uv is None:
+        if project:
+            print("install: pip (no uv in this venv: `pip install uv` first for the lock's "
+                  "versions and one copy on disk); the project unlocked", flush=True)
+        pip = [sys.executable, "-m", "pip", "install", "--quiet"]
+        done = subprocess.run([*pip, *build.requirement], check=False)
+        if done.returncode or not project:
+            return done.returncode
+        return subprocess.run([*pip, "-e", str(LOCK.parent)], check=False).returncode
+    env = dict(os.environ)
+    hand_pip_settings_to_uv(env)
+    constraints = Path(sys.prefix) / "uv-lock-constraints.txt"  # in the venv, as nox's
+    problem = export_lock(uv, constraints, without_torch=build.build == "as named")
+    if problem:
+        print(f"install: uv export of uv.lock failed: {problem}", file=sys.stderr)
+        return 1
+    print(f"install: uv, at uv.lock's versions ({constraints})", flush=True)
+    uv_pip = [*uv, "pip", "install", "--quiet", "--python", sys.executable,
+              "-c", str(constraints)]
+    done = subprocess.run([*uv_pip, *build.requirement], env=env, check=False)
+    if done.returncode or not project:
+        return done.returncode
+    return subprocess.run([*uv_pip, "-e", str(LOCK.parent)], env=env, check=False).returncode
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python scripts/torch_build.py", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--install", action="store_true",
-                        help="install it into this Python with pip (else: only say which)")
+                        help="install it into this Python (else: only say which)")
+    parser.add_argument("--project", action="store_true",
+                        help="with --install: then the project, editable, at uv.lock's "
+                             "versions (with uv, where this venv has it)")
     args = parser.parse_args(argv)
+    if args.project and not args.install:
+        parser.error("--project installs the project after torch: give --install too")
     build = choose()
     print(build.line(), flush=True)
-    if not args.install:
-        return 0
-    return subprocess.run([sys.executable, "-m", "pip", "install", "--quiet",
-                           *build.requirement], check=False).returncode
+    return install(build, args.project) if args.install else 0
 
 
 if __name__ == "__main__":

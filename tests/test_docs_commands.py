@@ -22,11 +22,11 @@ PAGES = ("README.md", "SUBMITTING.md", "docs/site/index.md")
 
 NOT_RUN = {
     # the set-up commands: CI is command 2, and command 1's parts run elsewhere
-    "python3 -m venv .venv && . .venv/bin/activate && python scripts/torch_build.py --install "
-    "&& pip install -e . && python -m taco_bench.evaluate --method taco --protocol transfer "
-    "--budget smoke": "command 1, the set-up: nox -s smoke runs its taco x transfer-mt10 pair, "
-    "nox -s build installs the package in a fresh venv, tests/test_readme_commands.py checks "
-    "its torch rule",
+    "python3 -m venv .venv && . .venv/bin/activate && pip install uv && python "
+    "scripts/torch_build.py --install --project && python -m taco_bench.evaluate --method taco "
+    "--protocol transfer --budget smoke": "command 1, the set-up: nox -s smoke runs its taco x "
+    "transfer-mt10 pair, nox -s build installs the package in a fresh venv, "
+    "tests/test_readme_commands.py checks its torch rule",
     'python3 -m pip install "nox[uv]>=2025.2.9" && python3 -m nox -s lint tests smoke '
     "leaderboard build docs": "command 2 is CI itself (.ci/run runs it)",
     'python3 -m pip install "nox[uv]>=2025.2.9" && python3 -m nox -s docs':

@@ -44,9 +44,12 @@ def test_ci_runs_command_2_exactly_and_nothing_else():
 
 def test_command_1_and_the_nox_sessions_take_torch_by_one_rule():
     install = setup_commands()[0].split(" && ")
-    rule = "python scripts/torch_build.py --install"
-    assert rule in install and install.index(rule) < install.index("pip install -e ."), install
-    assert "torch_build.choose()" in (ROOT / "noxfile.py").read_text()
+    # uv first, so that torch and the project are linked from the cache command 2 uses
+    rule = "python scripts/torch_build.py --install --project"
+    assert rule in install and install.index("pip install uv") < install.index(rule), install
+    assert not any(part.startswith("pip install -e") for part in install), install
+    noxfile = (ROOT / "noxfile.py").read_text()
+    assert "torch_build.choose()" in noxfile and "torch_build.export_lock(" in noxfile
 
 
 def test_the_rule_takes_the_locked_torch_in_the_build_this_machine_can_use(tmp_path,

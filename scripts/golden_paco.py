@@ -14,6 +14,26 @@ the batch 10 times: ``train_step`` over the window's two steps at once, ``calc_l
 optimiser's gradient norm, each task's maskout quantity, which tasks exploded (and so
 reset), and after updates 1 and 10 every parameter (sum, L2 norm and fixed slices, in
 our layout) and the temperatures. ``tests/test_golden_paco.py`` replays it with ours.
+
+TaCo (``tests/data/golden/taco.json``): no official TaCo code is public, and the paper
+has TaCo as PaCo trained under a task distribution P (its Algorithm 1: tasks drawn from
+P at reset, batches from the buffer), so its reference is the same PaCo update, here on
+the batch our replay samples under TaCo's P: our ``taco`` agent (its card: PaCo's
+values and P = 2/13 for pick-place, peg-insert-side and drawer-open, 1/13 the rest),
+its initial weights from the same seed, and a batch in the layout the stage loop makes
+for that P (``golden.task_layout``: 13 chunks of 98, two for each of the three tasks,
+1274 samples, so each of those tasks holds 196 and the others 98). ALF weighs such a
+batch by its samples: ``_convert_loss_into_task_loss`` thresholds each task's mean over
+its own samples (scatter_add over the first step's task ids, divided by each task's
+count, paco_mtsac.py:959-975) and zeroes the exploding tasks' samples (:990), and
+``update_with_gradient`` takes the plain mean over all [T, B] entries, the zeroed and
+the valid-masked ones counted (alf/algorithms/algorithm.py:1004-1010, called from
+``_update`` with ``step_type != LAST`` as the mask, :1393-1398): a task with twice the
+samples has twice the weight in every loss and gradient, and a masked sample still
+counts in the denominator. (ALF's own buffer would not give these counts: it draws
+``batch_size // num_envs`` samples from every environment, replay_buffer.py:385-392,
+so under the PaCo code P could only act through which task each environment resets
+to; the counts here are our replay's.)
 The official code never enters this repository: it runs from the checkouts given, in
 its own virtual environment, in a child process that imports nothing of ours.
 
@@ -34,7 +54,8 @@ Fetch the code at the pinned commits and make its environment, outside the repos
         -I/root/.pyenv/versions/3.11.7/include/python3.11 nest.cpp -o \
         /work/scratch/alf-venv/lib/python3.11/site-packages/cnest.cpython-311-x86_64-linux-gnu.so
 
-Regenerate the fixture (from the repository root, with the project's environment)::
+Regenerate the fixtures (from the repository root, with the project's environment;
+``--method paco`` or ``--method taco`` for one)::
 
     .venv/bin/python scripts/golden_paco.py --alf /work/scratch/alf \
         --paco /work/scratch/paco-mtrl --alf-python /work/scratch/alf-venv/bin/python \
@@ -104,18 +125,23 @@ for _name in ("Mapping", "MutableMapping", "Sequence", "Iterable", "Callable"):
 import torch._dynamo  # before alf (see the script's docstring)"""
 
 
+METHODS = ("paco", "taco")  # the PaCo code's update on each one's batch
+
+
 # -- our side ---------------------------------------------------------------------------
 def paco_batch(agent: Any, seed: int):
-    """The golden batch with no ended transition and task 2's rewards scaled by 20."""
+    """The golden batch in the layout of the agent's P (PaCo's: one chunk per task, as
+    ``golden_batch`` makes it; TaCo's: ``golden.task_layout``), with no ended transition
+    and the rewards of task 2 (every chunk of it) scaled by 20."""
     import dataclasses
 
     import torch
 
     from taco_bench.runner import golden
 
-    batch = golden.golden_batch(agent, seed)
+    batch = golden.golden_batch(agent, seed, golden.task_layout(agent))
     reward = batch.reward.clone()
-    reward[EXPLODING_TASK] *= REWARD_SCALE
+    reward[batch.chunk_task == EXPLODING_TASK] *= REWARD_SCALE
     return dataclasses.replace(batch, reward=reward,
                                terminated=torch.zeros_like(batch.terminated))
 
@@ -186,12 +212,12 @@ def to_ours(state: dict[str, Any], name: str, how: str):
     return state[name]
 
 
-def build_inputs() -> tuple[Any, dict[str, Any], dict[str, str]]:
+def build_inputs(method: str = "paco") -> tuple[Any, dict[str, Any], dict[str, str]]:
     import torch
 
     from taco_bench.runner import golden
 
-    agent = golden.golden_agent("paco", WEIGHT_SEED)
+    agent = golden.golden_agent(method, WEIGHT_SEED)
     batch = paco_batch(agent, BATCH_SEED)
     noise = golden.golden_noise(batch, UPDATES, NOISE_SEED)
     draws = reset_draws(agent, UPDATES, RESET_SEED)
@@ -226,7 +252,7 @@ def build_inputs() -> tuple[Any, dict[str, Any], dict[str, str]]:
 
 
 def fixture(names: dict[str, tuple[str, str]], digests: dict[str, str],
-            result: dict[str, Any]) -> dict[str, Any]:
+            result: dict[str, Any], method: str = "paco") -> dict[str, Any]:
     from taco_bench.runner import golden
 
     after = {}
@@ -236,20 +262,31 @@ def fixture(names: dict[str, tuple[str, str]], digests: dict[str, str],
                        for name, (theirs, how) in sorted(names.items())},
             "temperatures": state["_log_alpha"].clamp_min(-10.0).exp().tolist(),
         }
+    what = ("the official PaCo code's update (PaCoMTSacAlgorithm on ALF: train_step, "
+            "calc_loss, update_with_gradient, after_update) on MT10 shapes, from our "
+            "initial weights, batch, noise and reset draws (see scripts/golden_paco.py)")
+    inputs = {"method": method, "weight_seed": WEIGHT_SEED, "batch_seed": BATCH_SEED,
+              "noise_seed": NOISE_SEED, "reset_seed": RESET_SEED, "updates": UPDATES,
+              "exploding_task": EXPLODING_TASK, "reward_scale": REWARD_SCALE,
+              "digests": digests}
+    if method != "paco":
+        agent = golden.golden_agent(method, WEIGHT_SEED)
+        layout = golden.task_layout(agent)
+        what += (f"; {method}: no official code, the PaCo code's update on the batch our "
+                 "replay samples under its task distribution P (the script's docstring)")
+        inputs["task_probs"] = dict(zip(agent.spec.task_names, agent.initial_task_probs()))
+        inputs["layout"] = {"chunk_task": list(layout.chunk_task),
+                            "chunk_size": layout.chunk_size,
+                            "task_counts": layout.task_counts(agent.spec.num_tasks).tolist()}
     return {
-        "what": "the official PaCo code's update (PaCoMTSacAlgorithm on ALF: train_step, "
-                "calc_loss, update_with_gradient, after_update) on MT10 shapes, from our "
-                "initial weights, batch, noise and reset draws (see scripts/golden_paco.py)",
+        "what": what,
         "repository": PACO_REPOSITORY,
         "commit": PACO_COMMIT,
         "alf": {"repository": ALF_REPOSITORY, "branch": ALF_BRANCH, "commit": ALF_COMMIT},
-        "regenerate": REGENERATE,
+        "regenerate": REGENERATE if method == "paco" else f"{REGENERATE} --method {method}",
         "shims": {**SHIMS, "prelude (before ALF imports)": PRELUDE},
         "driven": __doc__[__doc__.index("How ALF is driven"):].strip(),
-        "inputs": {"method": "paco", "weight_seed": WEIGHT_SEED, "batch_seed": BATCH_SEED,
-                   "noise_seed": NOISE_SEED, "reset_seed": RESET_SEED, "updates": UPDATES,
-                   "exploding_task": EXPLODING_TASK, "reward_scale": REWARD_SCALE,
-                   "digests": digests},
+        "inputs": inputs,
         "target_entropy": result["target_entropy"],
         "updates": result["updates"],
         "after": after,
@@ -262,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--paco", type=Path, default=Path("/work/scratch/paco-mtrl"))
     parser.add_argument("--alf-python", default="/work/scratch/alf-venv/bin/python")
     parser.add_argument("--out", type=Path, default=Path("tests/data/golden"))
+    parser.add_argument("--method", choices=METHODS, action="append",
+                        help="the fixtures to write (repeatable; default: all)")
     parser.add_argument("--side", choices=("ours", "alf"), default="ours",
                         help=argparse.SUPPRESS)
     parser.add_argument("--inputs", type=Path, help=argparse.SUPPRESS)
@@ -281,17 +320,19 @@ def main(argv: list[str] | None = None) -> int:
         if found != commit:
             raise SystemExit(f"{path} is at {found}, not {commit}")
     args.out.mkdir(parents=True, exist_ok=True)
-    _, inputs, digests = build_inputs()
-    with tempfile.TemporaryDirectory() as tmp:
-        inputs_path, result_path = Path(tmp) / "inputs.pt", Path(tmp) / "result.pt"
-        torch.save(inputs, inputs_path)
-        subprocess.run([args.alf_python, __file__, "--side", "alf", "--alf", str(args.alf),
-                        "--paco", str(args.paco), "--inputs", str(inputs_path),
-                        "--result", str(result_path)], check=True)
-        result = torch.load(result_path)
-    out = args.out / "paco.json"
-    out.write_text(json.dumps(fixture(alf_names(), digests, result), indent=1) + "\n")
-    print(f"{out}: {len(result['updates'])} updates")
+    for method in args.method or METHODS:
+        _, inputs, digests = build_inputs(method)
+        with tempfile.TemporaryDirectory() as tmp:
+            inputs_path, result_path = Path(tmp) / "inputs.pt", Path(tmp) / "result.pt"
+            torch.save(inputs, inputs_path)
+            subprocess.run([args.alf_python, __file__, "--side", "alf", "--alf",
+                            str(args.alf), "--paco", str(args.paco), "--inputs",
+                            str(inputs_path), "--result", str(result_path)], check=True)
+            result = torch.load(result_path)
+        out = args.out / f"{method}.json"
+        text = json.dumps(fixture(alf_names(), digests, result, method), indent=1)
+        out.write_text(text + "\n")
+        print(f"{out}: {len(result['updates'])} updates")
     return 0
 
 

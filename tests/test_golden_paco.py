@@ -32,10 +32,29 @@ misses the fourth update's critic loss by 1.6e-4, and against ALF the tenth's gr
 norms by up to 6.7e-2, its parameters' norms by 6.6e-4 and sums by 6% of the norm
 (measured). ``test_the_later_updates_are_chaotic_for_any_float32_code`` shows it on
 ours alone.
+
+TaCo (``tests/data/golden/taco.json``, same script): no official TaCo code is public and
+the paper's TaCo is PaCo trained under a task distribution P, so its fixture is the PaCo
+code's update on the batch our replay samples under TaCo's P (13 chunks of 98: pick-
+place, drawer-open and peg-insert-side 196 samples each, the others 98; pick-place the
+exploding task), from our taco agent (PaCo's weights: the same card values and seed).
+ALF weighs every sample alike (the mean over all [T, B] entries, masked ones counted,
+alf/algorithms/algorithm.py:1004-1010) and thresholds each task's mean over its own
+samples (paco_mtsac.py:965-975); ours averages equal-sized chunks, so the same. Every
+check above runs on it at the same tolerances, for the same reasons (measured, on one
+thread and on two alike: after one update at most 2.7e-6, a task's maskout quantity,
+with dqda at 4.6e-7 and the parameters' sums within 0.42 of their tolerance; after
+the second 2.3e-5, dqda; the resets of all ten updates alike; the tenth's
+temperatures 6e-8, while its gradient norms miss by up to 1.6e-2 as PaCo's do). That
+the uneven counts are what it checks: each task weighed to one task's share misses the
+first update's gradient norms by 2e-2 to 8e-2. TaCo-online's update is TaCo's at the
+same P (neither class defines any of the update, their cards set PaCo's values):
+shown bit for bit from the same weights on TaCo's batch.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import math
@@ -47,10 +66,12 @@ import pytest
 import torch
 
 from taco_bench.methods.paco import AdamTF, PaCo, alf_mix_weights
+from taco_bench.methods.taco import TaCo, TaCoOnline
 from taco_bench.runner import golden
 
 ROOT = Path(__file__).resolve().parents[1]
-FIXTURE = ROOT / "tests" / "data" / "golden" / "paco.json"
+GOLDEN = ROOT / "tests" / "data" / "golden"
+METHODS = ("paco", "taco")  # each one's fixture: the PaCo code's update on its batch
 RTOL = {1: 1e-5, 10: 1e-4}
 PARAM_TOL = {1: (1e-5, 1e-6), 10: (1e-4, 1e-5)}
 ALL_LOSSES = ("critic", "dqda", "neg_entropy", "alpha")
@@ -78,12 +99,15 @@ def fed_resets(agent: PaCo, draws: torch.Tensor) -> Iterator[None]:
         del agent.reset_draws
 
 
-def replay(fixture: dict, updates: int, **changes):
+def replay(fixture: dict, updates: int, patch=None, **changes):
     """Our agent, batch, noise and reset draws as the fixture's inputs say; then our
-    updates, with what each computed as ALF reports it, and every parameter after."""
+    updates, with what each computed as ALF reports it, and every parameter after
+    (``patch(agent)``, if given, first: a test's change to the update)."""
     gp, inputs = script(), fixture["inputs"]
     assert updates <= inputs["updates"]
-    agent = golden.golden_agent("paco", inputs["weight_seed"], **changes)
+    agent = golden.golden_agent(inputs["method"], inputs["weight_seed"], **changes)
+    if patch is not None:
+        patch(agent)
     batch = gp.paco_batch(agent, inputs["batch_seed"])
     noise = golden.golden_noise(batch, inputs["updates"], inputs["noise_seed"])
     draws = gp.reset_draws(agent, inputs["updates"], inputs["reset_seed"])
@@ -103,7 +127,8 @@ def replay(fixture: dict, updates: int, **changes):
             losses = seen[-1]
             per_task, _ = agent.task_losses(batch, losses, losses["maskout"])
             ours.append({
-                # ALF's means over the window and the batch, unmasked (chunks are equal)
+                # ALF's means over the window and the batch's samples, unmasked: the
+                # chunks' mean, as every chunk holds as many (TaCo's tasks: 1 or 2 chunks)
                 "losses": {"critic": losses["critic"].mean().item(),
                            "dqda": losses["dqda"].mean().item(),
                            "neg_entropy": -losses["entropy"].mean().item(),
@@ -119,9 +144,13 @@ def replay(fixture: dict, updates: int, **changes):
     return agent, (batch, noise, draws), ours, after
 
 
-@pytest.fixture(scope="module")
-def fixture() -> dict:
-    return json.loads(FIXTURE.read_text())
+def load(method: str) -> dict:
+    return json.loads((GOLDEN / f"{method}.json").read_text())
+
+
+@pytest.fixture(scope="module", params=METHODS)
+def fixture(request) -> dict:
+    return load(request.param)
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +167,7 @@ def replayed_ten(fixture):
 def test_the_inputs_rebuild_from_their_seeds(fixture, replayed):
     _, (batch, noise, draws), _, _ = replayed
     digests = fixture["inputs"]["digests"]
-    fresh = golden.golden_agent("paco", fixture["inputs"]["weight_seed"])
+    fresh = golden.golden_agent(fixture["inputs"]["method"], fixture["inputs"]["weight_seed"])
     assert golden.digest(golden.agent_tensors(fresh)) == digests["weights"]
     assert golden.digest(golden.batch_tensors(batch)) == digests["batch"]
     assert golden.digest({"noise": noise}) == digests["noise"]
@@ -155,7 +184,7 @@ def test_the_fixture_names_its_source(fixture):
 
 
 def test_the_card_target_entropy_is_alfs(fixture):
-    agent = golden.golden_agent("paco", 0, batch_size=20, hidden_sizes=[8])
+    agent = golden.golden_agent(fixture["inputs"]["method"], 0, batch_size=20, hidden_sizes=[8])
     assert agent.target_entropy == pytest.approx(fixture["target_entropy"], rel=1e-8)
 
 
@@ -220,6 +249,7 @@ def test_the_tenth_temperatures_match_the_official_update(fixture, replayed_ten)
 
 
 @pytest.mark.slow  # twenty updates
+@pytest.mark.parametrize("fixture", ["paco"], indirect=True)  # TaCo's: PaCo's update
 def test_the_later_updates_are_chaotic_for_any_float32_code(fixture, replayed_ten):
     """Why the losses, gradient norms and parameters are compared through the second
     update only: our own update, the actor's second-layer sets moved by one float32
@@ -241,6 +271,7 @@ def test_the_later_updates_are_chaotic_for_any_float32_code(fixture, replayed_te
     assert abs(moved) > RTOL[10]
 
 
+@pytest.mark.parametrize("fixture", ["paco"], indirect=True)  # TaCo's values are PaCo's
 @pytest.mark.parametrize("value,old", [("critic_loss_weight", 1.0),
                                        ("actor_loss_states", "current"),
                                        ("w_reset", "dirichlet_present"),
@@ -301,3 +332,106 @@ def test_adam_tf_is_alfs_update_rule():
         q.grad = g.clone()
         torch_adam.step()
     assert (q.detach().double() - ref).abs().max() > 1e-6
+
+
+# -- TaCo: PaCo's update on the batch its P lays out ---------------------------------------
+def test_the_taco_fixture_is_on_an_uneven_batch_of_tacos_p():
+    """TaCo's batch is the layout our replay samples under TaCo's P (the stage loop's
+    ``make_layout`` of it): 13 chunks of 98, pick-place, drawer-open and peg-insert-side
+    two each; the exploding task is one of those, so the fixture holds a masked task of
+    double count beside unmasked ones of double and single count."""
+    fixture = load("taco")
+    agent = golden.golden_agent("taco", fixture["inputs"]["weight_seed"])
+    layout = golden.task_layout(agent)
+    names = agent.spec.task_names
+    assert fixture["inputs"]["layout"] == {
+        "chunk_task": list(layout.chunk_task), "chunk_size": layout.chunk_size,
+        "task_counts": layout.task_counts(len(names)).tolist()}
+    doubled = {"pick-place", "drawer-open", "peg-insert-side"}
+    assert layout.chunk_size == 98 and layout.num_chunks == 13
+    assert layout.task_counts(len(names)).tolist() == [196 if n in doubled else 98
+                                                       for n in names]
+    assert names[fixture["inputs"]["exploding_task"]] in doubled
+    # the weights are PaCo's (the same card values, the same seed): only the batch differs
+    assert fixture["inputs"]["digests"]["weights"] == load("paco")["inputs"]["digests"]["weights"]
+    assert fixture["inputs"]["digests"]["batch"] != load("paco")["inputs"]["digests"]["batch"]
+
+
+def test_the_taco_fixture_tells_sample_weighting_from_task_weighting():
+    """What the uneven batch checks: ours, as ALF, weighs every sample alike (a task with
+    two chunks twice one with one); the same update with every task's chunks weighed to
+    one task's share (each task's mean loss, averaged over the tasks) misses the first
+    official update's gradient norms by far more than their tolerance."""
+    fixture = load("taco")
+
+    def per_task(agent):
+        weigh = agent.chunk_weights
+
+        def equal_tasks(batch, losses):
+            chunks = torch.bincount(batch.chunk_task, minlength=agent.spec.num_tasks)
+            share = batch.chunk_task.numel() / (agent.spec.num_tasks * chunks)
+            return weigh(batch, losses) * share[batch.chunk_task].to(batch.chunk_valid.dtype)
+
+        agent.chunk_weights = equal_tasks
+
+    _, _, ours, _ = replay(fixture, 1, patch=per_task)
+    theirs = fixture["updates"][0]
+    # the maskout quantities are each task's mean over its own samples either way
+    for a, b in zip(ours[0]["task_loss"], theirs["task_loss"]):
+        _close(a, b, RTOL[1], "a task's maskout quantity")
+    misses = [abs(ours[0]["grad_norms"][k] - v) / (RTOL[1] * v)
+              for k, v in theirs["grad_norms"].items()]
+    assert max(misses) > 100
+
+
+# TaCo's and TaCo-online's own members: P (where it comes from, how it is regrouped) and
+# the regrouping's bookkeeping, none of the update (losses, objective, chunk weights,
+# maskout, reset, step, optimisers), which both inherit from PaCo unchanged
+OWN_MEMBERS = {TaCo: {"initial_task_probs"},
+               TaCoOnline: {"__init__", "task_parameters", "regroup", "propose_task_probs",
+                            "state_dict", "load_state_dict"}}
+
+
+@pytest.mark.parametrize("cls", [TaCo, TaCoOnline], ids=lambda c: c.name)
+def test_taco_and_taco_online_define_nothing_of_the_update(cls):
+    """So that TaCo's update is PaCo's on TaCo's batch, and TaCo-online's is TaCo's at
+    the same P: their classes add only P's members, their cards set every value of
+    PaCo's update as PaCo's does."""
+    own = {name for name, value in vars(cls).items() if not isinstance(value, type) and (
+        callable(value) or isinstance(value, (property, staticmethod, classmethod)))}
+    assert own == OWN_MEMBERS[cls]
+    assert cls.__mro__[1] is PaCo
+    ours, paco = golden.golden_agent(cls.name, 0).config, golden.golden_agent("paco", 0).config
+    for field in dataclasses.fields(paco):
+        assert getattr(ours, field.name) == getattr(paco, field.name), field.name
+
+
+def test_taco_onlines_update_is_tacos_at_the_same_p():
+    """TaCo-online between regroupings is TaCo at its current P: from the same weights
+    (TaCo-online's card: PaCo's values, the same seed), on the batch of TaCo's P, fed the
+    same noise and reset draws, two updates leave every tensor, loss, maskout and reset
+    bit for bit alike; before its first regrouping its P is uniform, PaCo's layout."""
+    gp, inputs = script(), load("taco")["inputs"]
+    taco = golden.golden_agent("taco", inputs["weight_seed"])
+    online = golden.golden_agent("taco-online", inputs["weight_seed"])
+    assert online.initial_task_probs() is None
+    assert golden.task_layout(online) == golden.task_layout(golden.golden_agent("paco", 0))
+    batch = gp.paco_batch(taco, inputs["batch_seed"])  # the layout of TaCo's P
+    noise = golden.golden_noise(batch, 2, inputs["noise_seed"])
+    draws = gp.reset_draws(taco, 2, inputs["reset_seed"])
+    assert golden.digest(golden.agent_tensors(online)) == inputs["digests"]["weights"]
+    seen = []
+    for agent in (taco, online):
+        stats = []
+        with golden.fed_noise(agent, noise), fed_resets(agent, draws):
+            for _ in range(2):
+                stats.append(agent.update(batch))
+        seen.append((golden.agent_tensors(agent), stats, agent.maskouts, agent.resets))
+    (t_tensors, t_stats, t_masks, t_resets), (o_tensors, o_stats, o_masks, o_resets) = seen
+    assert t_tensors.keys() == o_tensors.keys()
+    for name in t_tensors:
+        assert torch.equal(t_tensors[name], o_tensors[name]), name
+    for a, b in zip(t_stats, o_stats):
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert torch.equal(t_masks, o_masks) and torch.equal(t_resets, o_resets)
+    assert int(t_resets[inputs["exploding_task"]]) == 2  # the updates reset, alike

@@ -21,6 +21,7 @@ from typing import Any
 import torch
 
 from taco_bench.cards.tasksets import load_task_set
+from taco_bench.loop.batch_layout import BatchLayout, make_layout, probs_over_agent_tasks
 from taco_bench.methods.base import Batch
 from taco_bench.methods.registry import get_method
 
@@ -76,20 +77,24 @@ def golden_agent(method: str, seed: int, **changes: Any):
                        source=TransferSource(source.state_dict(), source.spec, "finetune"))
 
 
-def golden_batch(agent: Any, seed: int) -> Batch:
+def golden_batch(agent: Any, seed: int, layout: BatchLayout | None = None) -> Batch:
     """A task-grouped batch of the card's size: ``T`` chunks of ``batch_size / T``, one per
-    task in task order (a transfer method's: one chunk, of its new task). Observations
-    and actions in [-1, 1] (Meta-World's action box, its observations' usual range),
-    rewards in [0, 10] (Meta-World's; but see
+    task in task order (a transfer method's: one chunk, of its new task), or, given a
+    ``layout``, its chunks (``task_layout``: the one the replay samples under the
+    agent's P). Observations and actions in [-1, 1] (Meta-World's action box, its
+    observations' usual range), rewards in [0, 10] (Meta-World's; but see
     ``CONFLICTING_REWARD_METHODS``), a few ended episodes."""
     spec, size = agent.spec, agent.config.batch_size
-    # a transfer's target stage: the new task (its spec's last) alone
-    tasks = ([spec.num_tasks - 1] if agent.name in TRANSFER_TARGETS
-             else list(range(spec.num_tasks)))
+    if layout is not None:
+        tasks, per = list(layout.chunk_task), layout.chunk_size
+    else:
+        # a transfer's target stage: the new task (its spec's last) alone
+        tasks = ([spec.num_tasks - 1] if agent.name in TRANSFER_TARGETS
+                 else list(range(spec.num_tasks)))
+        if size % len(tasks):
+            raise ValueError(f"batch {size} does not split into {len(tasks)} equal task chunks")
+        per = size // len(tasks)
     chunks = len(tasks)
-    if size % chunks:
-        raise ValueError(f"batch {size} does not split into {chunks} equal task chunks")
-    per = size // chunks
     gen = torch.Generator().manual_seed(seed)
 
     def uniform(*shape: int, low: float = -1.0, high: float = 1.0) -> torch.Tensor:
@@ -108,6 +113,16 @@ def golden_batch(agent: Any, seed: int) -> Batch:
         chunk_task=torch.tensor(tasks),
         chunk_valid=torch.ones(chunks),
     )
+
+
+def task_layout(agent: Any) -> BatchLayout:
+    """The layout a learning run's replay samples for the agent under its own P
+    (``initial_task_probs``; None: uniform), as the stage loop makes it
+    (``StageLoop.set_probs``): TaCo's is 13 chunks, two for each task at twice the
+    others' weight."""
+    tasks = agent.spec.num_tasks
+    probs = probs_over_agent_tasks(agent.initial_task_probs(), range(tasks), tasks)
+    return make_layout(probs, agent.config.batch_size)
 
 
 def golden_noise(batch: Batch, updates: int, seed: int) -> torch.Tensor:

@@ -31,6 +31,11 @@ numbers it draws in a PNG text chunk, the page shows it, and ``--check`` compare
 digests: a figure that is missing, stale, or left from a protocol with no records
 fails it. A section without records has no figure: the paper's reported rows are
 means and standard deviations, not per-run scores, so they have nothing to resample.
+
+A build writes the page, the notes pages and the figures as one transaction
+(:mod:`taco_bench.store.transaction`, its journal in ``leaderboard/``): a kill at any
+point leaves them all as they were or a journal that the next build plays to its end,
+and the next build removes the staged and temporary files a killed one left.
 """
 
 from __future__ import annotations
@@ -600,14 +605,42 @@ def notes_problems(folder: Path, notes: dict[str, str]) -> list[str]:
     return problems
 
 
-def write_figures(folder: Path, figures: dict[str, stats.Aggregates]) -> list[Path]:
-    """Draw every section's figure (tidy_folder removes those no longer made)."""
+def figure_png(name: str, result: stats.Aggregates) -> bytes:
+    """A section's figure, as the PNG bytes the build puts in place with the page."""
+    import io
+
+    import matplotlib
+
     from taco_bench.plot import draw_aggregate  # matplotlib only when drawing
 
-    if figures:
-        folder.mkdir(parents=True, exist_ok=True)
-    return [draw_aggregate(name, result, folder / f"{name}.png")
-            for name, result in sorted(figures.items())]
+    buffer = io.BytesIO()
+    with matplotlib.rc_context({"savefig.format": "png"}):
+        draw_aggregate(name, result, buffer)  # type: ignore[arg-type]  (savefig takes it)
+    return buffer.getvalue()
+
+
+def finish_killed_build(out: Path, folder: Path) -> list[str]:
+    """What a build killed half-way left (the caller holds ``folder``): its committed
+    journal played to the end, or its staged files removed, and the temporary files of
+    its killed writes, in ``folder`` and those of the page beside it. A line each."""
+    from glob import escape
+
+    from taco_bench.store.atomic import TMP_SUFFIX, remove_orphans
+    from taco_bench.store.transaction import STAGED, recover
+
+    done = recover(folder, [folder] if folder.is_dir() else [], what="leaderboard build")
+    if not out.parent.is_dir():
+        return done
+    stale = [p for p in out.parent.glob(f".{escape(out.name)}{STAGED}*")
+             if p.is_file() and not p.name.endswith(TMP_SUFFIX)]
+    for path in stale:
+        path.unlink(missing_ok=True)
+    done += [f"removed {p}, staged by a leaderboard build that never committed" for p in stale]
+    for pattern in (f".{escape(out.name)}.pid*{TMP_SUFFIX}",
+                    f"..{escape(out.name)}{STAGED}*{TMP_SUFFIX}"):
+        done += [f"removed {p}, left by a write that was killed"
+                 for p in remove_orphans(out.parent, pattern)]
+    return done
 
 
 def _verify_record(record: Record, card: ProtocolCard, folder: Path, name: str
@@ -790,27 +823,28 @@ def main(argv: list[str] | None = None) -> int:
         for line in refused:
             print(f"error: {line}", file=sys.stderr)
         return 2
+    from taco_bench.store.transaction import commit_files
+
     try:
-        atomic_write_text(out, page)
-        if pages.notes:
-            folder.mkdir(parents=True, exist_ok=True)
-        for name, text in pages.notes.items():
-            atomic_write_text(folder / f"{name}.md", text)
+        writes = [(out, page.encode()),
+                  *((folder / f"{name}.md", text.encode())
+                    for name, text in sorted(pages.notes.items())),
+                  *((folder / f"{name}.png", figure_png(name, result))
+                    for name, result in sorted(figures.items()))]
+        folder.mkdir(parents=True, exist_ok=True)
+        with folder_lock(folder):  # one build at a time writes this page and folder
+            for line in finish_killed_build(out, folder):
+                print(line, file=sys.stderr)
+            # the manifest lists what an earlier build made too, until tidy_folder has
+            # removed what this one no longer makes: a kill between them loses no name
+            listed = sorted({*made, *read_manifest(folder)})
+            commit_files(folder, [*writes, (folder / MANIFEST, json.dumps(
+                {"made": listed}, indent=1).encode() + b"\n")])
+            removed = tidy_folder(folder, made)
     except OSError as err:
         print(os_error_line(err, Path(err.filename or out)), file=sys.stderr)
         return 1
-    try:
-        drawn = write_figures(folder, figures)
-    except OSError as err:  # a figure is drawn in place, not written whole or not at all
-        print(os_error_line(err, Path(err.filename or folder), atomic=False)
-              + f"; {out} was written: rerun the same command to draw the figures",
-              file=sys.stderr)
-        return 1
-    try:
-        removed = tidy_folder(folder, made)
-    except OSError as err:
-        print(os_error_line(err, Path(err.filename or folder)), file=sys.stderr)
-        return 1
+    drawn = [folder / f"{name}.png" for name in sorted(figures)]
     print(f"wrote {out}" + (f" and {', '.join(map(str, drawn))}" if drawn else "")
           + (f"; removed {', '.join(map(str, removed))}, which it had made" if removed else ""))
     if pages.refused:

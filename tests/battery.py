@@ -112,3 +112,23 @@ def no_hang(seconds: int = HANG_S) -> Iterator[None]:
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)
+
+
+# -- a run that submit --verify re-evaluates ----------------------------------------------------
+def verifiable_run(tiny_cards, tmp_path, monkeypatch) -> Path:
+    """The --out of a record submit checks as far as --verify: no --set (an overridden
+    record is refused before it), so the tiny card's own exploration is the whole budget."""
+    from taco_bench.evaluate import main as evaluate_main
+
+    cards = tmp_path / "cards"
+    shutil.copytree(tiny_cards, cards)
+    card = cards / "protocols" / "mtrl-mt10.toml"
+    text = card.read_text()
+    full = text.index("[full.train]")
+    card.write_text(text[:full] + text[full:].replace("exploration_env_steps = 80",
+                                                      "exploration_env_steps = 400", 1))
+    monkeypatch.setenv("TACO_BENCH_CARDS", str(cards))
+    runs = tmp_path / "runs"
+    assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "full",
+                          "--seeds", "0", "--vector-mode", "sync", "--out", str(runs)]) == 0
+    return runs

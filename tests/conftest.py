@@ -183,6 +183,48 @@ def board(tiny_results, tiny_cards, tmp_path, monkeypatch) -> Path:
     return copy
 
 
+# -- a submission --verify re-evaluates: tests/test_cli_errors.py and test_battery_signals.py
+@pytest.fixture(scope="session")
+def verify_cards(tiny_cards, tmp_path_factory) -> Path:
+    """The tiny cards with mtrl-mt10's full budget asking one seed and exploring the whole
+    budget (no update: seconds, not a minute): a record every check passes, which
+    --verify re-evaluates as it would any."""
+    cards = tmp_path_factory.mktemp("verify-cards")
+    shutil.copytree(tiny_cards, cards, dirs_exist_ok=True)
+    card = cards / "protocols" / "mtrl-mt10.toml"
+    text = card.read_text().replace("seeds = 3", "seeds = 1")
+    full = text.index("[full.train]")
+    card.write_text(text[:full] + text[full:].replace("exploration_env_steps = 80",
+                                                      "exploration_env_steps = 400", 1))
+    return cards
+
+
+@pytest.fixture(scope="session")
+def tiny_record(verify_cards, tmp_path_factory) -> Path:
+    """The --out of a real full-budget mtsac record on those cards, with its policies."""
+    from taco_bench.evaluate import main as evaluate_main
+
+    runs = tmp_path_factory.mktemp("tiny-record")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("TACO_BENCH_CARDS", str(verify_cards))
+        assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "full",
+                              "--seeds", "0", "--vector-mode", "sync", "--out",
+                              str(runs)]) == 0
+    return runs
+
+
+@pytest.fixture
+def submitted(tiny_record, verify_cards, tmp_path, monkeypatch):
+    """(results/, policies/) holding the tiny record as submit puts it there."""
+    from taco_bench.submit import main as submit_main
+
+    monkeypatch.setenv("TACO_BENCH_CARDS", str(verify_cards))
+    results, policies = tmp_path / "results", tmp_path / "policies"
+    assert submit_main([str(tiny_record), "--results", str(results), "--policies",
+                        str(policies)]) == 0
+    return results, policies
+
+
 # -- a verifier: an SSH key that signs re-evaluation stamps, and its allowed-signers line --
 class Verifier:
     """An Ed25519 key made for the session (OpenSSH's format, unencrypted), its signer

@@ -6,24 +6,22 @@ before anything is written; export names a metrics line that is JSON but not an
 object; leaderboard --verify names the record and the tensor of a policy that does
 not fit its network, refuses the records of a method that is not installed, skips
 (and lists, with why) those of a protocol it has no card for, as the build does
-(--check fails on them), and stops on Ctrl-C with exit 130 and one line. A method whose update
-raises or whose actions are NaN stops its run with one line naming the method and the
-env step, exit status 4 (not an OS error's 1), its checkpoints kept. Ctrl-C while the
-env workers start kills no process and stops the run with exit 130, its --resume runs.
+(--check fails on them). A method whose update raises or whose actions are NaN stops its
+run with one line naming the method and the env step, exit status 4 (not an OS error's
+1), its checkpoints kept. (The Ctrl-C cases, of verify, submit --verify, the env workers'
+start and an evaluation's, are the battery's signals surface: test_battery_signals.py;
+the verify fixtures are conftest's.)
 """
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from battery import verifiable_run
 
 from taco_bench import leaderboard
 from taco_bench.cli import EXIT_METHOD, EXIT_OS
@@ -110,45 +108,6 @@ def test_leaderboard_out_it_cannot_write_is_one_line(tmp_path, capsys, case):
 
 
 # -- leaderboard --verify ---------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def verify_cards(tiny_cards, tmp_path_factory) -> Path:
-    """The tiny cards with mtrl-mt10's full budget asking one seed and exploring the whole
-    budget (no update: seconds, not a minute): a record every check passes, which
-    --verify re-evaluates as it would any."""
-    cards = tmp_path_factory.mktemp("verify-cards")
-    shutil.copytree(tiny_cards, cards, dirs_exist_ok=True)
-    card = cards / "protocols" / "mtrl-mt10.toml"
-    text = card.read_text().replace("seeds = 3", "seeds = 1")
-    full = text.index("[full.train]")
-    card.write_text(text[:full] + text[full:].replace("exploration_env_steps = 80",
-                                                      "exploration_env_steps = 400", 1))
-    return cards
-
-
-@pytest.fixture(scope="module")
-def tiny_record(verify_cards, tmp_path_factory) -> Path:
-    """The --out of a real full-budget mtsac record on those cards, with its policies."""
-    runs = tmp_path_factory.mktemp("tiny-record")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("TACO_BENCH_CARDS", str(verify_cards))
-        assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "full",
-                              "--seeds", "0", "--vector-mode", "sync", "--out",
-                              str(runs)]) == 0
-    return runs
-
-
-@pytest.fixture
-def submitted(tiny_record, verify_cards, tmp_path, monkeypatch):
-    """(results/, policies/) holding the tiny record as submit puts it there."""
-    from taco_bench.submit import main as submit_main
-
-    monkeypatch.setenv("TACO_BENCH_CARDS", str(verify_cards))
-    results, policies = tmp_path / "results", tmp_path / "policies"
-    assert submit_main([str(tiny_record), "--results", str(results), "--policies",
-                        str(policies)]) == 0
-    return results, policies
-
-
 def put(results: Path, protocol: str, folder: str, record: dict) -> Path:
     path = results / protocol / folder / f"seed-{record['seed']}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -215,62 +174,6 @@ def test_records_it_cannot_check_are_refused_or_skipped_with_why_and_listed_by_t
     assert f"  - {why}" in err and f"  - {gone}" in err
 
 
-def as_from_a_terminal() -> None:
-    """In the child, before it runs: SIGINT handled by default and not blocked, as a
-    command typed in a terminal starts. A test run started in the background of a
-    shell without job control (`nox ... &` in a script) inherits SIGINT ignored, and
-    an ignored signal survives exec: Python then never raises KeyboardInterrupt, and
-    the test would check nothing (seen: exit 0 after a fresh-clone CI run started so)."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-
-
-def ctrl_c_after_first_line(command: list[str], cwd: Path):
-    """Run ``command`` as from a terminal and send it SIGINT once it prints its first
-    line (it evaluates from then on): (that line, the exit status, stderr, the tree of
-    ``cwd`` before)."""
-    before = tree(cwd)
-    process = subprocess.Popen([sys.executable, "-m", *command], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True, cwd=cwd,
-                               preexec_fn=as_from_a_terminal)
-    try:
-        first = process.stdout.readline()  # evaluating a policy now
-        process.send_signal(signal.SIGINT)
-        _, err = process.communicate(timeout=60)
-    finally:
-        process.kill()
-    return first, process.returncode, err, before
-
-
-def test_ctrl_c_during_verify_exits_130_in_one_line(submitted, tiny_cards, tmp_path):
-    results, policies = submitted
-    first, returncode, err, before = ctrl_c_after_first_line(
-        ["taco_bench.leaderboard", "--results", str(results), "--verify", str(policies)],
-        tmp_path)
-    assert first.startswith("verifying mtrl-mt10/mtsac/seed-0")
-    assert returncode == 130, err
-    assert err.strip().splitlines() == [
-        "stopped by Ctrl-C before anything was written: run the same command again"]
-    assert tree(tmp_path) == before
-
-
-def verifiable_run(tiny_cards, tmp_path, monkeypatch) -> Path:
-    """The --out of a record submit checks as far as --verify: no --set (an overridden
-    record is refused before it), so the tiny card's own exploration is the whole budget."""
-    cards = tmp_path / "cards"
-    shutil.copytree(tiny_cards, cards)
-    card = cards / "protocols" / "mtrl-mt10.toml"
-    text = card.read_text()
-    full = text.index("[full.train]")
-    card.write_text(text[:full] + text[full:].replace("exploration_env_steps = 80",
-                                                      "exploration_env_steps = 400", 1))
-    monkeypatch.setenv("TACO_BENCH_CARDS", str(cards))
-    runs = tmp_path / "runs"
-    assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "full",
-                          "--seeds", "0", "--vector-mode", "sync", "--out", str(runs)]) == 0
-    return runs
-
-
 def test_submit_verify_names_the_file_and_tensor_of_a_policy_of_the_wrong_shape(
         tiny_cards, tmp_path, monkeypatch, capsys):
     """As leaderboard --verify does: a traceback from torch before."""
@@ -292,19 +195,6 @@ def test_submit_verify_names_the_file_and_tensor_of_a_policy_of_the_wrong_shape(
     assert "Traceback" not in err and not (tmp_path / "results").exists()
     assert f"policy (final): {path} does not fit the network" in err
     assert "tensor actor.layers.1.weight is [64, 32] in the file, [32, 32] in the network" in err
-
-
-def test_ctrl_c_during_submit_verify_exits_130_in_one_line(tiny_cards, tmp_path,
-                                                          monkeypatch):
-    runs = verifiable_run(tiny_cards, tmp_path, monkeypatch)
-    first, returncode, err, before = ctrl_c_after_first_line(
-        ["taco_bench.submit", str(runs), "--verify", "--results", str(tmp_path / "results"),
-         "--policies", str(tmp_path / "policies")], tmp_path)
-    assert first.startswith("verifying ") and "result.json" in first
-    assert returncode == 130, err
-    assert err.strip().splitlines() == [
-        "stopped by Ctrl-C before anything was written: run the same command again"]
-    assert tree(tmp_path) == before
 
 
 # -- a method that fails during training ------------------------------------------------------
@@ -419,85 +309,3 @@ def test_a_stacked_update_that_raises_stops_in_one_line(faulty_plugin, tmp_path,
     for seed in (0, 1):
         kept = out / "mtrl-mt10" / "taco_bench_faulty__losses" / "smoke" / f"seed-{seed}"
         assert load_checkpoint(kept / "checkpoint.pt")["vstep"] * 2 == 200
-
-
-# -- Ctrl-C while the env workers start (issue 26 item 6) -------------------------------------
-# A process in a session of its own (so that its Ctrl-C reaches no other) that starts the
-# async env workers under the runs' clean stop and, once the forkserver they fork from is
-# started (seconds of importing its preload follow), sends SIGINT to its whole group, as a
-# terminal's Ctrl-C does.
-CTRL_C_AS_WORKERS_START = """
-import os, signal, threading, time
-from taco_bench.envs.sharded import ShardedVectorEnv
-from taco_bench.loop.stopping import requested, stop_on_signals
-
-def forkserver_started():
-    me = os.getpid()
-    for tid in os.listdir(f"/proc/{me}/task"):
-        for pid in open(f"/proc/{me}/task/{tid}/children").read().split():
-            try:
-                if b"multiprocessing.forkserver" in open(f"/proc/{pid}/cmdline", "rb").read():
-                    return True
-            except OSError:  # the child ended between the listing and the read
-                continue
-    return False
-
-def ctrl_c_once_the_forkserver_starts():
-    while not forkserver_started():
-        time.sleep(0.005)
-    os.killpg(0, signal.SIGINT)
-
-threading.Thread(target=ctrl_c_once_the_forkserver_starts, daemon=True).start()
-with stop_on_signals():
-    envs = ShardedVectorEnv("TaCoBench/reach-v0", 2, workers=2)
-    envs.close()
-    print("stop asked:", requested())
-"""
-
-
-@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc (Linux)")
-def test_ctrl_c_while_env_workers_start_kills_no_process_and_asks_the_stop():
-    """The forkserver died of it (a traceback of its own, or none) and the parent's
-    start ended in an EOFError traceback; now the workers start, no process prints a
-    traceback, and the parent's handler heard the signal (the run's clean stop)."""
-    done = subprocess.run([sys.executable, "-c", CTRL_C_AS_WORKERS_START], capture_output=True,
-                          text=True, timeout=120, start_new_session=True)
-    assert "Traceback" not in done.stderr, done.stderr
-    assert done.returncode == 0 and done.stdout.strip() == f"stop asked: {signal.SIGINT.value}"
-
-
-def test_ctrl_c_while_an_evaluation_starts_exits_130_and_its_resume_runs(tmp_path, monkeypatch,
-                                                                         capsys):
-    """A method that does not learn is scored once (stages.evaluate_only), and ran its
-    evaluation to the end with exit 0 after a Ctrl-C; now it stops before the next wave
-    of episodes, with one line naming the --resume command, which then runs, and so does
-    the same command again (it refused: "already holds a run")."""
-    from taco_bench.runner import stages
-
-    build = stages.make_vector_env
-
-    def ctrl_c_as_the_envs_start(*args, **kwargs):
-        os.kill(os.getpid(), signal.SIGINT)  # handled by the clean stop (loop/stopping.py)
-        return build(*args, **kwargs)
-
-    monkeypatch.setattr(stages, "make_vector_env", ctrl_c_as_the_envs_start)
-    command = ["--method", "random", "--protocol", "mtrl", "--budget", "smoke",
-               "--vector-mode", "sync", "--out", str(tmp_path)]
-    assert evaluate_main(command) == 130
-    run = tmp_path / "mtrl-mt10" / "random" / "smoke" / "seed-0"
-    err = capsys.readouterr().err.strip().splitlines()
-    assert err[0].startswith("SIGINT: stopping") and len(err) == 2, err
-    assert err[1].startswith("stopped by SIGINT before its evaluation ended")
-    assert err[1].endswith(f"continue with: python -m taco_bench.evaluate --resume {run}")
-    assert tree(run) == ["run.json"]  # nothing half-written
-    monkeypatch.undo()
-    shutil.copytree(tmp_path, tmp_path.parent / "again")
-    assert evaluate_main(["--resume", str(run)]) == 0
-    assert (run / "result.json").exists()
-    capsys.readouterr()
-    copy = tmp_path.parent / "again"  # the stopped run as it was left, in another --out
-    assert evaluate_main([*command[:-1], str(copy)]) == 0  # the same command, not --resume
-    assert "holds this run, unfinished: continuing it" in capsys.readouterr().out
-    resumed = json.loads((run / "result.json").read_text())
-    again = json.loads((copy / run.relative_to(tmp_path) / "result.json").read_text())
-    assert again["metrics"] == resumed["metrics"]

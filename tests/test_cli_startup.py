@@ -1,6 +1,7 @@
 """The command-line tools answer at once: ``--help``, ``--version``, ``--list`` and a refused
-argument load neither torch nor Meta-World nor MuJoCo, and a Ctrl-C at any moment, imports
-included, ends in one line with exit status 130.
+argument load neither torch nor Meta-World nor MuJoCo. (A Ctrl-C at any moment, imports
+included, ending with exit status 130 is the battery's signals surface:
+tests/test_battery_signals.py.)
 
 What these tests assert is which modules a fresh process loads (the cause of a slow
 answer), not a time: the seconds each command took are recorded as the test's properties
@@ -11,7 +12,6 @@ from __future__ import annotations
 
 import ast
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -100,42 +100,3 @@ def test_the_listed_kinds_are_what_each_reference_class_declares():
 ])
 def test_only_the_packages_own_tools_get_the_quiet_ctrl_c(argv, module):
     assert cli_module(argv) == module
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("delay", [0.15, 0.4, 0.8, 1.5, 3.0])
-def test_ctrl_c_at_any_moment_exits_130_without_a_traceback(tmp_path, delay):
-    """A real SIGINT, from while Python imports the package to once the run has begun."""
-    command = [sys.executable, "-m", "taco_bench.evaluate", "--method", "mtsac", "--protocol",
-               "mtrl", "--budget", "smoke", "--vector-mode", "sync", "--out",
-               str(tmp_path / "runs")]
-    # as from a terminal: SIGINT at its default, whatever the test runner's is
-    child = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    time.sleep(delay)
-    child.send_signal(signal.SIGINT)
-    try:
-        out, err = child.communicate(timeout=180)
-    except subprocess.TimeoutExpired:
-        child.kill()
-        raise
-    if child.returncode == 0:
-        pytest.skip(f"the run ended before the signal at {delay} s")
-    assert child.returncode == 130, (out, err)
-    assert "Traceback" not in err, err
-    assert err.strip(), "a Ctrl-C says what it stopped"
-
-
-def test_an_interrupt_that_class_creation_wrapped_is_still_an_interrupt():
-    """Seen at 0.15 s under load: Ctrl-C inside a cached_property's __set_name__ (the
-    ipaddress module's import) reached the hook as a RuntimeError caused by it."""
-    from taco_bench._startup import _is_interrupt
-
-    try:
-        try:
-            raise KeyboardInterrupt
-        except KeyboardInterrupt as err:
-            raise RuntimeError("Error calling __set_name__") from err
-    except RuntimeError as wrapped:
-        assert _is_interrupt(wrapped)
-    assert not _is_interrupt(RuntimeError("a bug")) and not _is_interrupt(None)

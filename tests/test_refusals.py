@@ -19,7 +19,6 @@ from taco_bench.cards.protocols import load_protocol
 from taco_bench.cards.schema import CardError, to_plain
 from taco_bench.cards.tasksets import load_task_set
 from taco_bench.envs.cores import CPUS_GRANTED
-from taco_bench.envs.goals import NUM_GOALS
 from taco_bench.envs.registration import task_set_id
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.methods.registry import get_method
@@ -44,54 +43,10 @@ def refusal(capsys) -> str:
     return one_error_line(capsys.readouterr().err)
 
 
-# 1. a batch smaller than the tasks it serves ------------------------------------------
-def test_a_batch_smaller_than_the_tasks_it_serves_is_refused(tmp_path, capsys):
-    out = tmp_path / "runs"
-    assert evaluate_main([*MTSAC, "--out", str(out), "--set", "batch_size=5"]) == 2
-    assert not out.exists()
-    line = refusal(capsys)
-    assert "--set: batch_size: 5 is smaller than the 10 tasks of mt10" in line
-    assert "set batch_size to at least 10" in line
-
-
-# 2. more evaluation episodes than a task has goals -------------------------------------
-def test_more_evaluation_episodes_than_goals_is_refused(tmp_path, capsys):
-    out = tmp_path / "runs"
-    assert evaluate_main([*RANDOM, "--out", str(out),
-                          "--set", f"eval_episodes_per_task={NUM_GOALS + 1}"]) == 2
-    assert not out.exists()
-    line = refusal(capsys)
-    assert f"eval_episodes_per_task: {NUM_GOALS + 1} is more than the {NUM_GOALS} goals" in line
-    assert f"set it to at most {NUM_GOALS}" in line
-    from taco_bench.cards import protocols
-
-    assert protocols.METAWORLD_NUM_GOALS == NUM_GOALS  # the cards' copy of Meta-World's
-
-
-# 3. non-finite learning rates and temperatures ----------------------------------------
-@pytest.mark.parametrize("item", ["actor_lr=nan", "actor_lr=inf", "init_temperature=inf"])
-def test_non_finite_learning_rates_and_temperatures_are_refused(tmp_path, capsys, item):
-    name, _, text = item.partition("=")
-    out = tmp_path / "runs"
-    assert evaluate_main([*MTSAC, "--out", str(out), "--set", item]) == 2
-    assert not out.exists()
-    line = refusal(capsys)
-    assert f"--set: {name}: must be a finite number, got {float(text)}" in line
-    with pytest.raises(CardError, match=f"{name}: must be a finite number"):  # any card
-        get_method("mtsac").card().with_config({name: float(text)}, "--set")
-
-
-# 4. exploration longer than the stage --------------------------------------------------
-def test_exploration_beyond_the_stage_is_refused_and_the_fix_runs_there(tmp_path, capsys):
-    out = tmp_path / "runs"
-    assert evaluate_main([*RANDOM, "--out", str(out),
-                          "--set", "exploration_env_steps=800"]) == 2
-    assert not out.exists()
-    line = refusal(capsys)
-    assert "exploration_env_steps: 800 is more than the stage's total_env_steps=400" in line
-    assert "set it to at most 400" in line
-    assert evaluate_main([*RANDOM, "--out", str(out)]) == 0  # the corrected command
-    assert (out / "mtrl-mt10" / "random" / "smoke" / "seed-0" / "result.json").exists()
+# 1.-4. (a batch smaller than its tasks, more evaluation episodes than goals, non-finite
+# rates, exploration beyond the stage): wrong --set values, the battery's CLI-input
+# cases, in tests/test_battery_cli_input.py, with the two --set refusals that were here
+# after 9. (a version, a non-integer)
 
 
 # 5. a method name in a card that names no method ---------------------------------------
@@ -223,21 +178,6 @@ def test_a_method_card_version_below_1_is_refused(card_root, tmp_path, capsys):
     out = tmp_path / "runs"
     assert evaluate_main([*MTSAC, "--out", str(out)]) == 2
     assert "mtsac.toml: version: must be at least 1" in refusal(capsys)
-    assert not out.exists()
-
-
-def test_a_version_is_not_something_set_can_change(tmp_path, capsys):
-    out = tmp_path / "runs"
-    assert evaluate_main([*MTSAC, "--out", str(out), "--set", "version=2"]) == 2
-    assert "--set: version: unknown card key 'version'" in refusal(capsys)
-    assert not out.exists()
-
-
-def test_a_finite_value_that_is_not_an_integer_stays_refused(tmp_path, capsys):
-    # nan and inf in an integer field were refused by the card's type check already
-    out = tmp_path / "runs"
-    assert evaluate_main([*MTSAC, "--out", str(out), "--set", "batch_size=inf"]) == 2
-    assert "batch_size: expected an integer, got inf" in refusal(capsys)
     assert not out.exists()
 
 

@@ -16,9 +16,7 @@ import pytest
 import torch
 from conftest import compiles_on_cpu
 
-from taco_bench.cards.overrides import parse_overrides
 from taco_bench.cards.protocols import load_protocol
-from taco_bench.cards.schema import CardError
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.logs.metrics_file import read_metrics
 from taco_bench.loop.stage_loop import checkpoint_due, still_finished
@@ -221,20 +219,6 @@ def test_overrides_are_validated_applied_and_recorded(tmp_path):
     assert header["stage"]["num_envs"] == 1
     evals = [line["env_steps"] for line in read_metrics(run_dir / "metrics.jsonl", "eval")]
     assert evals == [0, 100, 200, 300, 400]
-
-
-def test_bad_overrides_are_refused_before_running():
-    fields = ["batch_size", "hidden_sizes"]
-    with pytest.raises(CardError, match="did you mean 'batch_size'"):
-        parse_overrides(["batch_sise=3"], fields)
-    with pytest.raises(CardError, match="expected KEY=VALUE"):
-        parse_overrides(["batch_size"], fields)
-    assert parse_overrides(["hidden_sizes=[8, 8]"], fields).method == {"hidden_sizes": [8, 8]}
-
-
-def test_an_override_of_the_wrong_type_names_the_field(tmp_path):
-    with pytest.raises(CardError, match=r"--set: batch_size: expected an integer"):
-        smoke("mtsac", "mtrl", tmp_path, overrides=("batch_size=big",))
 
 
 def test_checkpoints_refuse_pickled_objects(tmp_path):

@@ -100,13 +100,14 @@ def _writer_gone(name: str, age_s: float) -> bool:
     return False
 
 
-def remove_orphans(folder: Path) -> list[Path]:
+def remove_orphans(folder: Path, pattern: str = f".*{TMP_SUFFIX}") -> list[Path]:
     """Delete the temporary files in ``folder`` that writes killed half-way left: those
-    whose writer has gone; one another live process is writing stays. Returns what was
-    deleted."""
+    whose writer has gone; one another live process is writing stays. ``pattern``: only
+    the temporary files of these names (a glob; in a folder shared with others' files,
+    those of the writes of one target). Returns what was deleted."""
     folder = Path(folder)
     removed = []
-    for candidate in sorted(folder.glob(f".*{TMP_SUFFIX}")) if folder.is_dir() else []:
+    for candidate in sorted(folder.glob(pattern)) if folder.is_dir() else []:
         try:
             fd = os.open(candidate, os.O_RDONLY)
         except OSError:  # renamed into place (or removed) since the listing

@@ -80,16 +80,17 @@ def pending(journal_dir: Path) -> Path | None:
     return path if path.exists() else None
 
 
-def recover(journal_dir: Path, roots: list[Path]) -> list[str]:
+def recover(journal_dir: Path, roots: list[Path], what: str = "submit") -> list[str]:
     """Finish what a killed transaction left: play a committed journal to its end, remove
     the staged files of one that never committed and the temporary files of killed
-    atomic writes under ``roots``. Returns what it did, a line each."""
+    atomic writes under ``roots``. Returns what it did, a line each (``what`` made the
+    transaction: a submit, a leaderboard build)."""
     done = []
     journal = pending(journal_dir)
     if journal is not None:
         moves = json.loads(journal.read_text())["moves"]
         _play(Path(journal_dir), [(Path(s), Path(t)) for s, t in moves])
-        done.append(f"completed an interrupted submit: {len(moves)} file(s) put in place")
+        done.append(f"completed an interrupted {what}: {len(moves)} file(s) put in place")
     for root in roots:
         if not Path(root).is_dir():
             continue
@@ -99,6 +100,6 @@ def recover(journal_dir: Path, roots: list[Path]) -> list[str]:
             for path in stale:
                 path.unlink(missing_ok=True)
             orphans = remove_orphans(folder)
-            done += [f"removed {p}, staged by a submit that never committed" for p in stale]
+            done += [f"removed {p}, staged by a {what} that never committed" for p in stale]
             done += [f"removed {p}, left by a write that was killed" for p in orphans]
     return done

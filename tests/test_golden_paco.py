@@ -63,6 +63,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+import test_golden_updates as shared
 import torch
 
 from taco_bench.methods.paco import AdamTF, PaCo, alf_mix_weights
@@ -225,16 +226,9 @@ def test_losses_and_gradient_norms_match_the_official_update(fixture, replayed, 
 def test_parameters_match_the_official_update(fixture, replayed):
     _, _, _, after = replayed
     rtol, atol = PARAM_TOL[1]
-    theirs, mine = fixture["after"]["1"], after["1"]
-    assert set(mine["params"]) == set(theirs["params"])
-    for name, summary in theirs["params"].items():
-        got = mine["params"][name]
-        assert got["sum"] == pytest.approx(summary["sum"], rel=rtol,
-                                           abs=atol + rtol * summary["norm"]), (name, "sum")
-        assert got["norm"] == pytest.approx(summary["norm"], rel=rtol, abs=atol), (name, "norm")
-        for place, value in summary["slice"].items():
-            assert got["slice"][place] == pytest.approx(value, rel=rtol, abs=atol), (
-                name, place)
+    # the temperatures: their own test below, at the losses' tolerance
+    shared.assert_params_match(fixture["after"]["1"], after["1"], rtol, atol,
+                               temperatures=False)
 
 
 def test_temperatures_match_the_official_update(fixture, replayed):

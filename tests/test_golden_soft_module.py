@@ -46,6 +46,7 @@ import json
 from pathlib import Path
 
 import pytest
+import test_golden_updates as shared
 import torch
 from test_golden_updates import LOSS_RTOL, PARAM_TOL
 
@@ -140,35 +141,18 @@ def test_the_fixture_names_its_source(fixture):
 @pytest.mark.parametrize("step", [1, 10])
 def test_losses_and_gradient_norms_match_the_official_update(fixture, replayed, step):
     _, _, ours, _ = replayed
-    for update in range(step):  # every update up to ``step``, each at that depth's tolerance
-        rtol = LOSS_RTOL[1 if update == 0 else 10]
-        theirs, mine = fixture["updates"][update], ours[update]
+    for update in range(step):
         for kind in ("losses", "grad_norms", "clip_norms"):
-            assert set(mine[kind]) == set(theirs[kind]), kind
-            for key, value in theirs[kind].items():
-                assert mine[kind][key] == pytest.approx(value, rel=rtol), (
-                    f"update {update + 1}: {kind} {key}: ours {mine[kind][key]!r}, "
-                    f"Soft-Module {value!r}")
+            assert set(ours[update][kind]) == set(fixture["updates"][update][kind]), kind
+    shared.assert_scalars_match(fixture["updates"], ours, step,
+                                kinds=("losses", "grad_norms", "clip_norms"))
 
 
 @pytest.mark.parametrize("step", ["1", "10"])
 def test_parameters_and_temperatures_match_the_official_update(fixture, replayed, step):
     _, _, _, after = replayed
     rtol, atol = PARAM_TOL[int(step)]
-    theirs, mine = fixture["after"][step], after[step]
-    assert set(mine["params"]) == set(theirs["params"])
-    for name, summary in theirs["params"].items():
-        got = mine["params"][name]
-        # a sum's rounding scales with the tensor's norm, not with the sum (see
-        # tests/test_golden_updates.py)
-        assert got["sum"] == pytest.approx(summary["sum"], rel=rtol,
-                                           abs=atol + rtol * summary["norm"]), (name, "sum")
-        assert got["norm"] == pytest.approx(summary["norm"], rel=rtol, abs=atol), (name, "norm")
-        assert set(got["slice"]) == set(summary["slice"]), name
-        for place, value in summary["slice"].items():
-            assert got["slice"][place] == pytest.approx(value, rel=rtol, abs=atol), (
-                name, place)
-    assert mine["temperatures"] == pytest.approx(theirs["temperatures"], rel=rtol)
+    shared.assert_params_match(fixture["after"][step], after[step], rtol, atol)
 
 
 def test_the_initialisation_follows_the_official_scheme_in_law(fixture, fresh):

@@ -158,18 +158,47 @@ def float32_floor(fixture: dict, update: int) -> float:
                for key, value in ref[kind].items())
 
 
+def assert_scalars_match(theirs: list[dict], ours: list[dict], step: int,
+                         kinds: tuple[str, ...] = ("losses", "grad_norms"),
+                         floor=lambda update: 0.0) -> None:
+    """Each update's scalars (``kinds``: losses, gradient norms) up to ``step``, each at its
+    depth's tolerance (LOSS_RTOL), or no tighter than ``floor(update)`` (PCGrad's: see
+    :func:`float32_floor`)."""
+    for update in range(step):
+        rtol = max(LOSS_RTOL[1 if update == 0 else 10], floor(update))
+        for kind in kinds:
+            for key, value in theirs[update][kind].items():
+                mine = ours[update][kind][key]
+                assert mine == pytest.approx(value, rel=rtol), (
+                    f"update {update + 1}: {kind} {key}: ours {mine!r}, official {value!r}")
+
+
+def assert_params_match(theirs: dict, mine: dict, rtol: float, atol: float,
+                        temperatures: bool = True) -> None:
+    """The parameter summaries after an update (per-tensor sum, norm and slices) and,
+    with ``temperatures``, the temperatures, within (rtol, atol)."""
+    assert set(mine["params"]) == set(theirs["params"])
+    for name, summary in theirs["params"].items():
+        got = mine["params"][name]
+        # a sum's rounding scales with the tensor's norm (each element's error adds up
+        # as a random walk), not with the sum, which cancels to near 0 in a weight
+        assert got["sum"] == pytest.approx(summary["sum"], rel=rtol,
+                                           abs=atol + rtol * summary["norm"]), (name, "sum")
+        assert got["norm"] == pytest.approx(summary["norm"], rel=rtol, abs=atol), (name, "norm")
+        assert set(got["slice"]) == set(summary["slice"]), name
+        for place, value in summary["slice"].items():
+            assert got["slice"][place] == pytest.approx(value, rel=rtol, abs=atol), (
+                name, place)
+    if temperatures:
+        assert mine["temperatures"] == pytest.approx(theirs["temperatures"], rel=rtol)
+
+
 @pytest.mark.parametrize("step", [1, 10])
 def test_losses_and_gradient_norms_match_the_official_update(replayed, step):
     _, fixture, (_, _, _, ours, _) = replayed
-    for update in range(step):  # every update up to ``step``, each at that depth's tolerance
-        # PCGrad: or no farther from mtrl's float64 update than its float32 update is
-        rtol = max(LOSS_RTOL[1 if update == 0 else 10], float32_floor(fixture, update))
-        theirs, mine = fixture["updates"][update], ours[update]
-        for kind in ("losses", "grad_norms"):
-            for key, value in theirs[kind].items():
-                assert mine[kind][key] == pytest.approx(value, rel=rtol), (
-                    f"update {update + 1}: {kind} {key}: ours {mine[kind][key]!r}, "
-                    f"mtrl {value!r}")
+    # PCGrad: or no farther from mtrl's float64 update than its float32 update is
+    assert_scalars_match(fixture["updates"], ours, step,
+                         floor=lambda update: float32_floor(fixture, update))
 
 
 def float32_param_floor(fixture: dict, step: str) -> tuple[float, float]:
@@ -197,20 +226,7 @@ def test_parameters_and_temperatures_match_the_official_update(replayed, step):
     rtol, atol = PARAM_TOL[int(step)]
     floor_rtol, floor_atol = float32_param_floor(fixture, step)  # PCGrad's: see there
     rtol, atol = max(rtol, floor_rtol), max(atol, floor_atol)
-    theirs, mine = fixture["after"][step], after[step]
-    assert set(mine["params"]) == set(theirs["params"])
-    for name, summary in theirs["params"].items():
-        got = mine["params"][name]
-        # a sum's rounding scales with the tensor's norm (each element's error adds up
-        # as a random walk), not with the sum, which cancels to near 0 in a weight
-        assert got["sum"] == pytest.approx(summary["sum"], rel=rtol,
-                                           abs=atol + rtol * summary["norm"]), (name, "sum")
-        assert got["norm"] == pytest.approx(summary["norm"], rel=rtol, abs=atol), (name, "norm")
-        assert set(got["slice"]) == set(summary["slice"]), name
-        for place, value in summary["slice"].items():
-            assert got["slice"][place] == pytest.approx(value, rel=rtol, abs=atol), (
-                name, place)
-    assert mine["temperatures"] == pytest.approx(theirs["temperatures"], rel=rtol)
+    assert_params_match(fixture["after"][step], after[step], rtol, atol)
 
 
 def test_the_initialisation_follows_the_official_scheme_in_law(replayed):

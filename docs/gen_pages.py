@@ -479,6 +479,7 @@ def generate() -> list[Any]:
                            {"Cards": "api/cards.md"},
                            {"Environments": "api/envs.md"},
                            {"Statistics": "api/stats.md"}]},
+        {"Architecture": "architecture.md"},
         {"Evidence": "evidence.md"},
         {"Fidelity (every method)": "fidelity.md"},
     ]

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
+from taco_bench.cards.plan import bench_plan
 from taco_bench.cards.protocols import Stage
-from taco_bench.cards.seeding import derive_seeds
 from taco_bench.envs.registration import single_task_id
 from taco_bench.logs.metrics_file import read_metrics
 from taco_bench.logs.scalars import line_scalars
@@ -69,11 +69,10 @@ def test_train_lines_hold_the_returns_of_the_episodes_since_the_last(tmp_path):
     stage = Stage(total_env_steps=100, num_envs=2, episode_length=10, exploration_env_steps=0,
                   eval_interval=100, eval_episodes_per_task=1, checkpoint_interval=20,
                   log_interval=40)
-    seeds = derive_seeds(0, stage.num_envs)
-    agent = build_agent(get_method("random").card(), task_spec(("reach",)),
-                        torch.device("cpu"), seeds.method)
-    loop = RecordedLoop(StageRun(agent=agent, env_id=single_task_id("reach"), tasks=("reach",),
-                                 stage=stage, seeds=seeds, run_dir=tmp_path,
+    card = get_method("random").card()
+    plan = bench_plan(stage, card, 0, single_task_id("reach"), ("reach",))
+    agent = build_agent(card, task_spec(("reach",)), torch.device("cpu"), plan.seeds.method)
+    loop = RecordedLoop(StageRun(plan=plan, agent=agent, run_dir=tmp_path,
                                  device=torch.device("cpu"), vector_mode="sync",
                                  header={"test": "train lines"}))
     train_loop(loop)

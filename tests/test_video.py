@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
+from taco_bench.cards.plan import bench_plan
 from taco_bench.cards.protocols import Stage
-from taco_bench.cards.seeding import derive_seeds
 from taco_bench.envs.registration import single_task_id
 from taco_bench.evaluate import main as evaluate_main
 from taco_bench.loop.drive import train_stage
@@ -24,6 +24,7 @@ from taco_bench.loop.video import (
     recording_envs,
 )
 from taco_bench.methods.random_agent import RandomConfig, RandomMethod
+from taco_bench.methods.registry import get_method
 from taco_bench.runner.agents import task_spec
 
 
@@ -94,8 +95,9 @@ def test_a_stage_films_its_final_evaluation(tmp_path, capsys, video_works):
     stage = Stage(total_env_steps=3, num_envs=1, episode_length=3, exploration_env_steps=0,
                   eval_interval=3, eval_episodes_per_task=1, checkpoint_interval=3)
     agent = StillArm(RandomConfig(), task_spec(("reach",)), torch.device("cpu"), 0)
-    run = StageRun(agent=agent, env_id=single_task_id("reach"), tasks=("reach",), stage=stage,
-                   seeds=derive_seeds(0, 1), run_dir=tmp_path / "run",
+    plan = bench_plan(stage, get_method("random").card(), 0, single_task_id("reach"),
+                      ("reach",))
+    run = StageRun(plan=plan, agent=agent, run_dir=tmp_path / "run",
                    device=torch.device("cpu"), vector_mode="sync", header={"test": "video"},
                    video_dir=tmp_path / "videos")
     train_stage(run)

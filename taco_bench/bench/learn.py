@@ -19,8 +19,8 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
 
     import torch
 
+    from taco_bench.cards.plan import bench_plan
     from taco_bench.cards.protocols import Stage
-    from taco_bench.cards.seeding import derive_seeds
     from taco_bench.envs.registration import single_task_id
     from taco_bench.loop.drive import train_stage
     from taco_bench.loop.stage_loop import StageRun
@@ -32,18 +32,16 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
     stage = Stage(total_env_steps=env_steps, num_envs=1, episode_length=EPISODE,
                   exploration_env_steps=exploration_env_steps, eval_interval=eval_interval,
                   eval_episodes_per_task=eval_episodes, checkpoint_interval=10 * EPISODE)
-    seeds = derive_seeds(seed, 1)
+    plan = bench_plan(stage, card, seed, single_task_id(task), (task,), threshold=0.9,
+                      stop_when_reached=True)
     device = torch.device("cpu")
-    agent = build_agent(card, task_spec((task,)), device, seeds.method)
+    agent = build_agent(card, task_spec((task,)), device, plan.seeds.method)
     if compile_mode is not None:
         agent.compile_update(compile_mode)
     suffix = "" if compile_mode is None else f"-compiled-{compile_mode}"
-    run = StageRun(agent=agent, env_id=single_task_id(task), tasks=(task,), stage=stage,
-                   seeds=seeds, run_dir=Path(out) / f"sac-{task}-seed{seed}{suffix}",
-                   device=device,
-                   vector_mode=vector_mode, header={"bench": "learn", "seed": seed},
-                   success_threshold=0.9, stop_when_reached=True,
-                   label=f"sac {task} s{seed}")
+    run = StageRun(plan=plan, agent=agent, run_dir=Path(out) / f"sac-{task}-seed{seed}{suffix}",
+                   device=device, vector_mode=vector_mode,
+                   header={"bench": "learn", "seed": seed}, label=f"sac {task} s{seed}")
     outcome = train_stage(run)
     curve = [(e["env_steps"], e["mean_success"]) for e in outcome.evals]
     return {"task": task, "seed": seed, "steps_to_0.9": outcome.reached_at, "curve": curve,
@@ -51,7 +49,8 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
 
 
 def _mtrl_agent(method: str, task_set: str, seed: int, stage, overrides=None):
-    """The agent, task set and seeds a reduced-budget MTRL run of ``method`` uses."""
+    """The agent, task set, seeds and method card a reduced-budget MTRL run of ``method``
+    uses."""
     import torch
 
     from taco_bench.cards.overrides import Overrides, method_card_for
@@ -64,7 +63,7 @@ def _mtrl_agent(method: str, task_set: str, seed: int, stage, overrides=None):
     card = method_card_for(get_method(method).card(), stage, overrides or Overrides())
     seeds = derive_seeds(seed, stage.num_envs)
     agent = build_agent(card, task_spec(tasks.tasks), torch.device("cpu"), seeds.method)
-    return agent, tasks, seeds
+    return agent, tasks, seeds, card
 
 
 def _with_settings(method: str, stage, settings: tuple[str, ...]):
@@ -92,6 +91,7 @@ def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_inter
 
     import torch
 
+    from taco_bench.cards.plan import bench_plan
     from taco_bench.cards.protocols import load_protocol
     from taco_bench.envs.registration import task_set_id
     from taco_bench.loop.drive import train_stage
@@ -102,10 +102,10 @@ def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_inter
     stage = dataclasses.replace(template, total_env_steps=env_steps, eval_interval=eval_interval,
                                 checkpoint_interval=3 * eval_interval // 1500 * 1500 or 1500)
     stage, overrides = _with_settings(method, stage, settings)
-    agent, tasks, seeds = _mtrl_agent(method, task_set, seed, stage, overrides)
+    agent, tasks, _, card = _mtrl_agent(method, task_set, seed, stage, overrides)
     probs = agent.initial_task_probs()
-    run = StageRun(agent=agent, env_id=task_set_id(tasks), tasks=tasks.tasks, stage=stage,
-                   seeds=seeds, run_dir=_mtrl_run_dir(out, method, task_set, seed),
+    plan = bench_plan(stage, card, seed, task_set_id(tasks), tuple(tasks.tasks))
+    run = StageRun(plan=plan, agent=agent, run_dir=_mtrl_run_dir(out, method, task_set, seed),
                    device=torch.device("cpu"), vector_mode="async",
                    header={"bench": "learn-mtrl", "method": method, "seed": seed,
                            "set": list(settings)},
@@ -140,7 +140,7 @@ def evaluate_learned(method: str, task_set: str, seed: int, out: str,
     from taco_bench.store.run_files import CHECKPOINT
 
     stage, overrides = _with_settings(method, load_protocol("mtrl-mt10").full.train, settings)
-    agent, tasks, seeds = _mtrl_agent(method, task_set, seed, stage, overrides)
+    agent, tasks, seeds, _ = _mtrl_agent(method, task_set, seed, stage, overrides)
     env_steps = 0
     if not untrained:
         state = load_checkpoint(_mtrl_run_dir(out, method, task_set, seed) / CHECKPOINT)

@@ -31,8 +31,8 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str,
 
     import torch
 
+    from taco_bench.cards.plan import bench_plan
     from taco_bench.cards.protocols import Stage
-    from taco_bench.cards.seeding import derive_seeds
     from taco_bench.cards.tasksets import load_task_set
     from taco_bench.envs.registration import task_set_id
     from taco_bench.loop.drive import train_stage
@@ -50,12 +50,11 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str,
     stage = Stage(total_env_steps=total, num_envs=10, episode_length=EPISODE,
                   exploration_env_steps=0, eval_interval=total, eval_episodes_per_task=1,
                   checkpoint_interval=1500 * 1000)
-    seeds = derive_seeds(0, 10)
+    plan = bench_plan(stage, card, 0, task_set_id(task_set), tuple(tasks))
     device = torch.device("cpu")
-    agent = _mt10_agent(method, card, seeds.method)
+    agent = _mt10_agent(method, card, plan.seeds.method)
     run_dir = Path(tempfile.mkdtemp(dir=out))
-    run = StageRun(agent=agent, env_id=task_set_id(task_set), tasks=tasks,
-                   stage=stage, seeds=seeds, run_dir=run_dir, device=device,
+    run = StageRun(plan=plan, agent=agent, run_dir=run_dir, device=device,
                    vector_mode="async", header={"bench": "loop"}, label=f"{method} loop")
     options = BenchOptions(prebuild_envs=size.prebuild,  # as the raw env it is held against
                            collect_only=not updates)

@@ -21,7 +21,7 @@ from typing import Any, Literal
 
 from taco_bench.cards.methods import MethodCard
 from taco_bench.cards.overrides import Overrides, apply_to_budget, method_card_for
-from taco_bench.cards.protocols import ProtocolCard, Stage
+from taco_bench.cards.protocols import ProtocolCard, Stage, load_protocol, snapshot_steps
 from taco_bench.cards.schema import to_plain
 from taco_bench.cards.seeding import RunSeeds, derive_seeds
 
@@ -67,6 +67,13 @@ class StagePlan:
             threshold=self.protocol.success_threshold if target else None,
             stop_when_reached=target and self.protocol.transfer_mode == "finetune")
 
+    @property
+    def snapshot_steps(self) -> list[int]:
+        """The evaluation points whose policies the stage keeps besides its final one (the
+        record hashes them and --verify evaluates them again against the curve)."""
+        stage = self.stage
+        return snapshot_steps(stage.total_env_steps, stage.eval_interval, stage.total_env_steps)
+
     def same_computation(self, other: StagePlan) -> bool:
         """Whether two plans train the same thing (stage values and method card)."""
         return to_plain(self.stage) == to_plain(other.stage) and self.card.hash == other.card.hash
@@ -98,3 +105,14 @@ def plan_budget(protocol: ProtocolCard, budget: str, method_card: MethodCard,
     return BudgetPlan(protocol, budget, method_card, overrides, plan("train", stages.train),
                       None if stages.source is None else plan("source", stages.source),
                       stages.max_targets)
+
+
+def bench_plan(stage: Stage, card: MethodCard, seed: int, env_id: str, tasks: tuple[str, ...],
+               threshold: float | None = None, stop_when_reached: bool = False) -> StagePlan:
+    """The plan of a stage no protocol budget defines (a bench's reduced run, a test's):
+    ``stage`` and ``card`` as given, for ``seed`` on one env, in mtrl-mt10's place (its
+    card is the template such runs take their values from); ``threshold``: the success
+    it notes the first reaching of, and ``stop_when_reached`` there."""
+    plan = StagePlan(protocol=load_protocol("mtrl-mt10"), budget="full", which="train",
+                     stage=stage, card=card).for_seed(seed).on_env("mtrl", env_id, tasks)
+    return dataclasses.replace(plan, threshold=threshold, stop_when_reached=stop_when_reached)

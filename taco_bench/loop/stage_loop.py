@@ -23,7 +23,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,7 +32,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from taco_bench.cards.protocols import Stage, reaches, snapshot_steps
+from taco_bench.cards.plan import StagePlan
+from taco_bench.cards.protocols import Stage, reaches
 from taco_bench.cards.seeding import RunSeeds
 from taco_bench.envs import episodes
 from taco_bench.envs.cores import stack_cores
@@ -85,27 +86,53 @@ def checked_actions(policy: Callable, obs: np.ndarray, task_ids: np.ndarray, par
 
 @dataclass
 class StageRun:
-    """Everything one stage of training needs, and the options it runs with."""
+    """Everything one stage of training needs: its plan (the stage's values, seeds, env
+    and threshold, as the cards resolved them), and where and how it runs."""
 
+    plan: StagePlan  # for one seed on one env (StagePlan.for_seed, on_env)
     agent: Method
-    env_id: str
-    tasks: tuple[str, ...]  # the env's tasks, in its slot order
-    stage: Stage
-    seeds: RunSeeds
     run_dir: Path
     device: torch.device
     vector_mode: VectorMode
     header: dict[str, Any]  # recorded as the first metrics line (cards, seeds, versions)
-    env_kwargs: dict[str, Any] = field(default_factory=dict)  # e.g. task_indices
     task_probs: Sequence[float] | None = None  # P over the env's tasks (None: uniform)
-    success_threshold: float | None = None  # transfer: note the first eval >= this
-    stop_when_reached: bool = False  # ...and stop there (the transfer cost needs no more)
     label: str = ""
     log_sinks: tuple[str, ...] = ()  # --log: TensorBoard / W&B beside metrics.jsonl
     video_dir: Path | None = None  # --video: each task's MP4 at the final evaluation
     # The cores of the env workers (one each); None: a lone run's share of the machine,
     # every usable core but the learner's (envs/cores.py)
     env_cores: Sequence[int] | None = None
+
+    # What the loop reads of its plan, by the names it has always read them by
+    @property
+    def stage(self) -> Stage:
+        return self.plan.stage
+
+    @property
+    def seeds(self) -> RunSeeds:
+        assert self.plan.seeds is not None, "a StageRun's plan is one seed's (for_seed)"
+        return self.plan.seeds
+
+    @property
+    def env_id(self) -> str:
+        assert self.plan.env_id is not None, "a StageRun's plan is on its env (on_env)"
+        return self.plan.env_id
+
+    @property
+    def tasks(self) -> tuple[str, ...]:  # the env's tasks, in its slot order
+        return self.plan.tasks
+
+    @property
+    def env_kwargs(self) -> Mapping[str, Any]:  # e.g. task_indices
+        return self.plan.env_kwargs
+
+    @property
+    def success_threshold(self) -> float | None:  # transfer: note the first eval >= this
+        return self.plan.threshold
+
+    @property
+    def stop_when_reached(self) -> bool:  # ...and stop there (the cost needs no more)
+        return self.plan.stop_when_reached
 
 
 @dataclass(frozen=True)
@@ -192,9 +219,7 @@ class StageLoop:
         self.vstep, self.best = 0, {"mean_success": -1.0, "env_steps": None}
         # The evaluation points whose policy is kept (snapshots/<env_steps>.pt), which the
         # record hashes and --verify evaluates again against the curve
-        self.snapshot_at = set(snapshot_steps(self.stage.total_env_steps,
-                                              self.stage.eval_interval,
-                                              self.stage.total_env_steps))
+        self.snapshot_at = set(run.plan.snapshot_steps)
         self.evals: list[dict[str, Any]] = []
         self.last_eval: EvalResult | None = None  # this session's latest, for --video
         self.reached_at: int | None = None

@@ -119,12 +119,9 @@ def train_jobs(jobs: Sequence[StageJob]) -> list[StageOutcome]:
     for index, job in enumerate(jobs):
         ctx, plan = job.ctx, job.plan
         runs.append(StageRun(
-            agent=job.agent, env_id=plan.env_id, tasks=plan.tasks, stage=plan.stage,
-            seeds=plan.seeds, run_dir=job.stage_dir,
+            plan=plan, agent=job.agent, run_dir=job.stage_dir,
             device=ctx.device, vector_mode=ctx.request.vector_mode,
-            header=ctx.header(plan), env_kwargs=dict(plan.env_kwargs),
-            task_probs=env_probs(job.agent, plan), success_threshold=plan.threshold,
-            stop_when_reached=plan.stop_when_reached,
+            header=ctx.header(plan), task_probs=env_probs(job.agent, plan),
             label=job.label, env_cores=stack_cores(len(jobs), index),
             log_sinks=ctx.request.log, video_dir=stage_video_dir(ctx.request, job.stage_dir)))
     with contextlib.ExitStack() as held:

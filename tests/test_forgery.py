@@ -347,6 +347,33 @@ def test_a_gpu_runs_curve_is_held_against_goals_it_never_saw(runs, capsys, verif
     assert err.count("curve (final) at") == 1
 
 
+def board_row(root: Path) -> list[str]:
+    """The cells of mtsac's mtrl-mt10 row (its numbers and marks)."""
+    section = leaderboard.render(root / "results").split("\n## mtrl-mt10\n", 1)[1]
+    row = next(line for line in section.splitlines() if line.startswith("| mtsac |"))
+    return row.split(" | ")
+
+
+def test_a_point_between_the_snapshots_is_unchecked_and_no_number_on_the_board_reads_it(
+        runs, tmp_path, capsys, verifier):
+    """The bound of what --verify proves of a curve: the points it keeps no policy for
+    (here the untrained evaluation at 0 env steps; at the full budget every point but
+    the 4 snapshots and the final) are not re-evaluated, so a forged one passes; but no
+    number the board shows is read from them (an MTRL row's final success, a transfer
+    row's costs, whose n is the point where the target stopped: its final policy)."""
+    honest = tmp_path / "honest"
+    shutil.copytree(runs.parent, honest)
+    assert submit_to(honest / "runs", "--verify", verifier=verifier) == 0
+    folder = run_dir(runs)
+    curve = curve_of(folder)
+    assert curve[0]["env_steps"] == 0 and 0 not in SNAPSHOTS
+    curve[0]["success"] = {task: 1.0 for task in curve[0]["success"]}
+    rewrite(folder, curve)
+    assert submit_to(runs, "--verify", verifier=verifier) == 0  # not re-evaluated: passes
+    capsys.readouterr()
+    assert board_row(runs.parent)[1:] == board_row(honest)[1:]
+
+
 def test_a_curve_its_snapshots_really_had_passes_and_the_board_says_what_that_proves(
         runs, capsys, verifier):
     """What cannot be refused: snapshots of policies that really had the curve's

@@ -358,9 +358,8 @@ def test_a_point_between_the_snapshots_is_unchecked_and_no_number_on_the_board_r
         runs, tmp_path, capsys, verifier):
     """The bound of what --verify proves of a curve: the points it keeps no policy for
     (here the untrained evaluation at 0 env steps; at the full budget every point but
-    the 4 snapshots and the final) are not re-evaluated, so a forged one passes; but no
-    number the board shows is read from them (an MTRL row's final success, a transfer
-    row's costs, whose n is the point where the target stopped: its final policy)."""
+    the 4 snapshots and the final) are not re-evaluated, so a forged one passes; but an
+    MTRL row's numbers are not read from them (SUBMITTING.md: fixed-Phi's n is)."""
     honest = tmp_path / "honest"
     shutil.copytree(runs.parent, honest)
     assert submit_to(honest / "runs", "--verify", verifier=verifier) == 0

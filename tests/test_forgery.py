@@ -415,3 +415,53 @@ def test_a_record_of_the_schema_before_snapshots_is_refused_and_marked(runs, cap
     assert (f"refused {results / 'seed-0.json'}: evidence: a record of schema 2 keeps no "
             "snapshot policies" in err)
     assert not (results / "verified.json").exists()
+
+
+# -- fixed-Phi: its n is read from the curve ------------------------------------------------
+def test_the_points_a_stage_keeps_add_n_where_it_trains_past_the_threshold():
+    """cards.protocols.kept_points: the schedule's snapshots, and n where the stage
+    trains on past it (fixed-Phi's targets); not where n is the end (a finetune target
+    stops there: its final policy) nor in a stage that keeps no snapshots (smoke)."""
+    from taco_bench.cards.protocols import kept_points
+
+    schedule = [160, 320, 480, 640]
+    assert kept_points(800, 160, 800) == schedule  # MTRL: no threshold
+    assert kept_points(800, 160, 800, reached=80) == [80, *schedule]  # fixed-Phi
+    assert kept_points(800, 160, 800, reached=320) == schedule  # a snapshot already
+    assert kept_points(800, 160, 240, reached=240) == [160]  # finetune: stopped at n
+    assert kept_points(200, 200, 200, reached=0) == []  # a smoke stage keeps none
+
+
+def test_a_stage_that_trains_past_its_threshold_keeps_its_policy_at_n(tmp_path):
+    """The loop keeps the policy of the evaluation that first reached the threshold, in
+    a stage that trains on past it (its n is read from the curve there, and --verify
+    re-evaluates every kept point as it does the snapshots): Meta-World's scripted reach
+    policy as a method reaches 0.9 at its first evaluation, 0 env steps."""
+    from taco_bench.cards.plan import bench_plan
+    from taco_bench.cards.protocols import Stage
+    from taco_bench.envs.registration import single_task_id
+    from taco_bench.experts import expert_policy
+    from taco_bench.loop.drive import train_stage
+    from taco_bench.loop.stage_loop import StageRun
+    from taco_bench.methods.random_agent import RandomMethod
+    from taco_bench.methods.registry import get_method
+    from taco_bench.runner.agents import build_agent, task_spec
+
+    class ReachExpert(RandomMethod):
+        def act(self, obs, task_ids, deterministic):
+            acts = expert_policy(("reach",))(obs.numpy(), task_ids.numpy())
+            return torch.as_tensor(acts, dtype=torch.float32)
+
+    stage = Stage(total_env_steps=300, num_envs=1, episode_length=100,
+                  exploration_env_steps=0, eval_interval=60, eval_episodes_per_task=1,
+                  checkpoint_interval=300)
+    card = get_method("random").card()
+    plan = bench_plan(stage, card, 0, single_task_id("reach"), ("reach",), threshold=0.9)
+    random_agent = build_agent(card, task_spec(("reach",)), torch.device("cpu"), 0)
+    agent = ReachExpert(random_agent.config, random_agent.spec, torch.device("cpu"), 0)
+    outcome = train_stage(StageRun(plan=plan, agent=agent, run_dir=tmp_path / "run",
+                                   device=torch.device("cpu"), vector_mode="sync",
+                                   header={"test": "kept at n"}))
+    assert outcome.reached_at == 0 and outcome.env_steps == 300  # trained on past n
+    kept = sorted(int(p.stem) for p in (tmp_path / "run" / "snapshots").iterdir())
+    assert kept == [0, *plan.snapshot_steps] == [0, 60, 120, 180, 240]

@@ -48,6 +48,20 @@ def snapshot_steps(total_env_steps: int, eval_interval: int, end: int) -> list[i
     return sorted(step for step in points if 0 < step < end)
 
 
+def kept_points(total_env_steps: int, eval_interval: int, end: int,
+                reached: int | None = None) -> list[int]:
+    """The evaluation points whose policies a stage keeps besides its final one: its
+    :func:`snapshot_steps`, and ``reached``, the first evaluation at or above the
+    success threshold, where the stage trained on past it (fixed-Phi's targets: their n,
+    and the costs from it, are read from that point; a finetune target stops there, so
+    it is its end, the final policy). Only in a stage that keeps snapshots at all (a full
+    budget's: a smoke stage keeps none)."""
+    points = snapshot_steps(total_env_steps, eval_interval, end)
+    if points and reached is not None and 0 <= reached < end and reached not in points:
+        points = sorted([*points, reached])
+    return points
+
+
 @dataclass(frozen=True, kw_only=True)
 class Stage:
     """One training stage: an MTRL run, or the training on one transfer target."""

@@ -278,17 +278,23 @@ class StageLoop:
                   "returns": dict(zip(result.tasks, result.returns.mean(axis=1).tolist()))}
         self.evals.append(record)
         self.log.write("eval", wall_time=self.wall_time(), **record)
-        if env_steps in self.snapshot_at:
+        threshold = self.run.success_threshold
+        first_reach = (threshold is not None and self.reached_at is None
+                       and reaches(result.mean_success, threshold))
+        if first_reach:
+            self.reached_at = env_steps
+        # the schedule's snapshots, and the point n a target reached the threshold at
+        # where it trains on past it (cards.protocols.kept_points: --verify checks n there)
+        kept = env_steps in self.snapshot_at or (
+            first_reach and self.snapshot_at and not self.run.stop_when_reached
+            and env_steps < self.stage.total_env_steps)
+        if kept:
             save_checkpoint(snapshot_file(self.run.run_dir, env_steps),
                             {"policy": self.agent.policy_state(), "eval": record})
         if result.mean_success >= self.best["mean_success"]:  # ties: the later, more trained
             self.best = {"mean_success": result.mean_success, "env_steps": env_steps}
             save_checkpoint(self.run.run_dir / BEST, {"agent": self.agent.state_dict(),
                                                       "eval": record})
-        threshold = self.run.success_threshold
-        if threshold is not None and self.reached_at is None and reaches(result.mean_success,
-                                                                         threshold):
-            self.reached_at = env_steps
         self.progress.update_success(result.mean_success)
         return result
 

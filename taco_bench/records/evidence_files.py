@@ -15,7 +15,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from taco_bench.cards.protocols import snapshot_steps
+from taco_bench.cards.protocols import kept_points
 from taco_bench.records.types import STAGE_FILES, Curve, RecordLike, as_record
 from taco_bench.store.reading import CHECKPOINT_LIMIT, sha256_limited
 from taco_bench.store.run_files import (
@@ -33,12 +33,13 @@ def stage_curves(record: RecordLike) -> dict[str, Curve]:
 
 
 def record_snapshot_steps(record: RecordLike) -> dict[str, list[int]]:
-    """Each stage's snapshot points, from the record's stage and where its curve ends."""
+    """Each stage's snapshot points, from the record's stage, where its curve ends and
+    where it reached its threshold (cards.protocols.kept_points)."""
     record = as_record(record)
     stage = record.stage
-    return {name: snapshot_steps(stage["total_env_steps"], stage["eval_interval"],
-                                 curve[-1]["env_steps"])
-            for name, curve in record.stage_curves().items()}
+    return {name: kept_points(stage["total_env_steps"], stage["eval_interval"],
+                              result.curve[-1]["env_steps"], result.reached_at)
+            for name, result in record.stages().items()}
 
 
 def submission_files(record: RecordLike, run_dir: Path) -> dict[str, Path]:

@@ -86,6 +86,7 @@ class StageResult:
     name: str  # its key in the evidence and its policy's file name: 'final' or the task
     label: str  # what a figure adds to the protocol's name for it: '' or the target's task
     curve: Curve
+    reached_at: int | None = None  # a target's n: its first evaluation >= the threshold
 
     @property
     def final_success(self) -> Mapping[str, float]:
@@ -169,7 +170,7 @@ class TargetResult:
         return self.data.get("scratch")
 
     def stage(self) -> StageResult:
-        return StageResult(self.task, self.task, self.curve)
+        return StageResult(self.task, self.task, self.curve, self.n)
 
 
 # -- the record types -----------------------------------------------------------------------

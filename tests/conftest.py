@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 # JAX (the JAX plugin's tests) on one thread, in this process and every one it starts: the
@@ -145,9 +146,33 @@ def tiny_full_runs(cards: Path, out: Path, method: str) -> Path:
     return out
 
 
+def built_once(tmp_path_factory, name: str, build: Callable[[Path], object]) -> Path:
+    """``name``'s folder, filled by ``build(folder)`` once for the whole test session:
+    under pytest-xdist the first worker to ask builds it and the others wait for it and
+    share it (where each built its own, the two workers trained the same tiny runs
+    twice). Read-only to the tests: one that changes it copies it first."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        folder = tmp_path_factory.mktemp(name)
+        build(folder)
+        return folder
+    import fcntl
+
+    shared = tmp_path_factory.getbasetemp().parent  # the session's, above each worker's
+    folder, done = shared / name, shared / f"{name}.done"
+    with open(shared / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            build(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
 def tiny_mtsac_runs(tiny_cards, tmp_path_factory) -> Path:
-    return tiny_full_runs(tiny_cards, tmp_path_factory.mktemp("tiny-mtsac"), "mtsac")
+    return built_once(tmp_path_factory, "tiny-mtsac",
+                      lambda out: tiny_full_runs(tiny_cards, out, "mtsac"))
 
 
 @pytest.fixture(scope="session")
@@ -159,19 +184,19 @@ def tiny_results(tiny_cards, tiny_mtsac_runs, tmp_path_factory) -> Path:
     from taco_bench.records.locked_versions import locked_versions
     from taco_bench.submit import main as submit_main
 
-    random_runs = tiny_full_runs(tiny_cards, tmp_path_factory.mktemp("tiny-random"), "random")
-    folder = tmp_path_factory.mktemp("tiny-board")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("TACO_BENCH_CARDS", str(tiny_cards))
-        for runs in (tiny_mtsac_runs, random_runs):
-            assert submit_main([str(runs), "--results", str(folder / "results"),
-                                "--policies", str(folder / "policies")]) == 0
-    locked = {name: min(versions) for name, versions in locked_versions().items()}
-    for path in (folder / "results").glob("*/*/seed-*.json"):
-        record = json.loads(path.read_text())
-        record["versions"].update(locked)
-        path.write_text(json.dumps(record, indent=2) + "\n")
-    return folder / "results"
+    def build(folder: Path) -> None:
+        random_runs = tiny_full_runs(tiny_cards, folder / "random-runs", "random")
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setenv("TACO_BENCH_CARDS", str(tiny_cards))
+            for runs in (tiny_mtsac_runs, random_runs):
+                assert submit_main([str(runs), "--results", str(folder / "results"),
+                                    "--policies", str(folder / "policies")]) == 0
+        locked = {name: min(versions) for name, versions in locked_versions().items()}
+        for path in (folder / "results").glob("*/*/seed-*.json"):
+            record = json.loads(path.read_text())
+            record["versions"].update(locked)
+            path.write_text(json.dumps(record, indent=2) + "\n")
+    return built_once(tmp_path_factory, "tiny-board", build) / "results"
 
 
 @pytest.fixture
@@ -204,13 +229,13 @@ def tiny_record(verify_cards, tmp_path_factory) -> Path:
     """The --out of a real full-budget mtsac record on those cards, with its policies."""
     from taco_bench.evaluate import main as evaluate_main
 
-    runs = tmp_path_factory.mktemp("tiny-record")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("TACO_BENCH_CARDS", str(verify_cards))
-        assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget", "full",
-                              "--seeds", "0", "--vector-mode", "sync", "--out",
-                              str(runs)]) == 0
-    return runs
+    def build(runs: Path) -> None:
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setenv("TACO_BENCH_CARDS", str(verify_cards))
+            assert evaluate_main(["--method", "mtsac", "--protocol", "mtrl", "--budget",
+                                  "full", "--seeds", "0", "--vector-mode", "sync", "--out",
+                                  str(runs)]) == 0
+    return built_once(tmp_path_factory, "tiny-record", build)
 
 
 @pytest.fixture

@@ -151,6 +151,26 @@ def test_two_submits_at_once_serialise_and_the_second_sees_the_first(card_root, 
     assert landed == made  # the first's record, not silently replaced
 
 
+@pytest.mark.slow
+def test_two_evaluates_of_one_run_at_one_instant_leave_one_whole_record(tmp_path):
+    """The battery's "two evaluates at one instant": one smoke pair started twice at once
+    on one --out (random: seconds). The stage's lock makes them take turns: both exit 0
+    and the folder holds one whole record and no temporary file."""
+    out = tmp_path / "runs"
+    command = [sys.executable, "-m", "taco_bench.evaluate", "--method", "random",
+               "--protocol", "mtrl", "--budget", "smoke", "--seeds", "0", "--vector-mode",
+               "sync", "--out", str(out)]
+    runs = [subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True) for _ in range(2)]
+    done = [(run.wait(timeout=300), run.stdout.read(), run.stderr.read()) for run in runs]
+    assert [status for status, _, _ in done] == [0, 0], done
+    folder = run_dir(out, "random")
+    record = json.loads((folder / "result.json").read_text())
+    assert record["method"]["name"] == "random" and record["curve"]
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "metrics.jsonl", "policy.pt", "result.json", "run.json"]  # no temporary file
+
+
 # -- Ray: a cluster of the sweep's own -------------------------------------------------------
 @pytest.mark.slow
 def test_a_ray_sweep_without_address_starts_its_own_cluster(tmp_path):

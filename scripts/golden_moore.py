@@ -15,7 +15,7 @@ parameter (per-tensor sum, L2 norm and fixed slices, in our layout) and the
 temperatures, and the law of MOORE's own initialisation. ``tests/test_golden_moore.py``
 replays it with our update. MOORE's code never enters this repository: it runs from
 the checkout given, in its own virtual environment, in a child process that imports
-nothing of ours.
+nothing of ours but ``scripts/golden_common.py`` (the standard library alone).
 
 Fetch MOORE at the pinned commit and make its environment, outside the repository
 (MOORE's moore_metaworld.yml pins Python 3.8, torch 2.0.1, numpy 1.24.4 and
@@ -61,14 +61,16 @@ How MOORE is driven (nothing of its code or of mushroom-rl's is changed):
 
 from __future__ import annotations
 
-import argparse
 import json
 import shlex
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
+
+HERE = str(Path(__file__).resolve().parent)
+if HERE not in sys.path:  # imported by its path (a test): golden_common stands beside it
+    sys.path.append(HERE)
+import golden_common as common  # noqa: E402
 
 MOORE_REPOSITORY = "AhmedMagdyHendawy/MOORE"
 MOORE_COMMIT = "a7550c5bbda7c8be760270db655fb16a8f95f39d"
@@ -78,7 +80,6 @@ METHOD = "moore"
 WEIGHT_SEED, BATCH_SEED, NOISE_SEED = 0, 1, 2
 UPDATES = 10
 RECORDED = (1, 10)  # the updates after which every parameter is summarised
-REPO = Path(__file__).resolve().parents[1]
 REGENERATE = ("python scripts/golden_moore.py --moore /work/scratch/moore "
               "--python /work/scratch/moore-venv/bin/python --out tests/data/golden")
 COMPONENTS = ("actor", "critic.0", "critic.1", "target.0", "target.1")
@@ -212,38 +213,18 @@ def fixture(agent: Any, digests: dict[str, str], result: dict[str, Any]) -> dict
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--moore", type=Path, required=True,
-                        help=f"a checkout of {MOORE_REPOSITORY} at {MOORE_COMMIT[:8]}")
-    parser.add_argument("--python", default=sys.executable,
-                        help=f"the Python of MOORE's environment (torch, {MUSHROOM})")
-    parser.add_argument("--out", type=Path, default=REPO / "tests" / "data" / "golden")
-    parser.add_argument("--side", choices=("ours", "moore"), default="ours",
-                        help=argparse.SUPPRESS)  # the child runs --side moore
-    parser.add_argument("--inputs", type=Path, help=argparse.SUPPRESS)
-    parser.add_argument("--result", type=Path, help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
+    parser = common.parser(__doc__, "--moore", MOORE_REPOSITORY, MOORE_COMMIT,
+                           f"the Python of MOORE's environment (torch, {MUSHROOM})")
+    args = common.parse(parser, "moore", argv)
     if args.side == "moore":
         run_moore(args.moore, args.inputs, args.result)
         return 0
-    import torch
-
-    head = subprocess.run(["git", "-C", str(args.moore), "rev-parse", "HEAD"],
-                          capture_output=True, text=True)
-    if head.returncode == 0 and head.stdout.strip() != MOORE_COMMIT:
-        raise SystemExit(f"{args.moore} is at {head.stdout.strip()}, not {MOORE_COMMIT}")
-    args.out.mkdir(parents=True, exist_ok=True)
+    common.check_pinned(args.moore, MOORE_COMMIT)
     agent, inputs, digests = build_inputs()
-    with tempfile.TemporaryDirectory() as tmp:
-        inputs_path, result_path = Path(tmp) / "inputs.pt", Path(tmp) / "result.pt"
-        torch.save(inputs, inputs_path)
-        subprocess.run([args.python, __file__, "--side", "moore", "--moore", str(args.moore),
-                        "--inputs", str(inputs_path), "--result", str(result_path)],
-                       check=True)
-        result = torch.load(result_path)
-    out = args.out / f"{METHOD}.json"
-    out.write_text(json.dumps(fixture(agent, digests, result), indent=1) + "\n")
-    print(f"{out}: {len(result['updates'])} updates")
+    result = common.run_child(args.python, __file__, "moore", ["--moore", str(args.moore)],
+                              inputs)
+    common.write_fixture(args.out, METHOD, fixture(agent, digests, result),
+                         f"{len(result['updates'])} updates")
     return 0
 
 
@@ -395,7 +376,7 @@ def run_moore(moore: Path, inputs_path: Path, result_path: Path) -> None:
     for part, optimizer in (("actor", agent._optimizer), ("alpha", agent._alpha_optim),
                             ("critic.0", critic_optimizers[0]),
                             ("critic.1", critic_optimizers[1])):
-        optimizer.step = recording_step(optimizer, part, norms)
+        optimizer.step = common.recording_step(optimizer, part, norms)
     losses: dict[str, float] = {}
     own_loss, own_update_alpha = agent._loss, agent._update_alpha
 
@@ -432,21 +413,6 @@ def run_moore(moore: Path, inputs_path: Path, result_path: Path) -> None:
     config["network_classes"] = [args.actor_network, args.critic_network]
     torch.save({"updates": updates, "states": states, "init": init,
                 "agent_config": json.loads(json.dumps(config, default=str))}, result_path)
-
-
-def recording_step(optimizer: Any, part: str, norms: dict[str, float]) -> Any:
-    """The optimiser's step, first noting the global norm of the gradients it steps on."""
-    import torch
-
-    original = optimizer.step
-
-    def step(*args: Any, **kwargs: Any) -> Any:
-        grads = [p.grad.double() for group in optimizer.param_groups for p in group["params"]
-                 if p.grad is not None]
-        norms[part] = torch.sqrt(sum(g.pow(2).sum() for g in grads)).item() if grads else 0.0
-        return original(*args, **kwargs)
-
-    return step
 
 
 if __name__ == "__main__":

@@ -11,7 +11,8 @@ alpha) and each network's gradient norm as its optimiser stepped on it, and afte
 updates 1 and 10 every parameter (per-tensor sum, L2 norm and fixed slices, in our
 layout) and the temperatures. ``tests/test_golden_updates.py`` replays it with our update.
 mtrl's code never enters this repository: it runs from the checkout given, in its own
-virtual environment, in a child process that imports nothing of ours.
+virtual environment, in a child process that imports nothing of ours but
+``scripts/golden_common.py`` (the standard library alone).
 
 Fetch mtrl at the pinned commit and make its environment, outside the repository::
 
@@ -87,13 +88,16 @@ How mtrl is driven (the shims below are all the script adds; ``SHIMS`` holds the
 
 from __future__ import annotations
 
-import argparse
 import json
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
+
+HERE = str(Path(__file__).resolve().parent)
+if HERE not in sys.path:  # imported by its path (a test): golden_common stands beside it
+    sys.path.append(HERE)
+import golden_common as common  # noqa: E402
 
 MTRL_REPOSITORY = "facebookresearch/mtrl"
 MTRL_COMMIT = "e282c3f5a205970b4ad7d1c1ebae7aa9b4d56218"
@@ -101,7 +105,6 @@ WEIGHT_SEED, BATCH_SEED, NOISE_SEED, ORDER_SEED = 0, 1, 2, 3
 UPDATES = 10
 RECORDED = (1, 10)  # the updates after which every parameter is summarised
 METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad", "anil", "film")
-REPO = Path(__file__).resolve().parents[1]
 REGENERATE = ("python scripts/golden_mtrl.py --mtrl /work/scratch/mtrl "
               "--mtrl-python /work/scratch/mtrl-venv/bin/python --out tests/data/golden")
 
@@ -372,61 +375,35 @@ def fixture(method: str, spec: Any, names: dict[str, tuple[str, str]],
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--mtrl", type=Path, required=True,
-                        help=f"a checkout of {MTRL_REPOSITORY} at {MTRL_COMMIT[:8]}")
-    parser.add_argument("--mtrl-python", default=sys.executable,
-                        help="the Python of mtrl's environment (torch, hydra-core 1.0.5)")
-    parser.add_argument("--out", type=Path, default=REPO / "tests" / "data" / "golden")
+    parser = common.parser(__doc__, "--mtrl", MTRL_REPOSITORY, MTRL_COMMIT,
+                           "the Python of mtrl's environment (torch, hydra-core 1.0.5)",
+                           python="--mtrl-python")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    parser.add_argument("--side", choices=("ours", "mtrl"), default="ours",
-                        help=argparse.SUPPRESS)  # the child runs --side mtrl
-    parser.add_argument("--inputs", type=Path, help=argparse.SUPPRESS)
-    parser.add_argument("--result", type=Path, help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
+    args = common.parse(parser, "mtrl", argv)
     if args.side == "mtrl":
         run_mtrl(args.mtrl, args.inputs, args.result)
         return 0
-    import torch
-
-    head = subprocess.run(["git", "-C", str(args.mtrl), "rev-parse", "HEAD"],
-                          capture_output=True, text=True)
-    if head.returncode == 0 and head.stdout.strip() != MTRL_COMMIT:
-        raise SystemExit(f"{args.mtrl} is at {head.stdout.strip()}, not {MTRL_COMMIT}")
-    args.out.mkdir(parents=True, exist_ok=True)
+    common.check_pinned(args.mtrl, MTRL_COMMIT)
     for method in args.methods:
         agent, names, inputs, digests = build_inputs(method)
         runs = {}
         for float64 in (False, True) if method in FLOAT64_METHODS else (False,):
-            with tempfile.TemporaryDirectory() as tmp:
-                inputs_path, result_path = Path(tmp) / "inputs.pt", Path(tmp) / "result.pt"
-                torch.save({**inputs, "float64": float64}, inputs_path)
-                subprocess.run([args.mtrl_python, __file__, "--side", "mtrl", "--mtrl",
-                                str(args.mtrl), "--inputs", str(inputs_path), "--result",
-                                str(result_path)], check=True)
-                runs[float64] = torch.load(result_path)
+            runs[float64] = common.run_child(args.mtrl_python, __file__, "mtrl",
+                                             ["--mtrl", str(args.mtrl)],
+                                             {**inputs, "float64": float64})
         result = runs[max(runs)]  # the float64 run where there is one
         if True in runs:
             if runs[True]["orders"] != runs[False]["orders"]:
                 raise SystemExit(f"{method}: the two runs drew other projection orders")
             result["float32"] = {"updates": runs[False]["updates"],
                                  "states": runs[False]["states"]}
-        out = args.out / f"mtrl-{method}.json"
-        text = json.dumps(fixture(method, agent.spec, names, digests, result), indent=1)
-        out.write_text(text + "\n")
-        print(f"{out}: {len(result['updates'])} updates")
+        common.write_fixture(args.out, f"mtrl-{method}",
+                             fixture(method, agent.spec, names, digests, result),
+                             f"{len(result['updates'])} updates")
     return 0
 
 
 # -- mtrl's side: their Agent, their update ------------------------------------------------
-def install_shims(folder: Path) -> None:
-    for name, text in SHIMS.items():
-        path = folder / name
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text)
-    sys.path.insert(0, str(folder))
-
-
 def import_hydra() -> Any:
     import dataclasses
 
@@ -585,7 +562,7 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
     inputs = torch.load(inputs_path)
     shape = inputs["shape"]
     with tempfile.TemporaryDirectory() as shims:
-        install_shims(Path(shims))
+        common.install_shims(Path(shims), SHIMS)
         sys.path.insert(0, str(mtrl))
         hydra = import_hydra()
         one_layer_heads()
@@ -657,7 +634,7 @@ def run_mtrl(mtrl: Path, inputs_path: Path, result_path: Path) -> None:
                                 ("alpha", agent.log_alpha_optimizer),
                                 *((("task_encoder", agent.task_encoder_optimizer),)
                                   if care else ())):
-            optimizer.step = recording_step(optimizer, part, norms)
+            optimizer.step = common.recording_step(optimizer, part, norms)
 
         draws = iter(inputs["noise"])
 
@@ -721,21 +698,6 @@ def float64_task_losses() -> None:
         return total / env_metadata.env_index_count.to(loss.dtype).unsqueeze(1)
 
     grad_manipulation.Agent._convert_loss_into_task_loss = task_loss
-
-
-def recording_step(optimizer: Any, part: str, norms: dict[str, float]) -> Any:
-    """The optimiser's step, first noting the global norm of the gradients it steps on."""
-    import torch
-
-    original = optimizer.step
-
-    def step(*args, **kwargs):
-        grads = [p.grad.double() for group in optimizer.param_groups for p in group["params"]
-                 if p.grad is not None]
-        norms[part] = torch.sqrt(sum(g.pow(2).sum() for g in grads)).item() if grads else 0.0
-        return original(*args, **kwargs)
-
-    return step
 
 
 if __name__ == "__main__":

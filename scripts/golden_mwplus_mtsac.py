@@ -14,8 +14,9 @@ each optimiser's gradient norm, after updates 1 and 10 every parameter (per-tens
 L2 norm and fixed slices, in our layout) and the temperatures.
 ``tests/test_golden_mwplus.py`` replays it with our update. Meta-World+'s code never
 enters this repository: it runs from the checkout given, in its own virtual
-environment, in a child process that imports nothing of ours (the inputs and results
-cross as .npz files).
+environment, in a child process that imports nothing of ours but
+``scripts/golden_common.py`` (the standard library alone; the inputs and results cross
+as .npz files).
 
 This is the reference for our mtsac's one-hot network: mtrl's documented MT-SAC gives
 its actor no task id (39 -> 400 x 3 -> 8), where ours follows Meta-World's one-hot MT-SAC,
@@ -115,14 +116,16 @@ tensor at once; through ten updates of the actor that grows to 3.3e-5 of a bias'
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
+
+HERE = str(Path(__file__).resolve().parent)
+if HERE not in sys.path:  # imported by its path (a test): golden_common stands beside it
+    sys.path.append(HERE)
+import golden_common as common  # noqa: E402
 
 REPOSITORY = "rainx0r/metaworld-algorithms"
 COMMIT = "30c9991f5e1e6e119d3f98266add3828390a038e"
@@ -130,7 +133,6 @@ METHOD = "mtsac"
 WEIGHT_SEED, BATCH_SEED, NOISE_SEED = 0, 1, 2
 UPDATES = 10
 RECORDED = (1, 10)  # the updates after which every parameter is summarised
-REPO = Path(__file__).resolve().parents[1]
 REGENERATE = ("python scripts/golden_mwplus_mtsac.py --mwalgos /work/scratch/mwalgos "
               "--python /work/scratch/mwalgos-venv/bin/python --out tests/data/golden")
 # Our card's fields set to the values Meta-World+'s code hard-codes (see the docstring).
@@ -330,45 +332,36 @@ def fixture(agent: Any, names: dict[str, tuple[str, str, int | None]],
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--mwalgos", type=Path, required=True,
-                        help=f"a checkout of {REPOSITORY} at {COMMIT[:8]}")
-    parser.add_argument("--python", default=sys.executable,
-                        help="the Python of its environment (jax, flax, optax, distrax)")
-    parser.add_argument("--out", type=Path, default=REPO / "tests" / "data" / "golden")
-    parser.add_argument("--side", choices=("ours", "mwplus"), default="ours",
-                        help=argparse.SUPPRESS)  # the child runs --side mwplus
-    parser.add_argument("--inputs", type=Path, help=argparse.SUPPRESS)
-    parser.add_argument("--result", type=Path, help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
+    parser = common.parser(__doc__, "--mwalgos", REPOSITORY, COMMIT,
+                           "the Python of its environment (jax, flax, optax, distrax)")
+    args = common.parse(parser, "mwplus", argv)
     if args.side == "mwplus":
         run_mwplus(args.mwalgos, args.inputs, args.result)
         return 0
     import numpy as np
 
-    head = subprocess.run(["git", "-C", str(args.mwalgos), "rev-parse", "HEAD"],
-                          capture_output=True, text=True)
-    if head.returncode == 0 and head.stdout.strip() != COMMIT:
-        raise SystemExit(f"{args.mwalgos} is at {head.stdout.strip()}, not {COMMIT}")
+    common.check_pinned(args.mwalgos, COMMIT)
     agent, names, inputs, digests = build_inputs()
     results = {}
     for exact in (True, False):  # the reference, then their update as it is
         settings = {**inputs["settings"], "exact_bias_correction": exact}
-        with tempfile.TemporaryDirectory() as tmp:
-            inputs_path, result_path = Path(tmp) / "inputs.npz", Path(tmp) / "result.npz"
-            np.savez(inputs_path, settings=json.dumps(settings), **inputs["arrays"])
-            subprocess.run([args.python, __file__, "--side", "mwplus", "--mwalgos",
-                            str(args.mwalgos), "--inputs", str(inputs_path), "--result",
-                            str(result_path)], check=True,
-                           env={**os.environ, "JAX_PLATFORMS": "cpu"})
-            with np.load(result_path) as loaded:
-                arrays = {key: loaded[key] for key in loaded.files}
+        arrays = common.run_child(
+            args.python, __file__, "mwplus", ["--mwalgos", str(args.mwalgos)],
+            {"settings": json.dumps(settings), **inputs["arrays"]},
+            save=lambda named, path: np.savez(path, **named), load=read_npz, suffix=".npz",
+            env={**os.environ, "JAX_PLATFORMS": "cpu"})
         results[exact] = {"meta": json.loads(str(arrays.pop("meta"))), "arrays": arrays}
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"mwplus-{METHOD}.json"
-    out.write_text(json.dumps(fixture(agent, names, digests, results), indent=1) + "\n")
-    print(f"{out}: {len(results[True]['meta']['logs'])} updates, twice")
+    common.write_fixture(args.out, f"mwplus-{METHOD}", fixture(agent, names, digests, results),
+                         f"{len(results[True]['meta']['logs'])} updates, twice")
     return 0
+
+
+def read_npz(path: Path) -> dict[str, Any]:
+    """Every array of an .npz file (the inputs and results cross as these)."""
+    import numpy as np
+
+    with np.load(path) as loaded:
+        return {key: loaded[key] for key in loaded.files}
 
 
 # -- Meta-World+'s side: their MTSAC, their update -----------------------------------------
@@ -397,8 +390,7 @@ def run_mwplus(mwalgos: Path, inputs_path: Path, result_path: Path) -> None:
     from metaworld_algorithms.rl.algorithms import MTSAC, MTSACConfig
     from metaworld_algorithms.types import ReplayBufferSamples
 
-    with np.load(inputs_path) as loaded:
-        inputs = {key: loaded[key] for key in loaded.files}
+    inputs = read_npz(inputs_path)
     s = json.loads(str(inputs.pop("settings")))
     if s["exact_bias_correction"]:  # the reference run: BIAS_CORRECTION_SHIM
         import math

@@ -35,7 +35,8 @@ counts in the denominator. (ALF's own buffer would not give these counts: it dra
 so under the PaCo code P could only act through which task each environment resets
 to; the counts here are our replay's.)
 The official code never enters this repository: it runs from the checkouts given, in
-its own virtual environment, in a child process that imports nothing of ours.
+its own virtual environment, in a child process that imports nothing of ours but
+``scripts/golden_common.py`` (the standard library alone).
 
 Fetch the code at the pinned commits and make its environment, outside the repository
 (the GitHub snapshots lack a few .gif files; the code is complete without them)::
@@ -94,12 +95,15 @@ How ALF is driven (``SHIMS`` holds the files the child adds; nothing of ALF is e
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
+
+HERE = str(Path(__file__).resolve().parent)
+if HERE not in sys.path:  # imported by its path (a test): golden_common stands beside it
+    sys.path.append(HERE)
+import golden_common as common  # noqa: E402
 
 PACO_REPOSITORY = "TToTMooN/paco-mtrl"
 PACO_COMMIT = "b63387fb89707f93db01e40fe7c067b366ec2d61"
@@ -301,38 +305,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("tests/data/golden"))
     parser.add_argument("--method", choices=METHODS, action="append",
                         help="the fixtures to write (repeatable; default: all)")
-    parser.add_argument("--side", choices=("ours", "alf"), default="ours",
-                        help=argparse.SUPPRESS)
-    parser.add_argument("--inputs", type=Path, help=argparse.SUPPRESS)
-    parser.add_argument("--result", type=Path, help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
+    args = common.parse(parser, "alf", argv)
     if args.side == "alf":
         run_alf(args.alf, args.paco, args.inputs, args.result)
         return 0
-    import torch
-
-    for path, commit in ((args.paco, PACO_COMMIT), (args.alf, ALF_COMMIT)):
-        head = subprocess.run(["git", "-C", str(path), "rev-parse", "HEAD"],
-                              capture_output=True, text=True)
-        pinned = (path / "PINNED_COMMIT")
-        found = head.stdout.strip() if head.returncode == 0 else (
-            pinned.read_text().strip() if pinned.exists() else commit)
-        if found != commit:
-            raise SystemExit(f"{path} is at {found}, not {commit}")
-    args.out.mkdir(parents=True, exist_ok=True)
+    common.check_pinned(args.paco, PACO_COMMIT)
+    common.check_pinned(args.alf, ALF_COMMIT)
     for method in args.method or METHODS:
         _, inputs, digests = build_inputs(method)
-        with tempfile.TemporaryDirectory() as tmp:
-            inputs_path, result_path = Path(tmp) / "inputs.pt", Path(tmp) / "result.pt"
-            torch.save(inputs, inputs_path)
-            subprocess.run([args.alf_python, __file__, "--side", "alf", "--alf",
-                            str(args.alf), "--paco", str(args.paco), "--inputs",
-                            str(inputs_path), "--result", str(result_path)], check=True)
-            result = torch.load(result_path)
-        out = args.out / f"{method}.json"
-        text = json.dumps(fixture(alf_names(), digests, result, method), indent=1)
-        out.write_text(text + "\n")
-        print(f"{out}: {len(result['updates'])} updates")
+        result = common.run_child(args.alf_python, __file__, "alf",
+                                  ["--alf", str(args.alf), "--paco", str(args.paco)], inputs)
+        common.write_fixture(args.out, method, fixture(alf_names(), digests, result, method),
+                             f"{len(result['updates'])} updates")
     return 0
 
 
@@ -400,9 +384,8 @@ def run_alf(alf_path: Path, paco_path: Path, inputs_path: Path, result_path: Pat
     """In ALF's environment: their algorithm from our weights, their update, its numbers."""
     exec(PRELUDE, {})
     with tempfile.TemporaryDirectory() as shims:
-        for name, text in SHIMS.items():
-            (Path(shims) / name).write_text(text)
-        sys.path[:0] = [shims, str(alf_path), str(paco_path)]
+        common.install_shims(Path(shims), SHIMS)  # first on sys.path, then ALF and PaCo
+        sys.path[1:1] = [str(alf_path), str(paco_path)]
         import torch
         import torch.distributions.normal as normal_module
         from alf.data_structures import StepType, TimeStep
@@ -426,7 +409,7 @@ def run_alf(alf_path: Path, paco_path: Path, inputs_path: Path, result_path: Pat
 
         norms: dict[str, float] = {}
         for part, optimizer in optimizers.items():
-            optimizer.step = recording_step(optimizer, part, norms)
+            optimizer.step = common.recording_step(optimizer, part, norms)
 
         draws = iter(inputs["noise"])
 
@@ -502,21 +485,6 @@ def run_alf(alf_path: Path, paco_path: Path, inputs_path: Path, result_path: Pat
             raise SystemExit("ALF drew fewer noise tensors than the fixture holds")
     torch.save({"updates": updates, "states": states,
                 "target_entropy": float(algorithm._target_entropy)}, result_path)
-
-
-def recording_step(optimizer: Any, part: str, norms: dict[str, float]) -> Any:
-    """The optimiser's step, first noting the global norm of the gradients it steps on."""
-    import torch
-
-    original = optimizer.step
-
-    def step(*args, **kwargs):
-        grads = [p.grad.double() for group in optimizer.param_groups for p in group["params"]
-                 if p.grad is not None]
-        norms[part] = torch.sqrt(sum(g.pow(2).sum() for g in grads)).item() if grads else 0.0
-        return original(*args, **kwargs)
-
-    return step
 
 
 if __name__ == "__main__":

@@ -20,7 +20,8 @@ slices, in our layout) and the temperatures; and, from a fresh draw of the code'
 initialisation (``torch.manual_seed(0)``, as the starter seeds), each tensor's law.
 ``tests/test_golden_soft_module.py`` replays it with our update. The official code never
 enters this repository: it runs from the checkout given, in its own virtual environment,
-in a child process that imports nothing of ours.
+in a child process that imports nothing of ours but ``scripts/golden_common.py`` (the
+standard library alone).
 
 Fetch Soft-Module at the pinned commit and make its environment, outside the
 repository (the code needs only torch and numpy for an update)::
@@ -58,14 +59,17 @@ its three Adams, its Polyak.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
+
+HERE = str(Path(__file__).resolve().parent)
+if HERE not in sys.path:  # imported by its path (a test): golden_common stands beside it
+    sys.path.append(HERE)
+import golden_common as common  # noqa: E402
 
 REPOSITORY = "RchalYang/Soft-Module"
 COMMIT = "e6d7c8ad362a6b950632236322356da742dc838c"
@@ -80,7 +84,6 @@ METHOD = "soft-module"
 WEIGHT_SEED, BATCH_SEED, NOISE_SEED = 0, 3, 4
 UPDATES = 10
 RECORDED = (1, 10)  # the updates after which every parameter is summarised
-REPO = Path(__file__).resolve().parents[1]
 REGENERATE = ("python scripts/golden_soft_module.py --soft-module /work/scratch/soft-module "
               "--python /work/scratch/soft-module-venv/bin/python --out tests/data/golden")
 
@@ -263,50 +266,22 @@ def fixture(names: dict, digests: dict[str, str], result: dict[str, Any]) -> dic
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--soft-module", type=Path, required=True,
-                        help=f"a checkout of {REPOSITORY} at {COMMIT[:8]}")
-    parser.add_argument("--python", default=sys.executable,
-                        help="the Python of Soft-Module's environment (torch, numpy)")
-    parser.add_argument("--out", type=Path, default=REPO / "tests" / "data" / "golden")
-    parser.add_argument("--side", choices=("ours", "official"), default="ours",
-                        help=argparse.SUPPRESS)  # the child runs --side official
-    parser.add_argument("--inputs", type=Path, help=argparse.SUPPRESS)
-    parser.add_argument("--result", type=Path, help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
+    parser = common.parser(__doc__, "--soft-module", REPOSITORY, COMMIT,
+                           "the Python of Soft-Module's environment (torch, numpy)")
+    args = common.parse(parser, "official", argv)
     if args.side == "official":
         run_official(args.soft_module, args.inputs, args.result)
         return 0
-    import torch
-
-    head = subprocess.run(["git", "-C", str(args.soft_module), "rev-parse", "HEAD"],
-                          capture_output=True, text=True)
-    if head.returncode == 0 and head.stdout.strip() != COMMIT:
-        raise SystemExit(f"{args.soft_module} is at {head.stdout.strip()}, not {COMMIT}")
-    args.out.mkdir(parents=True, exist_ok=True)
+    common.check_pinned(args.soft_module, COMMIT)
     _, names, inputs, digests = build_inputs()
-    with tempfile.TemporaryDirectory() as tmp:
-        inputs_path, result_path = Path(tmp) / "inputs.pt", Path(tmp) / "result.pt"
-        torch.save(inputs, inputs_path)
-        subprocess.run([args.python, __file__, "--side", "official", "--soft-module",
-                        str(args.soft_module), "--inputs", str(inputs_path), "--result",
-                        str(result_path)], check=True)
-        result = torch.load(result_path)
-    out = args.out / f"{METHOD}.json"
-    out.write_text(json.dumps(fixture(names, digests, result), indent=1) + "\n")
-    print(f"{out}: {len(result['updates'])} updates")
+    result = common.run_child(args.python, __file__, "official",
+                              ["--soft-module", str(args.soft_module)], inputs)
+    common.write_fixture(args.out, METHOD, fixture(names, digests, result),
+                         f"{len(result['updates'])} updates")
     return 0
 
 
 # -- Soft-Module's side: their networks, their MTSAC, their update -------------------------
-def install_shims(folder: Path) -> None:
-    for name, text in SHIMS.items():
-        path = folder / name
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text)
-    sys.path.insert(0, str(folder))
-
-
 def run_official(root: Path, inputs_path: Path, result_path: Path) -> None:
     """In Soft-Module's environment: its networks from our weights, its update, its
     numbers."""
@@ -317,7 +292,7 @@ def run_official(root: Path, inputs_path: Path, result_path: Path) -> None:
     shape = inputs["shape"]
     params = json.loads((root / CONFIG).read_text())
     with tempfile.TemporaryDirectory() as shims:
-        install_shims(Path(shims))
+        common.install_shims(Path(shims), SHIMS)
         sys.path.insert(0, str(root))
         import gym
         import torchrl.networks as networks
@@ -374,7 +349,7 @@ def run_official(root: Path, inputs_path: Path, result_path: Path) -> None:
         for part, optimizer in (("actor", agent.pf_optimizer), ("critic0", agent.qf1_optimizer),
                                 ("critic1", agent.qf2_optimizer),
                                 ("alpha", agent.alpha_optimizer)):
-            optimizer.step = recording_step(optimizer, part, stepped)
+            optimizer.step = common.recording_step(optimizer, part, stepped)
 
         draws = iter(inputs["noise"])
         drawn = torch.normal
@@ -421,21 +396,6 @@ def run_official(root: Path, inputs_path: Path, result_path: Path) -> None:
                   "torch": str(torch.__version__)}
     torch.save({"updates": updates, "states": states, "init": init,
                 "agent_config": config}, result_path)
-
-
-def recording_step(optimizer: Any, part: str, norms: dict[str, float]) -> Any:
-    """The optimiser's step, first noting the global norm of the gradients it steps on."""
-    import torch
-
-    original = optimizer.step
-
-    def step(*args, **kwargs):
-        grads = [p.grad.double() for group in optimizer.param_groups for p in group["params"]
-                 if p.grad is not None]
-        norms[part] = torch.sqrt(sum(g.pow(2).sum() for g in grads)).item() if grads else 0.0
-        return original(*args, **kwargs)
-
-    return step
 
 
 if __name__ == "__main__":

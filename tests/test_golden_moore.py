@@ -92,15 +92,7 @@ def test_the_initialisation_follows_moores_scheme_in_law():
 
 
 def first_update(fixture: dict, **changes) -> dict:
-    """Our first update from the fixture's inputs, the card changed by ``changes``."""
-    inputs = fixture["inputs"]
-    agent = golden.golden_agent("moore", inputs["weight_seed"], **changes)
-    batch = golden.golden_batch(agent, inputs["batch_seed"])
-    noise = golden.golden_noise(batch, inputs["updates"], inputs["noise_seed"])
-    with golden.fed_noise(agent, noise[:1]):
-        stats = agent.update(batch)
-    return {"losses": {k: stats[k].item() for k in ("critic", "actor", "alpha")},
-            "grad_norms": golden.network_grad_norms(agent)}
+    return shared.first_update("moore", fixture, **changes)
 
 
 @pytest.mark.parametrize(("changes", "kind", "key", "measured"), [

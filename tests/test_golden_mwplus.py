@@ -54,8 +54,6 @@ from pathlib import Path
 import pytest
 import test_golden_updates as shared
 
-from taco_bench.runner import golden
-
 FIXTURE = Path(__file__).parent / "data" / "golden" / "mwplus-mtsac.json"
 METHOD = "mtsac"
 # our card's fields set to what Meta-World+'s code hard-codes (rl/networks.py:60-63 the
@@ -158,16 +156,7 @@ def test_parameters_and_temperatures_match_meta_world_plus(replayed, step):
 
 
 def first_update(fixture: dict, **changes) -> dict:
-    """Our first update from the fixture's inputs, OUR_CHANGES then ``changes`` applied to
-    the card."""
-    inputs = fixture["inputs"]
-    agent = golden.golden_agent(METHOD, inputs["weight_seed"], **{**OUR_CHANGES, **changes})
-    batch = golden.golden_batch(agent, inputs["batch_seed"])
-    noise = golden.golden_noise(batch, inputs["updates"], inputs["noise_seed"])
-    with golden.fed_noise(agent, noise[:1]):
-        stats = agent.update(batch)
-    return {"losses": {k: stats[k].item() for k in ("critic", "actor", "alpha")},
-            "grad_norms": golden.network_grad_norms(agent)}
+    return shared.first_update(METHOD, fixture, **{**OUR_CHANGES, **changes})
 
 
 @pytest.mark.parametrize(("changes", "kind", "key", "measured"), [

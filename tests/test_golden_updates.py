@@ -158,6 +158,20 @@ def float32_floor(fixture: dict, update: int) -> float:
                for key, value in ref[kind].items())
 
 
+def first_update(method: str, fixture: dict, **changes) -> dict:
+    """Our first update from the fixture's inputs, the card changed by ``changes``: its
+    losses and each network's gradient norm (what a fixture's first update is compared
+    on, where a test shows the fixture tells the card's choices apart)."""
+    inputs = fixture["inputs"]
+    agent = golden.golden_agent(method, inputs["weight_seed"], **changes)
+    batch = golden.golden_batch(agent, inputs["batch_seed"])
+    noise = golden.golden_noise(batch, inputs["updates"], inputs["noise_seed"])
+    with golden.fed_noise(agent, noise[:1]):
+        stats = agent.update(batch)
+    return {"losses": {k: stats[k].item() for k in ("critic", "actor", "alpha")},
+            "grad_norms": golden.network_grad_norms(agent)}
+
+
 def assert_scalars_match(theirs: list[dict], ours: list[dict], step: int,
                          kinds: tuple[str, ...] = ("losses", "grad_norms"),
                          floor=lambda update: 0.0) -> None:

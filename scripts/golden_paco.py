@@ -13,7 +13,13 @@ the batch 10 times: ``train_step`` over the window's two steps at once, ``calc_l
 ``tests/data/golden/paco.json``: each update's losses as ALF computes them, each
 optimiser's gradient norm, each task's maskout quantity, which tasks exploded (and so
 reset), and after updates 1 and 10 every parameter (sum, L2 norm and fixed slices, in
-our layout) and the temperatures. ``tests/test_golden_paco.py`` replays it with ours.
+our layout) and the temperatures, from two runs of ALF: in float32 as the code runs, and
+in float64 (every module, input and draw; ``float64_run``), the reference the tests hold
+ours to. ``tests/test_golden_paco.py`` replays it with ours. It also writes
+``tests/data/golden/paco_init.json``: PaCo's networks as ALF itself starts them (torch
+seeded with the weight seed, before our weights are loaded), per tensor whether its K
+sets start identical and the first set's moments and percentiles 1..99, which
+``tests/test_alf_init.py`` tests ``init_scheme = "alf"`` against.
 
 TaCo (``tests/data/golden/taco.json``): no official TaCo code is public, and the paper
 has TaCo as PaCo trained under a task distribution P (its Algorithm 1: tasks drawn from
@@ -87,6 +93,9 @@ How ALF is driven (``SHIMS`` holds the files the child adds; nothing of ALF is e
 * the reset's mixing draws: ``torch.rand`` within ``after_update`` returns the
   fixture's ``[T, T]`` uniform draws of the update, the rows of the exploding tasks and
   the columns of the others, the [extreme, normal] matrix paco_mtsac.py:826-828 asks for;
+* in the float64 run, ``torch.zeros`` reads float32 as float64: the PaCo code makes its
+  per-task loss accumulator as ``dtype=torch.float`` (paco_mtsac.py:971-972), which
+  scatter_add_ refuses to fill with float64 losses;
 * the rewards of task 2 (pick-place) scaled by 20 in this batch, so that its loss
   exceeds the 3e3 threshold and the maskout and the w-reset are exercised; the others
   stay in [0, 10].
@@ -255,17 +264,23 @@ def build_inputs(method: str = "paco") -> tuple[Any, dict[str, Any], dict[str, s
     return agent, inputs, digests
 
 
-def fixture(names: dict[str, tuple[str, str]], digests: dict[str, str],
-            result: dict[str, Any], method: str = "paco") -> dict[str, Any]:
+def summarised_states(names: dict[str, tuple[str, str]], result: dict[str, Any]
+                      ) -> dict[str, Any]:
+    """The recorded updates' parameters (our names and layout, summarised) and
+    temperatures."""
     from taco_bench.runner import golden
 
-    after = {}
-    for update, state in result["states"].items():
-        after[str(update)] = {
-            "params": {name: golden.summarise(to_ours(state, theirs, how))
-                       for name, (theirs, how) in sorted(names.items())},
-            "temperatures": state["_log_alpha"].clamp_min(-10.0).exp().tolist(),
-        }
+    return {str(update): {
+        "params": {name: golden.summarise(to_ours(state, theirs, how))
+                   for name, (theirs, how) in sorted(names.items())},
+        "temperatures": state["_log_alpha"].clamp_min(-10.0).exp().tolist(),
+    } for update, state in result["states"].items()}
+
+
+def fixture(names: dict[str, tuple[str, str]], digests: dict[str, str],
+            result: dict[str, Any], result64: dict[str, Any],
+            method: str = "paco") -> dict[str, Any]:
+    from taco_bench.runner import golden
     what = ("the official PaCo code's update (PaCoMTSacAlgorithm on ALF: train_step, "
             "calc_loss, update_with_gradient, after_update) on MT10 shapes, from our "
             "initial weights, batch, noise and reset draws (see scripts/golden_paco.py)")
@@ -293,7 +308,27 @@ def fixture(names: dict[str, tuple[str, str]], digests: dict[str, str],
         "inputs": inputs,
         "target_entropy": result["target_entropy"],
         "updates": result["updates"],
-        "after": after,
+        "after": summarised_states(names, result),
+        # the same update with every module, input and draw in float64: float32's
+        # rounding taken out, the reference our float64 update is held to exactly
+        "float64_run": {"updates": result64["updates"],
+                        "after": summarised_states(names, result64)},
+    }
+
+
+def init_fixture(init: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "what": ("PaCo's networks as the official code starts them (PaCoMTSacAlgorithm on "
+                 "ALF, built as its MT10 config has it, torch seeded with the weight seed): "
+                 "per tensor, in our layout, whether the K sets start identical and the "
+                 "first set's moments and percentiles 1..99 (see scripts/golden_paco.py)"),
+        "repository": PACO_REPOSITORY,
+        "commit": PACO_COMMIT,
+        "alf": {"repository": ALF_REPOSITORY, "branch": ALF_BRANCH, "commit": ALF_COMMIT},
+        "regenerate": f"{REGENERATE} --method paco",
+        "weight_seed": WEIGHT_SEED,
+        "percentiles": list(PERCENTILES),
+        "tensors": init,
     }
 
 
@@ -313,10 +348,17 @@ def main(argv: list[str] | None = None) -> int:
     common.check_pinned(args.alf, ALF_COMMIT)
     for method in args.method or METHODS:
         _, inputs, digests = build_inputs(method)
-        result = common.run_child(args.alf_python, __file__, "alf",
-                                  ["--alf", str(args.alf), "--paco", str(args.paco)], inputs)
-        common.write_fixture(args.out, method, fixture(alf_names(), digests, result, method),
-                             f"{len(result['updates'])} updates")
+        result, result64 = (
+            common.run_child(args.alf_python, __file__, "alf",
+                             ["--alf", str(args.alf), "--paco", str(args.paco)],
+                             {**inputs, "float64": float64})
+            for float64 in (False, True))
+        common.write_fixture(args.out, method,
+                             fixture(alf_names(), digests, result, result64, method),
+                             f"{len(result['updates'])} updates, in float32 and float64")
+        if method == "paco":  # ALF's own draw is the same whatever batch follows
+            common.write_fixture(args.out, "paco_init", init_fixture(result["init"]),
+                                 f"{len(result['init'])} tensors as ALF draws them")
     return 0
 
 
@@ -329,6 +371,7 @@ def build_algorithm(shape: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
     from functools import partial
 
     import alf
+    import torch
     from alf.nest.utils import NestConcat
     from alf.networks import (
         ActorDistributionCompositionalNetwork,
@@ -365,9 +408,11 @@ def build_algorithm(shape: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
                      num_of_param_set=sets, joint_fc_layer_params=hidden)
     optimizers = {"actor": AdamTF(lr=3e-4), "critic": AdamTF(lr=3e-4),
                   "alpha": AdamTF(lr=1e-4), "w": AdamTF(lr=3e-4)}
-    obs_spec = {"observation": alf.TensorSpec((shape["obs"],)),
-                "task_id": alf.TensorSpec((tasks,))}
-    action_spec = alf.BoundedTensorSpec((shape["action"],), minimum=-1.0, maximum=1.0)
+    dtype = torch.get_default_dtype()  # float64 for the reference run
+    obs_spec = {"observation": alf.TensorSpec((shape["obs"],), dtype=dtype),
+                "task_id": alf.TensorSpec((tasks,), dtype=dtype)}
+    action_spec = alf.BoundedTensorSpec((shape["action"],), dtype=dtype, minimum=-1.0,
+                                        maximum=1.0)
     algorithm = PaCoMTSacAlgorithm(
         observation_spec=obs_spec, action_spec=action_spec, actor_network_cls=actor,
         critic_network_cls=critic, task_encoding_network_cls=task_net,
@@ -394,7 +439,16 @@ def run_alf(alf_path: Path, paco_path: Path, inputs_path: Path, result_path: Pat
 
         inputs = torch.load(inputs_path)
         shape, batch = inputs["shape"], inputs["batch"]
+        if inputs["float64"]:  # every module, the batch and the draws in float64
+            torch.set_default_dtype(torch.float64)
+            batch = {key: value.double() if value.is_floating_point() else value
+                     for key, value in batch.items()}
+            torch.zeros = float64_zeros(torch.zeros)
+        torch.manual_seed(WEIGHT_SEED)  # ALF's own initial draw, summarised for paco_init
         algorithm, optimizers = build_algorithm(shape)
+        own = {name: p.detach().clone() for name, p in algorithm.named_parameters()}
+        init = {ours: init_statistics(to_ours(own, theirs, how), sets=".layers." in ours)
+                for ours, (theirs, how) in sorted(alf_names().items())}
         algorithm._env = type("TaskNames", (), {"_task_names": inputs["tasks"]})()
         params = dict(algorithm.named_parameters())
         with torch.no_grad():
@@ -457,7 +511,7 @@ def run_alf(alf_path: Path, paco_path: Path, inputs_path: Path, result_path: Pat
 
             def fed_rand(size_, *args, _mixes=mixes, _rows=extreme, _cols=normal, **kwargs):
                 assert tuple(size_) == (len(_rows), len(_cols)), size_
-                return _mixes[_rows][:, _cols].clone()
+                return _mixes[_rows][:, _cols].to(torch.get_default_dtype())
 
             torch.rand = fed_rand  # the reset's mixing draws (paco_mtsac.py:826-828)
             try:
@@ -481,10 +535,49 @@ def run_alf(alf_path: Path, paco_path: Path, inputs_path: Path, result_path: Pat
             if step in RECORDED:
                 states[step] = {name: p.detach().clone()
                                 for name, p in algorithm.named_parameters()}
+        if any(p.dtype != torch.get_default_dtype() for p in algorithm.parameters()):
+            raise SystemExit("a parameter left the run's dtype")
         if next(draws, None) is not None:
             raise SystemExit("ALF drew fewer noise tensors than the fixture holds")
-    torch.save({"updates": updates, "states": states,
+    torch.save({"updates": updates, "states": states, "init": init,
                 "target_entropy": float(algorithm._target_entropy)}, result_path)
+
+
+def float64_zeros(zeros):
+    """``torch.zeros`` reading float32 as float64, for the float64 run: the PaCo code
+    makes its per-task loss accumulator in float32 by name (``dtype=torch.float``,
+    paco_mtsac.py:971-972), where scatter_add_ then refuses the float64 losses."""
+    import torch
+
+    def made(*args, dtype=None, **kwargs):
+        return zeros(*args, dtype=torch.float64 if dtype is torch.float32 else dtype,
+                     **kwargs)
+    return made
+
+
+PERCENTILES = tuple(range(1, 100))
+
+
+def init_statistics(tensor, sets: bool) -> dict[str, Any]:
+    """How ALF drew one tensor (our layout), for ``paco_init.json``: whether its K sets
+    (the leading axis of a compositional layer's weight or bias) are copies of the first,
+    and the first set's size, moments, largest magnitude and percentiles 1..99, from
+    which ``tests/test_alf_init.py`` tests our draw for the same distribution."""
+    import torch
+
+    first = tensor[0] if sets else tensor
+    flat = first.detach().double().flatten()
+    levels = torch.tensor([p / 100 for p in PERCENTILES], dtype=torch.float64)
+    return {
+        "shape": list(tensor.shape),
+        "sets_identical": bool((tensor == first).all()) if sets else None,
+        "values": flat.numel(),
+        "all_zero": bool((flat == 0).all()),
+        "mean": flat.mean().item(),
+        "std": flat.std().item() if flat.numel() > 1 else 0.0,
+        "absmax": flat.abs().max().item(),
+        "percentiles": torch.quantile(flat, levels).tolist(),
+    }
 
 
 if __name__ == "__main__":

@@ -8,30 +8,32 @@ docstring: how to fetch ALF and regenerate, and every shim). The batch makes MT1
 task 2 explode (its rewards scaled by 20), so every update masks it out and resets its
 w. Here our update runs from the same inputs, its reset mixes fed from the fixture.
 
-Tolerances and why: after one update, every loss term, each task's maskout quantity,
-every optimiser's gradient norm, every parameter and the temperatures within rtol 1e-5
-(as tests/test_golden_updates.py; measured: at most 2.3e-6, a task's maskout quantity),
-but for ``dqda``, 0.5 ||dQ/da||^2, whose float32 rounding is itself 1e-5 where torch runs
-on one thread (as the CI's two workers do): ours there against ours in float64 misses
-by 9.9e-6, on two threads by 3e-8 (ALF, on two, by 3e-8), so it is held to 1e-4. After
-the second update, everything within rtol 1e-4 (measured: 1.0e-5 on one thread, 7.8e-6
-on two). Which tasks explode and reset: exactly, in each of the ten updates; the
-temperatures after ten within 1e-4 (measured: 3e-7). The CI replays the first two
-updates (and, for each official card value set back, one); the ten are slow tests
-(``-m slow``), as a PaCo update is 2.5 mhsac updates here.
+The fixture holds ALF's update twice, in float32 as the code runs and in float64 (every
+module, input and draw; ``float64_run``), and the float64 run is the reference. Our own
+update in float64 from the same inputs agrees with it exactly, up to float64's rounding:
+every loss term, maskout quantity and gradient norm of all ten updates within 1e-10
+(measured: 5.6e-14), the resets alike, every parameter after the first and the tenth
+within 1e-10 of its norm (measured: 2.5e-12); this runs in CI. Our float32 update, what
+users run, is held to it at float32 tolerances: every loss term, each task's maskout
+quantity, every optimiser's gradient norm, every parameter and the temperatures within
+rtol 1e-5 after one update and 1e-4 after two (measured, on one thread and on two alike:
+3.7e-7 for PaCo, 3.8e-7 for TaCo, the parameters a quarter of their tolerance), and the
+ten as slow tests (``-m slow``: the scalars of every update within 1e-4, measured 9.6e-7
+for PaCo and 4.7e-5 for TaCo; the tenth's temperatures).
 
-The rest of the ten updates is not float32-reproducible, by anyone, and that is
-measured rather than assumed: PaCo's K parameter sets start identical and each set's
-gradient is a w-weighted sum of the tasks' that cancels, so hundreds of a 400 x 400
-weight's elements have gradients within a few 1e-6 of zero, where AdamTF's step
-lr g / (|g| + 3.2e-6) turns a rounding of g into a fraction of a step (after one update
-ALF and ours hold 217 elements of the actor's second layer apart by up to 9.3e-5, a
-third of a step, while the two gradients agree within 2.6e-5 of the tensor's largest;
-measured), and the next updates amplify that: ours on one thread against ours on two
-misses the fourth update's critic loss by 1.6e-4, and against ALF the tenth's gradient
-norms by up to 6.7e-2, its parameters' norms by 6.6e-4 and sums by 6% of the norm
-(measured). ``test_the_later_updates_are_chaotic_for_any_float32_code`` shows it on
-ours alone.
+Why the reference is ALF's float64 run, not its float32 one: PaCo's K parameter sets
+start identical and each set's gradient is a w-weighted sum of the tasks' that cancels,
+so thousands of elements have gradients near zero, where AdamTF's step
+lr g / (|g| + 3.2e-6) turns a rounding of g into a fraction of a step. Measured on the
+first update against ALF's float32 run, in the actor's first two layers: every element
+that differs by more than 1e-8 has |g| below 1e-3 (the 6 of the first layer with
+|g| < 1e-6 by up to half a step, 1.6e-4), while the 798,000 with |g| above 1e-3 agree
+within 7.5e-9. ALF's own
+float32 update so misses its float64 update by 6.7e-4 within ten updates and its
+parameters after one by 1.6 times the tolerance, where ours stays within both
+(``test_alfs_own_float32_update_is_no_reference``). After ten float32 updates the
+parameters are left to the float64 comparison: there TaCo's sums miss by 3.9e-4 of
+their norm, the same amplification.
 
 TaCo (``tests/data/golden/taco.json``, same script): no official TaCo code is public and
 the paper's TaCo is PaCo trained under a task distribution P, so its fixture is the PaCo
@@ -42,14 +44,11 @@ ALF weighs every sample alike (the mean over all [T, B] entries, masked ones cou
 alf/algorithms/algorithm.py:1004-1010) and thresholds each task's mean over its own
 samples (paco_mtsac.py:965-975); ours averages equal-sized chunks, so the same. Every
 check above runs on it at the same tolerances, for the same reasons (measured, on one
-thread and on two alike: after one update at most 2.7e-6, a task's maskout quantity,
-with dqda at 4.6e-7 and the parameters' sums within 0.42 of their tolerance; after
-the second 2.3e-5, dqda; the resets of all ten updates alike; the tenth's
-temperatures 6e-8, while its gradient norms miss by up to 1.6e-2 as PaCo's do). That
-the uneven counts are what it checks: each task weighed to one task's share misses the
-first update's gradient norms by 2e-2 to 8e-2. TaCo-online's update is TaCo's at the
-same P (neither class defines any of the update, their cards set PaCo's values):
-shown bit for bit from the same weights on TaCo's batch.
+thread and on two alike, as given above). That the uneven counts are what it checks:
+each task weighed to one task's share misses the first update's gradient norms by more
+than 100 times their tolerance. TaCo-online's update is TaCo's at the same P (neither
+class defines any of the update, their cards set PaCo's values): shown bit for bit from
+the same weights on TaCo's batch.
 """
 
 from __future__ import annotations
@@ -76,7 +75,7 @@ METHODS = ("paco", "taco")  # each one's fixture: the PaCo code's update on its 
 RTOL = {1: 1e-5, 10: 1e-4}
 PARAM_TOL = {1: (1e-5, 1e-6), 10: (1e-4, 1e-5)}
 ALL_LOSSES = ("critic", "dqda", "neg_entropy", "alpha")
-ONE_THREAD_ROUNDING = {"dqda": 1e-4}  # update 1's tolerance where float32 is coarser
+FLOAT64_RTOL = 1e-10  # our float64 update against ALF's: float64's rounding, amplified
 FULL_UPDATES = 2  # every loss and gradient norm compared through this update
 
 
@@ -100,10 +99,39 @@ def fed_resets(agent: PaCo, draws: torch.Tensor) -> Iterator[None]:
         del agent.reset_draws
 
 
-def replay(fixture: dict, updates: int, patch=None, **changes):
+@contextmanager
+def default_dtype(dtype: torch.dtype) -> Iterator[None]:
+    before = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(before)
+
+
+def in_float64(agent: PaCo, batch, noise, draws):
+    """The agent's tensors (its optimisers' too: they hold the same Parameters), the batch,
+    the noise and the reset draws, made in float32 from the seeds, in float64."""
+    agent.nets.double()
+    floating = {field.name: getattr(batch, field.name).double()
+                for field in dataclasses.fields(batch)
+                if torch.is_tensor(getattr(batch, field.name))
+                and getattr(batch, field.name).is_floating_point()}
+    return (dataclasses.replace(batch, **floating),
+            noise.double(), draws.double())
+
+
+def replay(fixture: dict, updates: int, patch=None, float64: bool = False, **changes):
     """Our agent, batch, noise and reset draws as the fixture's inputs say; then our
     updates, with what each computed as ALF reports it, and every parameter after
-    (``patch(agent)``, if given, first: a test's change to the update)."""
+    (``patch(agent)``, if given, first: a test's change to the update). ``float64``:
+    the same inputs in float64 and every tensor the update makes too, as the fixture's
+    ``float64_run`` has ALF's."""
+    with default_dtype(torch.float32):
+        return _replay(fixture, updates, patch, float64, **changes)
+
+
+def _replay(fixture: dict, updates: int, patch, float64: bool, **changes):
     gp, inputs = script(), fixture["inputs"]
     assert updates <= inputs["updates"]
     agent = golden.golden_agent(inputs["method"], inputs["weight_seed"], **changes)
@@ -112,6 +140,9 @@ def replay(fixture: dict, updates: int, patch=None, **changes):
     batch = gp.paco_batch(agent, inputs["batch_seed"])
     noise = golden.golden_noise(batch, inputs["updates"], inputs["noise_seed"])
     draws = gp.reset_draws(agent, inputs["updates"], inputs["reset_seed"])
+    if float64:
+        batch, noise, draws = in_float64(agent, batch, noise, draws)
+        torch.set_default_dtype(torch.float64)
     seen = []
     hook = agent.after_update
 
@@ -165,6 +196,19 @@ def replayed_ten(fixture):
     return replay(fixture, fixture["inputs"]["updates"])
 
 
+@pytest.fixture(scope="module")
+def replayed64(fixture):
+    """Our update in float64, every update of the fixture (13 s for PaCo's ten)."""
+    return replay(fixture, fixture["inputs"]["updates"], float64=True)
+
+
+def exact(fixture: dict) -> dict:
+    """ALF's update in float64, the reference every comparison is to: ALF's own float32
+    run (the fixture's top level) carries float32's rounding of this update, which PaCo's
+    AdamTF steps amplify (the module docstring)."""
+    return fixture["float64_run"]
+
+
 def test_the_inputs_rebuild_from_their_seeds(fixture, replayed):
     _, (batch, noise, draws), _, _ = replayed
     digests = fixture["inputs"]["digests"]
@@ -194,9 +238,11 @@ def _close(mine: float, theirs: float, rtol: float, what: str) -> None:
 
 
 def _same_resets(fixture: dict, ours: list[dict]) -> None:
-    for update, (theirs, mine) in enumerate(zip(fixture["updates"], ours), 1):
+    for update, (theirs, mine) in enumerate(zip(exact(fixture)["updates"], ours), 1):
         assert mine["exploding"] == theirs["exploding"], f"update {update}"
-    assert any(fixture["updates"][0]["exploding"]), "the fixture exercises no reset"
+    assert any(exact(fixture)["updates"][0]["exploding"]), "the fixture exercises no reset"
+    assert [u["exploding"] for u in fixture["updates"]] == [
+        u["exploding"] for u in exact(fixture)["updates"]], "ALF's two runs reset alike"
 
 
 def test_the_first_updates_mask_and_reset_the_tasks_alf_does(fixture, replayed):
@@ -212,11 +258,22 @@ def test_every_update_masks_and_resets_the_tasks_alf_does(fixture, replayed_ten)
 @pytest.mark.parametrize("update", range(1, FULL_UPDATES + 1))
 def test_losses_and_gradient_norms_match_the_official_update(fixture, replayed, update):
     _, _, ours, _ = replayed
-    theirs, mine = fixture["updates"][update - 1], ours[update - 1]
-    rtol = RTOL[1 if update == 1 else 10]
+    _scalars_match(exact(fixture)["updates"][update - 1], ours[update - 1], update)
+
+
+@pytest.mark.slow
+def test_every_updates_losses_and_gradient_norms_match_the_official_update(fixture,
+                                                                          replayed_ten):
+    _, _, ours, _ = replayed_ten
+    for update in range(1, 11):
+        _scalars_match(exact(fixture)["updates"][update - 1], ours[update - 1], update)
+
+
+def _scalars_match(theirs: dict, mine: dict, update: int, rtol: float | None = None) -> None:
+    if rtol is None:
+        rtol = RTOL[1 if update == 1 else 10]
     for key in ALL_LOSSES:
-        tol = max(rtol, ONE_THREAD_ROUNDING.get(key, 0.0)) if update == 1 else rtol
-        _close(mine["losses"][key], theirs["losses"][key], tol, f"update {update}: {key}")
+        _close(mine["losses"][key], theirs["losses"][key], rtol, f"update {update}: {key}")
     for task, (a, b) in enumerate(zip(mine["task_loss"], theirs["task_loss"])):
         _close(a, b, rtol, f"update {update}: task {task}'s maskout quantity")
     for key, value in theirs["grad_norms"].items():
@@ -227,42 +284,56 @@ def test_parameters_match_the_official_update(fixture, replayed):
     _, _, _, after = replayed
     rtol, atol = PARAM_TOL[1]
     # the temperatures: their own test below, at the losses' tolerance
-    shared.assert_params_match(fixture["after"]["1"], after["1"], rtol, atol,
+    shared.assert_params_match(exact(fixture)["after"]["1"], after["1"], rtol, atol,
                                temperatures=False)
 
 
 def test_temperatures_match_the_official_update(fixture, replayed):
     assert replayed[3]["1"]["temperatures"] == pytest.approx(
-        fixture["after"]["1"]["temperatures"], rel=RTOL[1])
+        exact(fixture)["after"]["1"]["temperatures"], rel=RTOL[1])
 
 
 @pytest.mark.slow
 def test_the_tenth_temperatures_match_the_official_update(fixture, replayed_ten):
     assert replayed_ten[3]["10"]["temperatures"] == pytest.approx(
-        fixture["after"]["10"]["temperatures"], rel=RTOL[10])
+        exact(fixture)["after"]["10"]["temperatures"], rel=RTOL[10])
 
 
-@pytest.mark.slow  # twenty updates
-@pytest.mark.parametrize("fixture", ["paco"], indirect=True)  # TaCo's: PaCo's update
-def test_the_later_updates_are_chaotic_for_any_float32_code(fixture, replayed_ten):
-    """Why the losses, gradient norms and parameters are compared through the second
-    update only: our own update, the actor's second-layer sets moved by one float32
-    rounding (a relative 6e-8), misses itself by more than the ten-update tolerance by
-    the tenth update, as ALF misses us."""
-    _, _, ours, _ = replayed_ten
-    agent = golden.golden_agent("paco", fixture["inputs"]["weight_seed"])
-    with torch.no_grad():
-        weight = agent.actor.layers[1].phi_weight
-        weight.copy_(torch.nextafter(weight, torch.full_like(weight, math.inf)))
-    gp = script()
-    batch = gp.paco_batch(agent, fixture["inputs"]["batch_seed"])
-    noise = golden.golden_noise(batch, 10, fixture["inputs"]["noise_seed"])
-    draws = gp.reset_draws(agent, 10, fixture["inputs"]["reset_seed"])
-    with golden.fed_noise(agent, noise), fed_resets(agent, draws):
-        for _ in range(10):
-            agent.update(batch)
-    moved = golden.network_grad_norms(agent)["actor"] / ours[-1]["grad_norms"]["actor"] - 1
-    assert abs(moved) > RTOL[10]
+# -- float64: the same update, exactly --------------------------------------------------
+def test_every_float64_update_is_alfs_float64_update(fixture, replayed64):
+    """Our update and ALF's, both in float64 from the same inputs: every loss term, each
+    task's maskout quantity, every optimiser's gradient norm, the resets of all ten
+    updates, and every parameter and temperature after the first and the tenth agree
+    within FLOAT64_RTOL (measured: 5.6e-14 for the scalars, 2.5e-12 of a tensor's norm
+    for its parameters)."""
+    _, _, ours, after = replayed64
+    reference = exact(fixture)
+    _same_resets(fixture, ours)
+    for update in range(1, 11):
+        _scalars_match(reference["updates"][update - 1], ours[update - 1], update,
+                       rtol=FLOAT64_RTOL)
+    for step in ("1", "10"):
+        shared.assert_params_match(reference["after"][step], after[step], FLOAT64_RTOL,
+                                   0.0)
+
+
+def test_alfs_own_float32_update_is_no_reference(fixture):
+    """Why the float32 comparisons are to ALF's float64 run, not to its float32 one: ALF's
+    own float32 update misses its float64 update by more than the ten-update tolerance
+    (PaCo's fixture: 6.7e-4, TaCo's 3.1e-4, the ninth update) and its parameters after
+    the first by more than the one-update tolerance (1.6 and 2.0 times it), where ours
+    stays within both (measured: 9.6e-7 and 4.7e-5 over the ten updates, a quarter of
+    the tolerance after the first)."""
+    reference = exact(fixture)
+    worst = max(abs(run[kind][key] / value - 1.0)
+                for run, ref in zip(fixture["updates"], reference["updates"])
+                for kind in ("losses", "grad_norms") for key, value in ref[kind].items()
+                if key != "total" and value)
+    assert worst > RTOL[10]
+    rtol, atol = PARAM_TOL[1]
+    with pytest.raises(AssertionError):
+        shared.assert_params_match(reference["after"]["1"], fixture["after"]["1"], rtol,
+                                   atol, temperatures=False)
 
 
 @pytest.mark.parametrize("fixture", ["paco"], indirect=True)  # TaCo's values are PaCo's
@@ -274,14 +345,14 @@ def test_the_fixture_tells_each_official_value_apart(fixture, value, old):
     """Each card value that selects the code's behaviour, set back to ours before issue
     34, misses the first official update by far more than its tolerance."""
     _, _, ours, after = replay(fixture, 1, **{value: old})
-    theirs = fixture["updates"][0]
+    theirs = exact(fixture)["updates"][0]
     rtol, atol = PARAM_TOL[1]
     # each miss as a multiple of the tolerance it would be held to
     misses = [abs(ours[0]["losses"][k] - v) / (rtol * abs(v))
               for k, v in theirs["losses"].items() if k in ALL_LOSSES and v]
     misses += [abs(ours[0]["grad_norms"][k] - v) / (rtol * v)
                for k, v in theirs["grad_norms"].items()]
-    for name, summary in fixture["after"]["1"]["params"].items():
+    for name, summary in exact(fixture)["after"]["1"]["params"].items():
         got = after["1"]["params"][name]
         misses.append(abs(got["sum"] - summary["sum"]) / (atol + rtol * summary["norm"]))
         misses += [abs(got["slice"][p] - v) / (atol + rtol * abs(v))
@@ -369,7 +440,7 @@ def test_the_taco_fixture_tells_sample_weighting_from_task_weighting():
         agent.chunk_weights = equal_tasks
 
     _, _, ours, _ = replay(fixture, 1, patch=per_task)
-    theirs = fixture["updates"][0]
+    theirs = exact(fixture)["updates"][0]
     # the maskout quantities are each task's mean over its own samples either way
     for a, b in zip(ours[0]["task_loss"], theirs["task_loss"]):
         _close(a, b, RTOL[1], "a task's maskout quantity")

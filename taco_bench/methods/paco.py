@@ -70,7 +70,8 @@ from taco_bench.cards.schema import CardError, param
 from taco_bench.methods.base import Batch, TaskSpec, TransferSource
 from taco_bench.methods.sac import SACAgent, SACConfig, make_adam, network
 from taco_bench.methods.stacking import ACTOR_PHASE, CRITIC_PHASE, OptimizerSlice
-from taco_bench.nn.layers import TaskContext
+from taco_bench.nn.alf_init import alf_actor_init_, alf_critic_init_
+from taco_bench.nn.layers import INIT_SCHEMES, TaskContext
 from taco_bench.nn.mlp import COMPOSITIONAL, Family
 
 ACTOR_LOSS_STATES = ("current", "window")
@@ -83,6 +84,15 @@ class PaCoConfig(SACConfig):
     """PaCo hyper-parameters: SAC's plus tab:paco_hyperparameter."""
 
     num_param_sets: int = param(5, help="K, the size of the parameter set Phi")
+    init_schemes: ClassVar[tuple[str, ...]] = (*INIT_SCHEMES, "alf")
+    init_scheme: str = param(
+        "torch_default", unhashed_default=True,
+        help="how every layer of the agent starts: 'torch_default', torch.nn.Linear's (weights "
+        "and biases uniform within 1/sqrt(fan_in)), 'xavier_uniform_zero_bias' (mtrl's), or "
+        "'alf', the PaCo code's on ALF: zero biases, the actor's hidden layers Xavier-uniform, "
+        "its output a truncated normal of std 0.3/sqrt(fan_in), the critics' hidden layers "
+        "uniform within 1/sqrt(fan_in) and their output within 0.003 (nn/alf_init.py); the "
+        "K sets of a layer start identical under every scheme")
     loss_threshold: float = param(3e3, help="epsilon: a task's loss above it is masked out")
     w_lr: float = param(3e-4, help="learning rate of the compositional vectors w (Adam)")
     share_w: bool = param(
@@ -242,6 +252,18 @@ class PaCo(SACAgent):
         self.nets.w = nn.Parameter(torch.randn(shape).to(self.device))
         self.nets.critic_w = self.w if self.config.share_w else nn.Parameter(
             torch.randn(shape).to(self.device))
+
+    def reinitialise_networks(self) -> None:
+        """``init_scheme = "alf"``: the actor and the critics as ALF starts them
+        (:mod:`taco_bench.nn.alf_init`); W keeps its standard-normal draw, ALF's too. The
+        targets are then copied from the critics, as ALF's TargetUpdater does when it is
+        built (alf/utils/common.py:151-193, copy=True; paco_mtsac.py:374-378)."""
+        if self.config.init_scheme != "alf":
+            return super().reinitialise_networks()
+        alf_actor_init_(self.actor)
+        for critic in self.critics:
+            alf_critic_init_(critic)
+        self.targets.load_state_dict(self.critics.state_dict())
 
     w = network("w")  # [T, K] each task's compositional vector (actor; and critics if shared)
     critic_w = network("critic_w")  # the critics' (the same Parameter as w when shared)

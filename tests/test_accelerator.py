@@ -143,3 +143,31 @@ def test_the_compiled_update_gives_the_eager_losses_and_parameters(method, trans
                                  compiled.state_dict()["modules"]["actor"].items()):
         torch.testing.assert_close(y, x, rtol=RTOL, atol=ATOL, msg=name)
     assert eager.updates == compiled.updates == COMPILE_STEPS
+
+
+@compiles_on_cpu
+@pytest.mark.slow
+def test_a_compiled_update_is_the_same_whatever_its_process_compiled_before():
+    """The same agent, batch and noise give the same compiled update bit for bit, before
+    and after the process compiled the step at another batch size. torch.compile's
+    default would recompile the step for any shape at the second size, and that kernel
+    rounds otherwise (measured: 1.2e-10 on a weight); our steps compile for static
+    shapes (methods/compiled.py), so what a run computes does not depend on the process
+    it runs in (a resumed run, a stage after another, a test after others). Batch 40
+    and widths [32, 32] on MT10: the graph of the test above, from torch's cache."""
+    from taco_bench.runner import golden
+
+    def compiled_run(batch_size: int) -> dict[str, torch.Tensor]:
+        agent = golden.golden_agent("mtsac", 0, batch_size=batch_size, hidden_sizes=[32, 32])
+        agent.compile_update("default")
+        batch = golden.golden_batch(agent, 1)
+        with golden.fed_noise(agent, golden.golden_noise(batch, 3, 2)):
+            for _ in range(3):
+                agent.update(batch)
+        return golden.agent_tensors(agent)
+
+    first = compiled_run(40)
+    compiled_run(60)
+    again = compiled_run(40)
+    for name, tensor in first.items():
+        assert torch.equal(again[name], tensor), name

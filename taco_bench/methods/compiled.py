@@ -15,11 +15,18 @@ RECOMPILE_LIMIT = 256
 
 
 def compile_step(step: Callable[..., Any], mode: str) -> Callable[..., Any]:
-    """``step`` compiled in torch.compile's ``mode`` ('default': its default mode)."""
+    """``step`` compiled in torch.compile's ``mode`` ('default': its default mode), for
+    static shapes only (``dynamic=False``). By default dynamo recompiles a step it has
+    seen at two shapes as one kernel for any shape, whose float rounding differs in the
+    last bits from the static kernel's: a run's numbers would then depend on what else
+    its process compiled before (another stage, a test), and a run resumed in a fresh
+    process would not continue the one it resumes. With static kernels a new shape costs
+    a compile of its own (a batch layout changes within a stage only where TaCo-online
+    regroups its tasks)."""
     config = torch._dynamo.config
     name = "recompile_limit" if hasattr(config, "recompile_limit") else "cache_size_limit"
     setattr(config, name, max(getattr(config, name), RECOMPILE_LIMIT))
-    return torch.compile(step, mode=None if mode == "default" else mode)
+    return torch.compile(step, mode=None if mode == "default" else mode, dynamic=False)
 
 
 def compile_unavailable(device: str) -> str | None:

@@ -121,7 +121,7 @@ def _target_outcome(path: Path) -> dict[str, Any]:
     target = next((t for t in record.targets if t.task == path.parent.name), None)
     if target is None:  # an MTRL record has no targets
         return {}
-    return {field: "" if target.data.get(field) is None else float(target.data[field])
+    return {field: "" if getattr(target, field) is None else float(getattr(target, field))
             for field in TARGET_FIELDS}
 
 

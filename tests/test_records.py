@@ -10,7 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from taco_bench.cards.schema import to_plain
 from taco_bench.records.types import (
+    EvalPoint,
     MtrlRecord,
     Record,
     ResultError,
@@ -94,7 +96,7 @@ def test_an_mtrl_record_has_one_stage_and_scores_per_task():
     data = _json("mtrl-mt10-paco.json")
     record = as_record(data)
     assert list(record.stages()) == [MTRL_STAGE] and record.targets == ()
-    assert record.stage_curves() == {MTRL_STAGE: data["curve"]}
+    assert to_plain(record.stage_curves()) == {MTRL_STAGE: data["curve"]}
     assert record.scores() == data["metrics"]["success"]
     setup = record.stage_env(MTRL_STAGE)
     assert setup.tasks == setup.agent_tasks == tuple(data["env"]["tasks"]) and setup.kwargs == {}
@@ -132,11 +134,15 @@ CURVE = [{"env_steps": 0, "success": {"a": 0.0, "b": 0.0}},
          {"env_steps": 300, "success": {"a": 1.0, "b": 1.0}}]  # mean 1
 
 
+def _points(curve: list[dict]) -> tuple[EvalPoint, ...]:
+    return tuple(EvalPoint(**point) for point in curve)
+
+
 def test_the_area_under_a_hand_made_success_curve():
     # trapezoids 100 * (0 + 0.5) / 2 + 200 * (0.5 + 1) / 2 = 175, over the 300 steps spanned
-    assert success_auc(CURVE) == pytest.approx(175 / 300)
-    assert success_auc(CURVE[1:]) == pytest.approx(0.75)  # from 100 to 300 env steps
-    assert success_auc([{"env_steps": 0, "success": {"a": 0.4}}]) == 0.4  # evaluated once
+    assert success_auc(_points(CURVE)) == pytest.approx(175 / 300)
+    assert success_auc(_points(CURVE[1:])) == pytest.approx(0.75)  # from 100 to 300 env steps
+    assert success_auc(_points([{"env_steps": 0, "success": {"a": 0.4}}])) == 0.4  # once
     mtrl = copy.deepcopy(_json("mtrl-mt10-paco.json"))
     mtrl["curve"] = CURVE
     assert as_record(mtrl).success_auc() == pytest.approx(175 / 300)

@@ -27,7 +27,7 @@ def smoke_records(tmp_path_factory):
         request = RunRequest(method=get_method("random"), protocol=load_protocol(protocol),
                              budget="smoke", seed=0, out=out, device="cpu",
                              vector_mode="sync")
-        records[protocol] = json.loads(json.dumps(run_protocol(request)))  # as on disk
+        records[protocol] = run_protocol(request).to_json()  # its JSON, as on disk
     return records
 
 
@@ -592,15 +592,18 @@ def test_dry_run_refuses_what_submit_would_and_writes_nothing(random_smoke, tmp_
 
 # -- what a run prints at its end --------------------------------------------------------------
 def _transfer_record(n, n_scratch, method="taco"):
+    """A real transfer record (a smoke run's, in tests/data) with one target of these n."""
     from taco_bench.records.protocol_metrics import seed_transfer_costs
 
+    record = json.loads((Path(__file__).parent / "data" / "records"
+                         / "transfer-3to1-paco.json").read_text())
     cost, relative = seed_transfer_costs(n, n_scratch)
-    target = {"task": "door-open", "source": "reach-push-peg", "reached": n is not None,
-              "n": n, "step_cap": 6_000_000, "final_success": 0.9,
+    target = {**record["targets"][0], "task": "door-open", "source": "reach-push-peg",
+              "reached": n is not None, "n": n, "step_cap": 6_000_000, "final_success": 0.9,
               "scratch": {"n": n_scratch, "reached": n_scratch is not None},
               "transfer_cost": cost, "relative_transfer_cost": relative}
-    return {"protocol": {"name": "transfer-3to1"}, "method": {"name": method}, "seed": 0,
-            "kind": "transfer", "success_threshold": 0.9, "targets": [target]}
+    record["method"]["name"], record["targets"] = method, [target]
+    return record
 
 
 @pytest.mark.parametrize(("n", "n_scratch", "expected"), [

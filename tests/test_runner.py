@@ -69,11 +69,11 @@ def smoke(method, protocol, out, seed=0, mode="sync", overrides=(), compile=None
                           budget="smoke", seed=seed, out=folder, device="cpu",
                           vector_mode=mode, overrides=tuple(overrides), compile=compile)
     if fresh:
-        return run_dir_for(request_in(out)), run_protocol(request_in(out))
+        return run_dir_for(request_in(out)), run_protocol(request_in(out)).to_json()
     key = (method, protocol, seed, mode, tuple(overrides), compile)
     if key not in _TRAINED:
         folder = _TRAINED_ROOT / f"run-{len(_TRAINED)}"
-        _TRAINED[key] = folder, run_protocol(request_in(folder))
+        _TRAINED[key] = folder, run_protocol(request_in(folder)).to_json()
     folder, record = _TRAINED[key]
     shutil.copytree(folder, out, dirs_exist_ok=True)
     return run_dir_for(request_in(out)), copy.deepcopy(record)

@@ -32,8 +32,54 @@ class CardError(ValueError):
         super().__init__(f"{where}: {reason}")
 
 
+@dataclasses.dataclass(frozen=True)
+class Vocabulary:
+    """How :func:`build` reads values and words what is wrong with them.
+
+    A card is written by hand: an integer field takes 2e7 and a number field 1, both
+    converted, and an error says what the field expects in words. A record is written
+    by a run and read back to the same bytes: its numbers stay as read, and its errors
+    keep the short JSON type names its readers have always been shown."""
+
+    error: type[CardError]
+    missing: typing.Callable[[str], str]  # the field's help -> the reason
+    mismatch: typing.Callable[[Any, Any], str]  # (type, value) -> the reason
+    convert_numbers: bool
+
+
+def _json_type_name(tp: Any) -> str:
+    """A type as the JSON type a record's reader was shown: int, int/float, dict, list."""
+    origin = typing.get_origin(tp)
+    if origin is typing.Annotated:
+        return _json_type_name(typing.get_args(tp)[0])
+    if origin in (Union, types.UnionType):
+        return "/".join(_json_type_name(a) for a in typing.get_args(tp))
+    if tp is float:
+        return "int/float"
+    if origin is tuple:
+        return "list"
+    if origin in (dict, Mapping, typing.Mapping) or dataclasses.is_dataclass(tp):
+        return "dict"
+    if origin is Literal:
+        return "str"
+    return "NoneType" if tp is type(None) else getattr(tp, "__name__", str(tp))
+
+
+CARD_WORDS = Vocabulary(
+    CardError, lambda help_text: f"missing required field ({help_text})",
+    lambda tp, value: f"expected {_type_name(tp)}, got {value!r}", convert_numbers=True)
+
+
+def record_words(error: type[CardError]) -> Vocabulary:
+    """The vocabulary of result records, raising ``error`` (the records' own class)."""
+    return Vocabulary(
+        error, lambda _help: "missing",
+        lambda tp, value: f"expected {_json_type_name(tp)}, got {type(value).__name__}",
+        convert_numbers=False)
+
+
 def param(default: Any = MISSING, *, help: str, factory: Any = MISSING,
-          unhashed_default: bool = False) -> Any:
+          unhashed_default: bool = False, absent_at_default: bool = False) -> Any:
     """A dataclass field with its help text (shown in docs/FIDELITY.md and in the card
     errors that name the field).
 
@@ -58,6 +104,8 @@ def field_help(cls: type, name: str) -> str:
 
 def _type_name(tp: Any) -> str:
     origin = typing.get_origin(tp)
+    if origin is typing.Annotated:
+        return _type_name(typing.get_args(tp)[0])
     if tp is type(None):
         return "nothing"
     if origin is Literal:
@@ -76,45 +124,56 @@ def _type_name(tp: Any) -> str:
     )
 
 
-def _convert(value: Any, tp: Any, source: str, path: str) -> Any:
+def _convert(value: Any, tp: Any, source: str, path: str, words: Vocabulary) -> Any:
     """Check ``value`` against type ``tp`` and return it in its frozen form."""
     origin = typing.get_origin(tp)
+    if origin is typing.Annotated:
+        base, *checks = typing.get_args(tp)
+        value = _convert(value, base, source, path, words)
+        for check in checks:
+            check(value, source, path)
+        return value
     if origin in (Union, types.UnionType):
+        inner = None  # an option the value had the shape of, failing within (say why)
         for option in typing.get_args(tp):
             try:
-                return _convert(value, option, source, path)
-            except CardError:
-                continue
-        raise CardError(source, path, f"expected {_type_name(tp)}, got {value!r}")
+                return _convert(value, option, source, path, words)
+            except CardError as err:
+                if inner is None and err.field != path:
+                    inner = err
+        if inner is not None:
+            raise inner
+        raise words.error(source, path, words.mismatch(tp, value))
     if tp is type(None):
         if value is None:
             return None
-        raise CardError(source, path, f"expected nothing, got {value!r}")
+        raise words.error(source, path, words.mismatch(tp, value))
     if origin is Literal:
         if value in typing.get_args(tp):
             return value
-        raise CardError(source, path, f"expected {_type_name(tp)}, got {value!r}")
+        raise words.error(source, path, words.mismatch(tp, value))
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
-            raise CardError(source, path, f"expected {_type_name(tp)}, got {value!r}")
+            raise words.error(source, path, words.mismatch(tp, value))
         (item_type, *_rest) = typing.get_args(tp)
-        return tuple(_convert(v, item_type, source, f"{path}[{i}]") for i, v in enumerate(value))
+        return tuple(_convert(v, item_type, source, f"{path}[{i}]", words)
+                     for i, v in enumerate(value))
     if origin in (dict, Mapping, typing.Mapping) or tp in (dict, Mapping):
         if not isinstance(value, Mapping):
-            raise CardError(source, path, f"expected {_type_name(tp)}, got {value!r}")
+            raise words.error(source, path, words.mismatch(tp, value))
         key_type, value_type = typing.get_args(tp) or (str, Any)
         return types.MappingProxyType(
             {
-                _convert(k, key_type, source, f"{path}.{k}"): _convert(
-                    v, value_type, source, f"{path}.{k}"
+                _convert(k, key_type, source, f"{path}.{k}", words): _convert(
+                    v, value_type, source, f"{path}.{k}", words
                 )
                 for k, v in value.items()
             }
         )
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, Mapping):
-            raise CardError(source, path, f"expected a table, got {value!r}")
-        return build(tp, value, source, prefix=path)
+            raise words.error(source, path, words.mismatch(tp, value))
+        return build(tp, value, source, prefix=path, words=words)
     if tp is Any:
         return value
     if tp is bool:
@@ -125,43 +184,44 @@ def _convert(value: Any, tp: Any, source: str, path: str) -> Any:
             return value
         # TOML has no integer exponent syntax, so 2e7 arrives as a float: accept
         # floats that are whole numbers, since step counts read best that way.
-        if isinstance(value, float) and value.is_integer():
+        if words.convert_numbers and isinstance(value, float) and value.is_integer():
             return int(value)
     elif tp is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
+            return float(value) if words.convert_numbers else value
     elif tp is str:
         if isinstance(value, str):
             return value
     else:
         raise TypeError(f"schema type {tp!r} is not supported")
-    raise CardError(source, path, f"expected {_type_name(tp)}, got {value!r}")
+    raise words.error(source, path, words.mismatch(tp, value))
 
 
-def build(cls: type, data: Mapping[str, Any], source: str | Path, prefix: str = "") -> Any:
+def build(cls: type, data: Mapping[str, Any], source: str | Path, prefix: str = "",
+          words: Vocabulary = CARD_WORDS) -> Any:
     """Build dataclass ``cls`` from ``data``, validating every field."""
     source = str(source)
-    hints = typing.get_type_hints(cls)
+    hints = typing.get_type_hints(cls, include_extras=True)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - set(fields))
     if unknown:
         key = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
-        raise CardError(source, key, f"unknown key; known keys are {', '.join(sorted(fields))}")
+        raise words.error(source, key,
+                          f"unknown key; known keys are {', '.join(sorted(fields))}")
     kwargs = {}
     for name, f in fields.items():
         path = f"{prefix}.{name}" if prefix else name
         if name not in data:
             if f.default is MISSING and f.default_factory is MISSING:
-                help_text = f.metadata.get("help", "")
-                raise CardError(source, path, f"missing required field ({help_text})")
+                raise words.error(source, path, words.missing(f.metadata.get("help", "")))
             continue
-        kwargs[name] = _convert(data[name], hints[name], source, path)
+        kwargs[name] = _convert(data[name], hints[name], source, path, words)
     try:
         card = cls(**kwargs)
     except CardError:
         raise
     except (TypeError, ValueError) as err:
-        raise CardError(source, prefix, str(err)) from err
+        raise words.error(source, prefix, str(err)) from err
     check = getattr(card, "validate", None)
     if check is not None:
         try:
@@ -170,7 +230,7 @@ def build(cls: type, data: Mapping[str, Any], source: str | Path, prefix: str = 
             if not prefix:
                 raise
             field = f"{prefix}.{err.field}" if err.field else prefix
-            raise CardError(err.source, field, err.reason) from None
+            raise type(err)(err.source, field, err.reason) from None
     return card
 
 

@@ -13,9 +13,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
 
 from taco_bench.cards.protocols import kept_points
+from taco_bench.records.parts import StageFiles
 from taco_bench.records.types import STAGE_FILES, Curve, RecordLike, as_record
 from taco_bench.store.reading import CHECKPOINT_LIMIT, sha256_limited
 from taco_bench.store.run_files import (
@@ -38,7 +38,7 @@ def record_snapshot_steps(record: RecordLike) -> dict[str, list[int]]:
     record = as_record(record)
     stage = record.stage
     return {name: kept_points(stage["total_env_steps"], stage["eval_interval"],
-                              result.curve[-1]["env_steps"], result.reached_at)
+                              result.curve[-1].env_steps, result.reached_at)
             for name, result in record.stages().items()}
 
 
@@ -72,18 +72,17 @@ def file_sha256(path: Path) -> str | None:
 
 
 def stage_evidence(folders: Mapping[str, Path], snapshots: Mapping[str, list[int]]
-                   ) -> dict[str, dict[str, Any]]:
+                   ) -> dict[str, StageFiles]:
     """For each stage ('final' for MTRL, a target's task for a transfer) and its
     folder, the hashes of its metrics.jsonl, policy.pt and the policies of its
     ``snapshots`` points (env steps -> sha256, None for one the folder lacks): a record
     is bound to the files that produced it, and a reviewer can check them all."""
-    evidence: dict[str, dict[str, Any]] = {}
-    for stage, folder in folders.items():
-        evidence[stage] = {kind: file_sha256(Path(folder) / name)
-                           for kind, name in STAGE_FILES.items()}
-        evidence[stage]["snapshots"] = {str(step): file_sha256(snapshot_file(folder, step))
-                                        for step in snapshots.get(stage, [])}
-    return evidence
+    return {stage: StageFiles(
+        metrics=file_sha256(Path(folder) / STAGE_FILES["metrics"]),
+        policy=file_sha256(Path(folder) / STAGE_FILES["policy"]),
+        snapshots={str(step): file_sha256(snapshot_file(folder, step))
+                   for step in snapshots.get(stage, [])})
+        for stage, folder in folders.items()}
 
 
 def now_iso() -> str:

@@ -19,7 +19,6 @@ import json
 import shlex
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import torch
 
@@ -30,15 +29,18 @@ from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
 from taco_bench.cards.twins import mtrl_twin
 from taco_bench.envs.registration import task_set_id
 from taco_bench.methods.registry import get_method
-from taco_bench.records.evidence_files import (
-    now_iso,
-    record_snapshot_steps,
-    stage_curves,
-    stage_evidence,
-    summary_lines,
+from taco_bench.records.parts import (
+    CardRef,
+    Execution,
+    GitState,
+    MtrlEnv,
+    MtrlMetrics,
+    ProtocolRef,
+    RunHeader,
+    TargetResult,
 )
 from taco_bench.records.provenance import device_description, git_state, package_versions
-from taco_bench.records.types import SCHEMA_VERSION, write_record
+from taco_bench.records.types import SCHEMA_VERSION, MtrlRecord, Record, write_record
 from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.checks import check_method_overrides, check_requests
 from taco_bench.runner.request import (
@@ -51,6 +53,7 @@ from taco_bench.runner.request import (
     resolve_device,
     run_dir_for,
 )
+from taco_bench.runner.results import RecordBody, curve_of
 from taco_bench.runner.sources import SourcePolicy, source_dir, source_policies
 from taco_bench.runner.stages import Context, StageJob, evaluate_only, say, train_jobs
 from taco_bench.runner.transfer import run_transfer
@@ -60,18 +63,12 @@ from taco_bench.store.run_files import (
     REQUEST_FILE,
     RESULT_FILE,
     RunDirError,
-    stage_folder,
 )
 
 __all__ = ["RunRequest", "checked_plan", "request_from_run_dir", "run_dir_for", "run_protocol",
            "run_protocols"]
 
-# The fields every record shares with its stages' headers, in the record's order.
-_COMMON_FIELDS = ("schema_version", "protocol", "budget", "seed", "overrides", "overridden",
-                  "versions", "git", "device", "task_descriptions", "execution")
-
-
-def _run_mtrl(ctxs: Sequence[Context]) -> list[dict[str, Any]]:
+def _run_mtrl(ctxs: Sequence[Context]) -> list[RecordBody]:
     first = ctxs[0]
     protocol = first.request.protocol
     task_set = load_task_set(protocol.task_set)
@@ -87,18 +84,13 @@ def _run_mtrl(ctxs: Sequence[Context]) -> list[dict[str, Any]]:
     else:
         runs = [(evaluate_only(job), 0.0) for job in jobs]
     stage, card = plans[0].stage, plans[0].card
+    env = MtrlEnv(id=env_id, tasks=task_set.tasks, episode_length=stage.episode_length)
     bodies = []
-    for curve, wall in runs:
-        final = curve[-1]
-        bodies.append({
-            "kind": "mtrl", "env": {"id": env_id, "tasks": list(task_set.tasks),
-                                    "episode_length": stage.episode_length},
-            "stage": to_plain(stage), "method_card": card.as_dict(), "method_hash": card.hash,
-            "curve": [{"env_steps": p["env_steps"], "success": p["success"]} for p in curve],
-            "metrics": {"success": dict(final["success"]),
-                        "mean_success": final["mean_success"]},
-            "wall_time": wall,
-        })
+    for evals, wall in runs:
+        curve = curve_of(evals)
+        metrics = MtrlMetrics(success=curve[-1].success, mean_success=evals[-1]["mean_success"])
+        bodies.append(RecordBody(MtrlRecord, card, wall, dict(
+            stage=to_plain(stage), env=env, curve=curve, metrics=metrics)))
     return bodies
 
 
@@ -150,7 +142,7 @@ def _twin_runs(ctxs: Sequence[Context], source_set) -> list[Path | None]:
     return folders
 
 
-def _scratch_targets(ctxs: Sequence[Context]) -> list[dict[str, dict[str, Any]] | None]:
+def _scratch_targets(ctxs: Sequence[Context]) -> list[dict[str, TargetResult] | None]:
     """SAC-scratch's targets for this protocol, budget and each seed, by task: its
     finished record, or the record of running it now (the seeds that lack one, as one
     stack when this run is one). None for each seed when this run is SAC-scratch."""
@@ -177,10 +169,10 @@ def _scratch_targets(ctxs: Sequence[Context]) -> list[dict[str, dict[str, Any]] 
         done = run_protocols([requests[i] for i in missing], resumes, first.restart)
         for i, record in zip(missing, done):
             records[i] = record
-    return [{target["task"]: target for target in record["targets"]} for record in records]
+    return [{target.task: target for target in record.targets} for record in records]
 
 
-def _claim_run_dir(request: RunRequest, resume: bool) -> tuple[dict[str, Any] | None, bool]:
+def _claim_run_dir(request: RunRequest, resume: bool) -> tuple[Record | None, bool]:
     """Check the run folder against the request and write its run.json; returns the
     finished record when this very run is already done (nothing to do), and whether
     the run goes on from the folder: with ``resume``, or when the folder holds this
@@ -227,18 +219,18 @@ def _context(request: RunRequest, plan: BudgetPlan, device, resuming: bool, rest
     overrides = plan.overrides
     ctx = Context(request, plan, device, run_dir_for(request),
                   compile=compile_mode(request, device), resuming=resuming, restart=restart)
-    ctx.common = {
-        "schema_version": SCHEMA_VERSION,
-        "protocol": {"name": request.protocol.name, "version": request.protocol.version,
-                     "hash": request.protocol.hash},
-        "budget": request.budget, "seed": request.seed, "overrides": overrides.as_dict(),
-        "overridden": bool(overrides), "versions": package_versions(), "git": git_state(),
-        "device": device_description(device),
-        "task_descriptions": {"card": task_descriptions_card().name,
-                              "hash": task_descriptions_card().hash},
+    ctx.common = RunHeader(
+        schema_version=SCHEMA_VERSION,
+        protocol=ProtocolRef(name=request.protocol.name, version=request.protocol.version,
+                             hash=request.protocol.hash),
+        budget=request.budget, seed=request.seed, overrides=overrides.as_dict(),
+        overridden=bool(overrides), versions=package_versions(), git=GitState(**git_state()),
+        device=device_description(device),
+        task_descriptions=CardRef(card=task_descriptions_card().name,
+                                  hash=task_descriptions_card().hash),
         # How the run was executed: speed only, never its numbers (submit accepts it).
-        "execution": {"compile": ctx.compile, "stacked": stacked if stacked > 1 else None},
-    }
+        execution=Execution(compile=ctx.compile, stacked=stacked if stacked > 1 else None),
+    )
     return ctx
 
 
@@ -250,23 +242,23 @@ def train_sources(requests: Sequence[RunRequest], restart: bool = False) -> list
     ctxs = [_context(request, plan, device, True, restart, len(requests))
             for request in requests]
     sources = _source_policies(ctxs)
-    return [policy.info["dir"] for mine in sources for policy in mine.values()]
+    return [policy.run.dir for mine in sources for policy in mine.values()]
 
 
-def run_protocol(request: RunRequest, resume: bool = False) -> dict[str, Any]:
+def run_protocol(request: RunRequest, resume: bool = False) -> Record:
     """Run (or, with ``resume``, continue) one seed; returns the result record."""
     return run_protocols([request], [resume])[0]
 
 
 def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool = False,
-                  restart: bool = False) -> list[dict[str, Any]]:
+                  restart: bool = False) -> list[Record]:
     """Run (or continue) seeds of one method, protocol and budget as one stack (a
     single request: a lone run); returns each seed's result record. Every seed's
     folder, files and record are those of a lone run of it, plus ``execution.stacked``."""
     resumes = [resume] * len(requests) if isinstance(resume, bool) else list(resume)
     first = requests[0]
     plan, device = checked_plan(requests)
-    records: list[dict[str, Any] | None] = [None] * len(requests)
+    records: list[Record | None] = [None] * len(requests)
     ctxs = []
     for i, (request, again) in enumerate(zip(requests, resumes)):
         finished, again = _claim_run_dir(request, again)
@@ -283,23 +275,13 @@ def run_protocols(requests: Sequence[RunRequest], resume: Sequence[bool] | bool 
             sources = _source_policies(group)
             bodies = run_transfer(group, sources, _scratch_targets(group))
         for (i, ctx), body in zip(ctxs, bodies):
-            record = {
-                **{k: ctx.common[k] for k in _COMMON_FIELDS},
-                "evidence": stage_evidence({stage: stage_folder(ctx.run_dir, stage)
-                                            for stage in stage_curves(body)},
-                                           record_snapshot_steps(body)),
-                "method": {"name": ctx.request.method.name, "hash": body.pop("method_hash"),
-                           "distribution": ctx.request.method.distribution,
-                           "card": body.pop("method_card")},
-                "created": now_iso(),
-                **body,
-            }
+            record = body.record(ctx)
             write_record(ctx.run_dir / RESULT_FILE, record)
             _report(record, ctx.run_dir / RESULT_FILE)
             records[i] = record
     return records
 
 
-def _report(record: dict[str, Any], path: Path) -> None:
-    for line in summary_lines(record, path):
+def _report(record: Record, path: Path) -> None:
+    for line in record.summary_lines(path):
         say(line)

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from taco_bench.cards.protocols import ProtocolCard, load_protocol
 from taco_bench.methods.registry import MethodEntry, get_method
-from taco_bench.records.types import ResultError, read_record
+from taco_bench.records.types import Record, ResultError, load_record
 from taco_bench.store.reading import InputFileError, load_json
 from taco_bench.store.run_files import REQUEST_FILE, RESULT_FILE, RunDirError, folder_name
 
@@ -109,7 +109,7 @@ def holds_request(run_dir: Path, request: RunRequest) -> bool:
     return all(saved.get(key) == wanted[key] for key in _SAME_RUN_KEYS)
 
 
-def finished_record(request: RunRequest) -> dict[str, Any] | None:
+def finished_record(request: RunRequest) -> Record | None:
     """The result record of this request's run if it has finished, else None.
 
     A transfer protocol runs SAC-scratch for its costs, and ``--method sac`` may ask
@@ -122,14 +122,14 @@ def finished_record(request: RunRequest) -> dict[str, Any] | None:
     if not path.exists() or not holds_request(run_dir, request):
         return None
     try:
-        record = read_record(path)
+        record = load_record(path)
     except ResultError as err:  # a corrupt record is the run folder's state, said in a line
         raise RunDirError(f"{err}; it was left untouched: restore the file, or move the run "
                           f"folder {run_dir} aside to run again") from None
-    if record["protocol"]["hash"] != request.protocol.hash:
+    if record.protocol_hash != request.protocol.hash:
         raise RunDirError(
             f"{run_dir} holds a finished run of an older {request.protocol.name} card "
-            f"(hash {record['protocol']['hash']}, the card is now {request.protocol.hash}): "
+            f"(hash {record.protocol_hash}, the card is now {request.protocol.hash}): "
             "choose another --out to run the current card")
     return record
 

@@ -24,6 +24,7 @@ from taco_bench.cards.tasksets import TaskSetCard
 from taco_bench.envs.registration import task_set_id
 from taco_bench.logs.metrics_file import MetricsFileError, read_metrics
 from taco_bench.methods.base import TransferSource
+from taco_bench.records.parts import SourceRun
 from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.stages import Context, StageJob, say, train_jobs
 from taco_bench.store.checkpoint import load_checkpoint
@@ -42,7 +43,7 @@ class SourcePolicy:
     """A source run's best policy, and what the result record says about it."""
 
     source: TransferSource
-    info: dict[str, Any]  # dir, task set, tasks, best evaluation: the record's source_run
+    run: SourceRun  # its folder, task set, tasks, best evaluation: a record's source_run
 
 
 def source_key(plan: StagePlan, source_set: TaskSetCard) -> str:
@@ -150,12 +151,12 @@ def _best_of(folder: Path, source_set: TaskSetCard, mode: str,
                           f"source set {source_set.name} ({', '.join(source_set.tasks)})")
     if header is None:
         header = read_metrics(folder / METRICS, "header")[0]
-    info = {"dir": str(folder), "task_set": source_set.name,
-            "tasks": list(source_set.tasks), "best_env_steps": best["eval"]["env_steps"],
-            "best_mean_success": best["eval"]["mean_success"],
-            # what the source run was, from its own header (the transfer may name it)
-            "method": header["method"]["name"], "method_hash": header["method"]["hash"],
-            "budget": header.get("budget"), "stage": header.get("stage")}
-    say(f"source policy: {folder} (best evaluation {info['best_mean_success']:.3f} at "
-        f"{info['best_env_steps']} env steps)")
-    return SourcePolicy(TransferSource(best["agent"], task_spec(source_set.tasks), mode), info)
+    run = SourceRun(dir=str(folder), task_set=source_set.name, tasks=source_set.tasks,
+                    best_env_steps=best["eval"]["env_steps"],
+                    best_mean_success=best["eval"]["mean_success"],
+                    # what the source run was, from its own header (the transfer may name it)
+                    method=header["method"]["name"], method_hash=header["method"]["hash"],
+                    budget=header.get("budget"), stage=header.get("stage"))
+    say(f"source policy: {folder} (best evaluation {run.best_mean_success:.3f} at "
+        f"{run.best_env_steps} env steps)")
+    return SourcePolicy(TransferSource(best["agent"], task_spec(source_set.tasks), mode), run)

@@ -11,7 +11,7 @@ import contextlib
 import shlex
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +32,7 @@ from taco_bench.loop.stack import StackedStages, reconcile_pending
 from taco_bench.loop.stage_loop import MethodFailed, StageOutcome, StageRun, checked_actions
 from taco_bench.loop.stopping import raise_if_requested
 from taco_bench.methods.base import Method
+from taco_bench.records.parts import RunHeader
 from taco_bench.runner.request import RunRequest, stage_video_dir
 from taco_bench.store.atomic import remove_orphans
 from taco_bench.store.checkpoint import load_checkpoint, save_checkpoint
@@ -53,7 +54,7 @@ class Context:
     plan: BudgetPlan  # the budget's stages for this method and --set, resolved once
     device: torch.device
     run_dir: Path
-    common: dict[str, Any] = field(default_factory=dict)  # fields of every header/record
+    common: RunHeader | None = None  # what every stage's header and the record share
     compile: str | None = None  # torch.compile mode of the updates (None: eager)
     warned_eager: bool = False  # said once that the method cannot compile
     resuming: bool = False  # --resume: a started stage must have a checkpoint...
@@ -63,7 +64,7 @@ class Context:
         """A stage's first metrics line: what it is, and what every stage of the run shares."""
         card = plan.card
         header = {
-            **self.common, "role": plan.role, "stage": to_plain(plan.stage),
+            **to_plain(self.common), "role": plan.role, "stage": to_plain(plan.stage),
             "method": {"name": card.name, "hash": card.hash, "card": card.as_dict(),
                        "distribution": self.request.method.distribution},
             "env": {"id": plan.env_id, "kwargs": dict(plan.env_kwargs)},

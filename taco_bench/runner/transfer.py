@@ -18,8 +18,11 @@ from taco_bench.cards.schema import to_plain
 from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
 from taco_bench.envs.registration import single_task_id
 from taco_bench.methods.base import Method
+from taco_bench.records.parts import ScratchResult, TargetEnv, TargetResult
 from taco_bench.records.protocol_metrics import seed_transfer_costs
+from taco_bench.records.types import TransferRecord
 from taco_bench.runner.agents import build_agent, task_spec
+from taco_bench.runner.results import RecordBody, curve_of
 from taco_bench.runner.sources import SourcePolicy
 from taco_bench.runner.stages import Context, StageJob, evaluate_only, index_kwargs, say, train_jobs
 
@@ -48,14 +51,14 @@ def _target_jobs(ctxs: Sequence[Context], pair_sources: Sequence[SourcePolicy | 
 
 
 def run_transfer(ctxs: Sequence[Context], sources: Sequence[Mapping[str, SourcePolicy]],
-                 scratch_targets: Sequence[Mapping[str, dict[str, Any]] | None]
-                 ) -> list[dict[str, Any]]:
+                 scratch_targets: Sequence[Mapping[str, TargetResult] | None]
+                 ) -> list[RecordBody]:
     """The transfer record's body of each seed (one, or a stack). ``sources[i]``: seed
     i's source policy by source set (empty for methods that start from scratch);
     ``scratch_targets[i]``: SAC-scratch's targets by task (None for SAC-scratch)."""
     first = ctxs[0]
     protocol, plan = first.request.protocol, first.plan
-    targets: list[list[dict[str, Any]]] = [[] for _ in ctxs]
+    targets: list[list[TargetResult]] = [[] for _ in ctxs]
     walls = [0.0 for _ in ctxs]
     for pair in protocol.transfers:
         every = load_task_set(pair.targets).tasks
@@ -76,33 +79,29 @@ def run_transfer(ctxs: Sequence[Context], sources: Sequence[Mapping[str, SourceP
                 reached = [0 if protocol.reached(curve[-1]["mean_success"]) else None
                            for curve in curves]
             for i, (curve, reached_at) in enumerate(zip(curves, reached)):
-                targets[i].append(_target_record(
+                targets[i].append(_target_result(
                     jobs[i].plan, pair.source, curve, reached_at, pair_sources[i],
                     scratch_targets[i]))
-    return [{"kind": "transfer", "stage": to_plain(plan.train.stage), "source_stage": (
-        None if plan.source is None else to_plain(plan.source.stage)),
-        "method_card": plan.train.card.as_dict(), "method_hash": plan.train.card.hash,
-        "transfer_mode": protocol.transfer_mode,
-        "success_threshold": protocol.success_threshold, "targets": seed_targets,
-        "wall_time": wall} for seed_targets, wall in zip(targets, walls)]
+    source_stage = None if plan.source is None else to_plain(plan.source.stage)
+    return [RecordBody(TransferRecord, plan.train.card, wall, dict(
+        stage=to_plain(plan.train.stage), source_stage=source_stage,
+        transfer_mode=protocol.transfer_mode, success_threshold=protocol.success_threshold,
+        targets=tuple(seed_targets))) for seed_targets, wall in zip(targets, walls)]
 
 
-def _target_record(plan: StagePlan, source_set: str, curve: list[dict[str, Any]],
+def _target_result(plan: StagePlan, source_set: str, evals: Sequence[Mapping[str, Any]],
                    reached_at: int | None, source: SourcePolicy | None,
-                   scratch: Mapping[str, dict[str, Any]] | None) -> dict[str, Any]:
+                   scratch: Mapping[str, TargetResult] | None) -> TargetResult:
     task, stage = plan.tasks[0], plan.stage
-    target = {
-        "task": task, "source": source_set, "reached": reached_at is not None,
-        "n": reached_at, "step_cap": stage.total_env_steps,
-        "final_success": curve[-1]["mean_success"],
-        "env": {"id": plan.env_id, "kwargs": dict(plan.env_kwargs),
-                "episode_length": stage.episode_length},
-        "curve": [{"env_steps": p["env_steps"], "success": p["success"]} for p in curve],
-        "source_run": None if source is None else source.info,
-    }
+    costs: dict[str, object] = {}
     if scratch is not None and task in scratch:
         base = scratch[task]
-        cost, relative = seed_transfer_costs(reached_at, base["n"])
-        target.update(scratch={"n": base["n"], "reached": base["reached"]},
-                      transfer_cost=cost, relative_transfer_cost=relative)
-    return target
+        cost, relative = seed_transfer_costs(reached_at, base.n)
+        costs = dict(scratch=ScratchResult(n=base.n, reached=base.reached),
+                     transfer_cost=cost, relative_transfer_cost=relative)
+    return TargetResult(
+        task=task, source=source_set, reached=reached_at is not None, n=reached_at,
+        step_cap=stage.total_env_steps, final_success=evals[-1]["mean_success"],
+        env=TargetEnv(id=plan.env_id, kwargs=dict(plan.env_kwargs),
+                      episode_length=stage.episode_length),
+        curve=curve_of(evals), source_run=None if source is None else source.run, **costs)

@@ -60,7 +60,7 @@ def record_problems(record: RecordLike, protocol: ProtocolCard,
     itself (what its kind must satisfy:
     :meth:`taco_bench.records.types.Record.protocol_problems`)."""
     record = as_record(record)
-    version = record.data["protocol"]["version"]
+    version = record.protocol.version
     if version != protocol.version:  # a hash of the card as it is, beside another version
         return [("protocol.version", f"is {version}, and the {protocol.name} card it names "
                  f"by its hash is version {protocol.version} (the record was edited)")]
@@ -116,8 +116,10 @@ def _evidence_problems(record: Record, files: Mapping[str, Mapping[str, Path]]
         problems.append(("evidence", "does not name the record's stages"))
     points = record_snapshot_steps(record)
     for stage, curve in curves.items():
-        hashes = dict(evidence.get(stage, {}))
-        named = hashes.pop("snapshots", {})
+        named_files = evidence.get(stage)
+        hashes = {} if named_files is None else {"metrics": named_files.metrics,
+                                                 "policy": named_files.policy}
+        named = {} if named_files is None else dict(named_files.snapshots or {})
         if sorted(named, key=int) != [str(step) for step in points[stage]]:
             problems.append((f"evidence.{stage}.snapshots", f"names the points "
                              f"{sorted(map(int, named))}; the stage keeps those at "
@@ -144,8 +146,8 @@ def _evidence_problems(record: Record, files: Mapping[str, Mapping[str, Path]]
         except MetricsFileError as err:
             problems.append((f"metrics ({stage})", str(err)))
             continue
-        logged = [{"env_steps": line["env_steps"], "success": line["success"]} for line in lines]
-        if logged != curve:
+        logged = [(line["env_steps"], line["success"]) for line in lines]
+        if logged != [(point.env_steps, dict(point.success)) for point in curve]:
             problems.append((f"curve ({stage})", "differs from the eval lines of its "
                              "metrics.jsonl"))
     return problems
@@ -255,7 +257,6 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
     import torch
 
     typed = as_record(record)
-    record = typed.data  # the JSON, for the lines below that read it by key
 
     from taco_bench.cards.plan import plan_budget
     from taco_bench.loop.evaluation import unseen_goals
@@ -264,24 +265,24 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
     from taco_bench.runner.stages import evaluate_agent
     from taco_bench.store.checkpoint import load_checkpoint
 
-    plan = plan_budget(protocol, budget, get_method(record["method"]["name"]).card()
-                       ).train.for_seed(record["seed"])
+    plan = plan_budget(protocol, budget, get_method(typed.method_name).card()
+                       ).train.for_seed(typed.seed)
     problems: list[Problem] = []
-    stated = final_success(record)
+    stated = final_success(typed)
     curves = typed.stage_curves()
     snapshots = snapshots or {}
-    alpha = ALPHA / max(1, sum(map(len, record_snapshot_steps(record).values())))
+    alpha = ALPHA / max(1, sum(map(len, record_snapshot_steps(typed).values())))
 
     def evaluated(name: str, path: Path, unseen: bool = False):
         """The policy in ``path`` evaluated as the run evaluated stage ``name``; with
         ``unseen``, on GPU_RECHECK_FACTOR times as many goals the run never used
         (on the run's own, where its tasks have no others)."""
         setup = typed.stage_env(name)  # MTRL's task set, or a target (after its source's)
-        env, tasks, kwargs = setup.env, setup.tasks, setup.kwargs
+        tasks, kwargs = setup.tasks, setup.kwargs
         spec = task_spec(setup.agent_tasks)
-        agent = build_agent(plan.card, spec, torch.device("cpu"), record["seed"])
+        agent = build_agent(plan.card, spec, torch.device("cpu"), typed.seed)
         agent.load_policy_state(load_checkpoint(path)["policy"])
-        stage_plan = plan.on_env(setup.role, env["id"], tasks, kwargs)
+        stage_plan = plan.on_env(setup.role, setup.env_id, tasks, kwargs)
         goals = None
         if unseen:
             per_task = stage_plan.stage.eval_episodes_per_task
@@ -291,7 +292,7 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
         return evaluate_agent(agent, stage_plan, "sync", torch.device("cpu"), goals=goals)
 
     for name, path in policies.items():
-        digest = typed.evidence[name]["policy"]
+        digest = typed.evidence[name].policy
         if file_sha256(path) != digest:
             problems.append((f"evidence.{name}.policy", f"{path} is not the policy the record "
                              "was made with (its sha256 differs)"))
@@ -304,8 +305,8 @@ def reevaluation_problems(record: RecordLike, policies: Mapping[str, Path],
             problems.append((f"success ({name})", f"the policy re-evaluated gives "
                              f"{_rates(result.per_task())}; the record says "
                              f"{_rates(stated[name])}{where}"))
-        named = typed.evidence[name].get("snapshots", {})
-        points = {point["env_steps"]: point["success"] for point in curves[name]}
+        named = typed.evidence[name].snapshots or {}
+        points = {point.env_steps: dict(point.success) for point in curves[name]}
         for step, snapshot in sorted(snapshots.get(name, {}).items()):
             field = f"evidence.{name}.snapshots.{step}"
             if not Path(snapshot).exists():

@@ -157,7 +157,7 @@ def admit(results_dir: Path, results: Results | None = None) -> Admission:
             passed = []
             for record in sorted(records, key=lambda r: r.seed):
                 path = _record_path(results_dir, protocol, record)
-                card, problems = admission_problems(record.to_json(), pins, FULL_BUDGET)
+                card, problems = admission_problems(record, pins, FULL_BUDGET)
                 if card is not None:
                     problems += published_problems(record, path.with_suffix(""))
                 refused += [f"{path}: {field}: {reason}" for field, reason in problems]
@@ -480,8 +480,8 @@ def build_pages(results_dir: Path) -> Pages:
         for method, rs in records.items():
             stamps, problems = counted_stamps(results_dir / name / folder_name(method), allowed)
             stamp_notes += problems
-            marks[method] = (row_mark([r.to_json() for r in rs], stamps)
-                             + version_mark(r.to_json() for r in rs))
+            marks[method] = (row_mark(list(rs), stamps)
+                             + version_mark(rs))
         table, (short, full) = section(card, records, marks)
         link = f"{FIGURES}/{name}.md"
         out += [f"## {name}", "", *head, *table, "", *short, *([""] if short else []),
@@ -695,7 +695,7 @@ def verify(results_dir: Path, policies: Path, signing: Signing | None = None) ->
                 if evaluated and not found:
                     passed[results_dir / protocol / folder_name(method)].append(record)
     for row, records in sorted(passed.items()) if signing is not None else ():
-        add_stamps(row, [record.to_json() for record in records], LEADERBOARD, signing)
+        add_stamps(row, list(records), LEADERBOARD, signing)
     for line in admission.refused:
         print(f"refused {line}", file=sys.stderr)
     for line in problems:

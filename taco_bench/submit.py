@@ -24,14 +24,13 @@ import argparse
 import sys
 from collections import defaultdict
 from pathlib import Path
-from typing import Any
 
 from taco_bench.cards.protocols import FULL_BUDGET, ProtocolCard
 from taco_bench.cli import add_signing_flags, add_version_flag, one_line, signing_from
 from taco_bench.records.evidence_files import published_metrics, submission_files
 from taco_bench.records.signatures import SigningError
 from taco_bench.records.stamps import SUBMIT, Signing, add_stamps
-from taco_bench.records.types import ResultError, as_record, read_record, record_text
+from taco_bench.records.types import Record, ResultError, load_record, record_text
 from taco_bench.runner.admission import admission_problems, pinned_versions, seed_shortfall
 from taco_bench.runner.verification import (
     GPU_RECHECK_FACTOR,
@@ -61,7 +60,7 @@ def smoke_refusal(path: Path, budget: str) -> str:
             f"submission on {budget} runs)")
 
 
-def _verify_problems(record: dict[str, Any], path: Path, card: ProtocolCard,
+def _verify_problems(record: Record, path: Path, card: ProtocolCard,
                      budget: str) -> list[Problem]:
     policies, snapshots = run_folder_policies(record, path.parent)
     kept = sum(len(points) for points in snapshots.values())
@@ -73,7 +72,7 @@ def _verify_problems(record: dict[str, Any], path: Path, card: ProtocolCard,
                                                            snapshots.get(stage, {}), budget)]
     if not problems:  # what it found, said (a failure says it as its problems)
         how = ("exactly (a CPU run: evaluation is deterministic)"
-               if as_record(record).device.startswith("cpu") else
+               if record.device.startswith("cpu") else
                "the final exactly, the snapshots within sampling error of an evaluation "
                f"on {GPU_RECHECK_FACTOR}x as many goals the run did not use (a GPU run)")
         print("  re-evaluated: each stage's final success"
@@ -82,14 +81,14 @@ def _verify_problems(record: dict[str, Any], path: Path, card: ProtocolCard,
     return problems
 
 
-def check_record(path: Path, record: dict[str, Any], pins: dict[str, str],
+def check_record(path: Path, record: Record, pins: dict[str, str],
                  verify: bool = False, dry_run: bool = False) -> list[str]:
     """Problems with one (schema-valid) record, each naming the field and the fix: its
     provenance, the protocol's budget and its own arithmetic, the run folder's files
     it came from, and (``verify``) its final policies evaluated again. A record of
     another budget than full is refused in one line, unless ``dry_run`` (a rehearsal):
     then it is held against its own budget of the card, as a full one is against full."""
-    budget = record["budget"]
+    budget = record.budget
     if budget != FULL_BUDGET and not dry_run:
         return [smoke_refusal(path, budget)]
     card, problems = admission_problems(record, pins, budget)
@@ -115,7 +114,7 @@ def _seed_problems(run_dir: Path, groups: Groups, dry_run: bool
         if short is None:
             continue
         line = f"{run_dir}: {protocol}/{method}: {short}"
-        full = any(record["budget"] == FULL_BUDGET for _, record in seeds.values())
+        full = any(record.budget == FULL_BUDGET for _, record in seeds.values())
         (notes if dry_run and not full else problems).append(line)
     return problems, notes
 
@@ -133,18 +132,18 @@ def collect(run_dir: Path, verify: bool = False, dry_run: bool = False
     pins = pinned_versions()
     for path in paths:
         try:
-            record = read_record(path)
+            record = load_record(path)
         except ResultError as err:
             problems.append(f"{err} (the file is not a valid result record; rerun the run)")
             continue
         problems += check_record(path, record, pins, verify, dry_run)
-        if record["budget"] != FULL_BUDGET and not dry_run:
+        if record.budget != FULL_BUDGET and not dry_run:
             continue  # refused in its one line; not counted among the seeds submitted
-        key = (record["protocol"]["name"], record["method"]["name"])
-        if record["seed"] in groups[key]:
-            problems.append(f"{path}: seed: seed {record['seed']} of {key[1]} on {key[0]} "
-                            f"appears twice (also {groups[key][record['seed']][0]})")
-        groups[key][record["seed"]] = (path, record)
+        key = (record.protocol_name, record.method_name)
+        if record.seed in groups[key]:
+            problems.append(f"{path}: seed: seed {record.seed} of {key[1]} on {key[0]} "
+                            f"appears twice (also {groups[key][record.seed][0]})")
+        groups[key][record.seed] = (path, record)
     seed_problems, notes = _seed_problems(run_dir, groups, dry_run)
     return groups, problems + seed_problems, notes
 
@@ -226,7 +225,7 @@ def _plan_lines(groups: Groups, results: Path, policies: Path) -> list[str]:
     """What a submit would write, a line per (protocol, method)."""
     lines = []
     for (protocol, method), seeds in sorted(groups.items()):
-        budgets = sorted({record["budget"] for _, record in seeds.values()})
+        budgets = sorted({record.budget for _, record in seeds.values()})
         files = sum(source.exists() for path, record in seeds.values()
                     for source in submission_files(record, path.parent).values())
         where = f"{protocol}/{folder_name(method)}"
@@ -256,7 +255,7 @@ def _rehearse(args: argparse.Namespace, groups: Groups, problems: list[str],
     print(f"dry run: submit would accept {records} record(s); nothing was written:")
     for line in _plan_lines(groups, results, policies):
         print(f"  {line}")
-    budgets = {record["budget"] for seeds in groups.values() for _, record in seeds.values()}
+    budgets = {record.budget for seeds in groups.values() for _, record in seeds.values()}
     if budgets != {FULL_BUDGET}:
         print("the leaderboard takes full-budget records only: run with --budget full, "
               "then submit without --dry-run")

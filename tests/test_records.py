@@ -47,6 +47,21 @@ def test_a_record_on_disk_reads_and_writes_back_byte_for_byte(path, tmp_path):
     assert Record.from_json(json.loads(text)).dumps() == text
 
 
+def test_every_record_a_smoke_run_writes_reads_back_to_the_same_bytes(smoke_runs):
+    """The records a run writes now (an MTRL run, a transfer and the SAC-scratch baseline
+    it runs first, and any others this session's smoke runs left), not only the two kept
+    in tests/data: each reads back as its type and writes the same bytes again."""
+    smoke_runs.get("random", "mtrl-mt10")
+    smoke_runs.get("random", "transfer-3to1")
+    paths = sorted(smoke_runs.out.rglob("result.json"))
+    kinds = set()
+    for path in paths:
+        record = load_record(path)
+        assert record.dumps() == path.read_text(), path
+        kinds.add(record.KIND)
+    assert len(paths) >= 3 and kinds == {"mtrl", "transfer"}
+
+
 def test_the_kind_picks_the_type_and_to_json_is_a_copy():
     mtrl, transfer = _json("mtrl-mt10-paco.json"), _json("transfer-3to1-paco.json")
     assert type(Record.from_json(mtrl)) is MtrlRecord

@@ -6,6 +6,7 @@ and shut down by the test; one of its workers is SIGKILLed mid-run, by its PID.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -59,7 +60,7 @@ def test_the_plan_shares_sources_and_baselines_and_leaves_misfits_out():
     order = list(plan)
     assert all(order.index(need) < order.index(name) for name, node in plan.items()
                for need in node.needs)
-    stacked = build_plan(SweepSpec(**{**spec.as_dict(), "stack": True}))
+    stacked = build_plan(dataclasses.replace(spec, stack=True))
     # one stack a cell, but for random, which cannot stack (it does not learn)
     assert {n.seeds for n in stacked if n.method != "random"} == {(0, 1)}
     assert {n.seeds for n in stacked if n.method == "random"} == {(0,), (1,)}
@@ -222,14 +223,14 @@ def test_a_sweep_through_submitits_local_executor(tmp_path):
 
 
 def test_a_node_that_fails_fails_alone_and_its_dependents_are_skipped(tmp_path):
-    from taco_bench.sweep.execute import execute
+    from taco_bench.sweep.execute import NodeOutcome, execute
 
     spec = SweepSpec(methods=("paco",), protocols=("transfer-mt10",), seeds=(0,),
-                     out=str(tmp_path), budget="smoke").as_dict()
-    failed = {"name": "transfer-mt10-sac-smoke-s0", "state": "failed"}
-    plan = {n.name: n.as_dict() for n in build_plan(SweepSpec(**spec))}
+                     out=str(tmp_path), budget="smoke")
+    failed = NodeOutcome("transfer-mt10-sac-smoke-s0", "failed")
+    plan = {n.name: n for n in build_plan(spec)}
     outcome = execute(plan["transfer-mt10-paco-smoke-s0"], spec, failed)
-    assert outcome["state"] == "skipped" and "transfer-mt10-sac-smoke-s0" in outcome["error"]
+    assert outcome.state == "skipped" and "transfer-mt10-sac-smoke-s0" in outcome.error
     assert not (tmp_path / "transfer-mt10").exists()
 
 

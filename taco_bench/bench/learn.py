@@ -43,7 +43,7 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
                    device=device, vector_mode=vector_mode,
                    header={"bench": "learn", "seed": seed}, label=f"sac {task} s{seed}")
     outcome = train_stage(run)
-    curve = [(e["env_steps"], e["mean_success"]) for e in outcome.evals]
+    curve = [(e.env_steps, e.mean_success) for e in outcome.evals]
     return {"task": task, "seed": seed, "steps_to_0.9": outcome.reached_at, "curve": curve,
             "wall_time_s": outcome.wall_time, "compile": compile_mode}
 
@@ -114,7 +114,7 @@ def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_inter
                           # --steps past a finished run's end: train on
                           options=BenchOptions(continue_finished=True))
     return {"method": method, "task_set": task_set, "seed": seed,
-            "curve": [(e["env_steps"], e["success"]) for e in outcome.evals],
+            "curve": [(e.env_steps, e.success) for e in outcome.evals],
             "wall_time_s": outcome.wall_time}
 
 

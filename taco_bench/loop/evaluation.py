@@ -9,7 +9,7 @@ envs' streams.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -43,6 +43,34 @@ class EvalResult:
 
     def per_task(self) -> dict[str, float]:
         return {task: float(rate) for task, rate in zip(self.tasks, self.success_rate)}
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One evaluation point of a stage, as the loop returns it and logs it (its eval
+    line in metrics.jsonl; a checkpoint keeps its JSON form, :meth:`to_json`)."""
+
+    env_steps: int
+    updates: int
+    success: dict[str, float]  # per task
+    mean_success: float
+    returns: dict[str, float]  # mean episode return per task
+
+    @classmethod
+    def of(cls, result: EvalResult, env_steps: int, updates: int) -> Evaluation:
+        returns = dict(zip(result.tasks, result.returns.mean(axis=1).tolist()))
+        return cls(env_steps, updates, result.per_task(), result.mean_success, returns)
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, object]) -> Evaluation:
+        """The point a checkpoint kept (one written before returns were kept has none)."""
+        return cls(data["env_steps"], data["updates"], dict(data["success"]),
+                   data["mean_success"], dict(data.get("returns", {})))
+
+    def to_json(self) -> dict[str, object]:
+        return {"env_steps": self.env_steps, "updates": self.updates,
+                "success": self.success, "mean_success": self.mean_success,
+                "returns": self.returns}
 
 
 def goal_orders(num_tasks: int, seed: int) -> np.ndarray:

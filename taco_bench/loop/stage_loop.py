@@ -43,7 +43,7 @@ from taco_bench.logs.sinks import make_sinks
 from taco_bench.loop import stopping
 from taco_bench.loop.allocator import keep_freed_memory
 from taco_bench.loop.batch_layout import make_layout, probs_over_agent_tasks
-from taco_bench.loop.evaluation import EvalResult, evaluate, evaluation_goals
+from taco_bench.loop.evaluation import EvalResult, Evaluation, evaluate, evaluation_goals
 from taco_bench.loop.policy import UniformExplorer, agent_policy
 from taco_bench.loop.progress import Progress, SeedProgress
 from taco_bench.loop.replay import ReplayBuffer
@@ -150,9 +150,9 @@ class BenchOptions:
 
 @dataclass
 class StageOutcome:
-    evals: list[dict[str, Any]]  # every evaluation: env_steps, success per task, mean
-    final: dict[str, Any]
-    best: dict[str, Any]
+    evals: list[Evaluation]  # every evaluation, in order
+    final: Evaluation
+    best: dict[str, float | int | None]  # the best evaluation's mean_success and env_steps
     reached_at: int | None  # env steps of the first evaluation >= success_threshold
     env_steps: int
     updates: int
@@ -160,10 +160,11 @@ class StageOutcome:
     seconds: dict[str, float] = field(default_factory=dict)  # this session's, per part
 
 
-def save_policy(stage_dir: Path, agent: Method, final_eval: dict[str, Any]) -> None:
+def save_policy(stage_dir: Path, agent: Method, final_eval: Evaluation) -> None:
     """The stage's final policy, with the evaluation it made (policy.pt: small, so that
     it can travel with a submission and be re-evaluated)."""
-    save_checkpoint(stage_dir / POLICY, {"policy": agent.policy_state(), "eval": final_eval})
+    save_checkpoint(stage_dir / POLICY, {"policy": agent.policy_state(),
+                                         "eval": final_eval.to_json()})
 
 
 def checkpoint_due(env_steps: int, boundary: int, interval: int) -> bool:
@@ -220,7 +221,7 @@ class StageLoop:
         # The evaluation points whose policy is kept (snapshots/<env_steps>.pt), which the
         # record hashes and --verify evaluates again against the curve
         self.snapshot_at = set(run.plan.snapshot_steps)
-        self.evals: list[dict[str, Any]] = []
+        self.evals: list[Evaluation] = []
         self.last_eval: EvalResult | None = None  # this session's latest, for --video
         self.reached_at: int | None = None
         self.elapsed = 0.0  # wall time of earlier sessions of this run (resume)
@@ -273,10 +274,9 @@ class StageLoop:
     def evaluate(self, env_steps: int) -> EvalResult:
         result = evaluate(self.eval_policy, self.eval_envs, self.run.tasks, self.goals)
         self.last_eval = result
-        record = {"env_steps": env_steps, "updates": self.agent.updates,
-                  "success": result.per_task(), "mean_success": result.mean_success,
-                  "returns": dict(zip(result.tasks, result.returns.mean(axis=1).tolist()))}
-        self.evals.append(record)
+        point = Evaluation.of(result, env_steps, self.agent.updates)
+        self.evals.append(point)
+        record = point.to_json()  # as the eval line and the checkpoints keep it
         self.log.write("eval", wall_time=self.wall_time(), **record)
         threshold = self.run.success_threshold
         first_reach = (threshold is not None and self.reached_at is None
@@ -317,7 +317,8 @@ class StageLoop:
         self._store_pending()  # a checkpoint holds every transition so far
         state = {
             "finished": finished,
-            "vstep": self.vstep, "best": self.best, "evals": self.evals,
+            "vstep": self.vstep, "best": self.best,
+            "evals": [point.to_json() for point in self.evals],
             "reached_at": self.reached_at, "wall_time": self.wall_time(),
             "metrics_size": self.log.size(), "probs": self.probs,
             "agent": self.agent.state_dict(),
@@ -353,7 +354,8 @@ class StageLoop:
                 "are kept, as .abandoned)")
         self.finished = still_finished(state, self.total_vector_steps,
                                        self.options.continue_finished)
-        self.vstep, self.best, self.evals = state["vstep"], state["best"], state["evals"]
+        self.vstep, self.best = state["vstep"], state["best"]
+        self.evals = [Evaluation.from_json(point) for point in state["evals"]]
         self.reached_at, self.elapsed = state["reached_at"], state["wall_time"]
         self.log.truncate(state["metrics_size"])
         if state["finished"] and not self.finished:

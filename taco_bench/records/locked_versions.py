@@ -12,6 +12,10 @@ import functools
 import sys
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from taco_bench.records.types import Record
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -53,10 +57,10 @@ def version_differences(versions: Mapping[str, str],
     return differences
 
 
-def version_mark(records: Iterable[Mapping[str, object]],
+def version_mark(records: Iterable[Record],
                  locked: Mapping[str, frozenset[str]] | None = None) -> str:
     """The mark a row's cell carries when any of its records ran off the lock ('' if none)."""
     locked = locked_versions() if locked is None else locked
     differences = sorted({difference for record in records for difference in
-                          version_differences(record.get("versions", {}), locked)})
+                          version_differences(record.versions, locked)})
     return f" **≠ lock:** {'; '.join(differences)}" if differences else ""

@@ -33,7 +33,7 @@ from typing import Any
 from taco_bench.records.evidence_files import now_iso
 from taco_bench.records.markdown import cell_text
 from taco_bench.records.signatures import AllowedSigner, SignatureError, check_signature, sign
-from taco_bench.records.types import ResultError
+from taco_bench.records.types import Record, RecordLike, ResultError
 from taco_bench.store.atomic import atomic_write_text
 from taco_bench.store.reading import InputFileError, load_json
 
@@ -63,9 +63,10 @@ def stamp_message(entry: Mapping[str, Any]) -> bytes:
     return json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
 
 
-def record_digest(record: Mapping[str, Any]) -> str:
+def record_digest(record: RecordLike) -> str:
     """``sha256:<hex>`` of the record as canonical JSON (its content, not its layout)."""
-    text = json.dumps(record, sort_keys=True, separators=(",", ":"))
+    data = record.to_json() if isinstance(record, Record) else record
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"))
     return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -121,7 +122,7 @@ def counted_stamps(folder: Path, allowed: list[AllowedSigner]
     return counted, problems
 
 
-def add_stamps(folder: Path, records: Iterable[Mapping[str, Any]], command: str,
+def add_stamps(folder: Path, records: Iterable[Record], command: str,
                signing: Signing) -> None:
     """Stamp ``records`` (all of one row, each re-evaluated and passed) in ``folder``,
     each entry signed by ``signing``'s key."""
@@ -133,18 +134,18 @@ def add_stamps(folder: Path, records: Iterable[Mapping[str, Any]], command: str,
         entry = {"record": record_digest(record), "command": command, "taco-bench": version,
                  "commit": commit, "checked": now_iso(), "signer": signing.signer}
         entry["signature"] = sign(stamp_message(entry), signing.key)
-        stamps[f"seed-{record['seed']}"] = entry
+        stamps[f"seed-{record.seed}"] = entry
     ordered = dict(sorted(stamps.items(), key=lambda item: int(item[0].split("-")[-1])))
     atomic_write_text(Path(folder) / STAMP_FILE, json.dumps(ordered, indent=2) + "\n")
 
 
-def row_mark(records: list[Mapping[str, Any]], stamps: Mapping[str, Mapping[str, Any]]
+def row_mark(records: list[Record], stamps: Mapping[str, Mapping[str, Any]]
              ) -> str:
     """What was checked of a row's ``records``, as its cell on the page says it
     (``stamps``: those that count, :func:`counted_stamps`)."""
     passed = []
     for record in records:
-        entry = stamps.get(f"seed-{record['seed']}")
+        entry = stamps.get(f"seed-{record.seed}")
         if entry is not None and entry["record"] == record_digest(record):
             passed.append(entry)
     if not records or len(passed) < len(records):

@@ -18,13 +18,12 @@ What the run's files add (their hashes, the curve in metrics.jsonl) is
 from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, requires
-from typing import Any
 
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.plan import plan_budget
 from taco_bench.cards.protocols import ProtocolCard, load_protocol
 from taco_bench.methods.registry import get_method
-from taco_bench.records.types import Problem
+from taco_bench.records.types import Problem, Record
 from taco_bench.runner.verification import record_problems
 
 
@@ -43,9 +42,9 @@ def pinned_versions() -> dict[str, str]:
     return pins
 
 
-def protocol_problems(record: dict[str, Any]) -> tuple[ProtocolCard | None, list[Problem]]:
+def protocol_problems(record: Record) -> tuple[ProtocolCard | None, list[Problem]]:
     """The record's protocol card if it is the current one (else None), and why not."""
-    name = record["protocol"]["name"]
+    name = record.protocol_name
     try:
         card = load_protocol(name)
     except UnknownNameError as err:
@@ -54,24 +53,24 @@ def protocol_problems(record: dict[str, Any]) -> tuple[ProtocolCard | None, list
         return None, [("protocol.name", f"'{name}' is an alias of the protocol card "
                        f"'{card.name}'; a record names its card (runs write it so): the "
                        "record was edited, rerun it")]
-    if record["protocol"]["hash"] != card.hash:
+    if record.protocol_hash != card.hash:
         return None, [("protocol.hash", f"differs from the current {card.name} card "
                        f"({card.hash[:19]}): the card changed since; rerun under the "
                        "current card")]
     return card, []
 
 
-def method_problems(record: dict[str, Any], card: ProtocolCard | None,
+def method_problems(record: Record, card: ProtocolCard | None,
                     budget: str) -> list[Problem]:
     """The record's method card against the installed one: its version, and its hash
     against the card the record's stage runs with (the stage's method_overrides
     applied; without the protocol card those are unknown, so the hash is not compared)."""
     try:
-        installed = get_method(record["method"]["name"]).card()
+        installed = get_method(record.method_name).card()
     except UnknownNameError as err:
         return [("method.name", f"{err} (install the plugin that provides it)")]
-    ran_card = record["method"].get("card")  # records before card versions: v1
-    ran = ran_card.get("version", 1) if isinstance(ran_card, dict) else 1
+    ran_card = record.method.card  # records before card versions: v1
+    ran = 1 if ran_card is None else ran_card.get("version", 1)
     if isinstance(ran, int) and ran < installed.version:
         return [("method.card.version", f"the run used {installed.name} card v{ran}; the "
                  f"installed card is v{installed.version}, which changed "
@@ -83,16 +82,16 @@ def method_problems(record: dict[str, Any], card: ProtocolCard | None,
     if card is None:
         return []
     current = plan_budget(card, budget, installed).train.card.hash
-    if record["method"]["hash"] != current:
+    if record.method_hash != current:
         return [("method.hash", f"differs from the installed method's card as the {budget} "
                  f"stage runs it ({current[:19]}): rerun with the current card")]
     return []
 
 
-def version_problems(record: dict[str, Any], pins: dict[str, str]) -> list[Problem]:
+def version_problems(record: Record, pins: dict[str, str]) -> list[Problem]:
     problems = []
     for package, version in pins.items():
-        ran = record["versions"].get(package)
+        ran = record.versions.get(package)
         if ran != version:
             used = "no recorded version" if ran is None else ran
             problems.append((f"versions.{package}", f"the run used {used}, the benchmark "
@@ -100,13 +99,13 @@ def version_problems(record: dict[str, Any], pins: dict[str, str]) -> list[Probl
     return problems
 
 
-def admission_problems(record: dict[str, Any], pins: dict[str, str], budget: str
+def admission_problems(record: Record, pins: dict[str, str], budget: str
                        ) -> tuple[ProtocolCard | None, list[Problem]]:
     """(the record's current protocol card, or None; every problem of the checks above),
     the record held against its protocol's ``budget``."""
     problems: list[Problem] = []
-    if record["overridden"]:
-        changed = ", ".join(f"{key}={value}" for key, value in record["overrides"].items())
+    if record.overridden:
+        changed = ", ".join(f"{key}={value}" for key, value in record.overrides.items())
         problems.append(("overridden", f"the run changed card values ({changed or 'by --set'}); "
                          "rerun without --set so that it is comparable"))
     card, found = protocol_problems(record)

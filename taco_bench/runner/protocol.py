@@ -88,7 +88,7 @@ def _run_mtrl(ctxs: Sequence[Context]) -> list[RecordBody]:
     bodies = []
     for evals, wall in runs:
         curve = curve_of(evals)
-        metrics = MtrlMetrics(success=curve[-1].success, mean_success=evals[-1]["mean_success"])
+        metrics = MtrlMetrics(success=curve[-1].success, mean_success=evals[-1].mean_success)
         bodies.append(RecordBody(MtrlRecord, card, wall, dict(
             stage=to_plain(stage), env=env, curve=curve, metrics=metrics)))
     return bodies

@@ -12,6 +12,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from taco_bench.loop.evaluation import Evaluation
 from taco_bench.records.evidence_files import now_iso, record_snapshot_steps, stage_evidence
 from taco_bench.records.parts import EvalPoint, MethodRef
 from taco_bench.records.types import Record, with_evidence
@@ -22,10 +23,10 @@ if TYPE_CHECKING:
     from taco_bench.runner.stages import Context
 
 
-def curve_of(evals: Sequence[Mapping[str, object]]) -> tuple[EvalPoint, ...]:
-    """The record's curve of a stage's evaluations (the loop's: env steps, success per
-    task, and what the metrics file keeps beside them)."""
-    return tuple(EvalPoint(env_steps=point["env_steps"], success=point["success"])
+def curve_of(evals: Sequence[Evaluation]) -> tuple[EvalPoint, ...]:
+    """The record's curve of a stage's evaluations (the loop's keep more: the updates
+    and returns its metrics file logs beside them)."""
+    return tuple(EvalPoint(env_steps=point.env_steps, success=point.success)
                  for point in evals)
 
 

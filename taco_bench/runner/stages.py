@@ -26,7 +26,7 @@ from taco_bench.envs.vector import make_vector_env
 from taco_bench.logs.metrics_file import MetricsLog, cover_problem
 from taco_bench.logs.sinks import make_sinks
 from taco_bench.loop.drive import train_stage
-from taco_bench.loop.evaluation import EvalResult, evaluate, evaluation_goals
+from taco_bench.loop.evaluation import EvalResult, Evaluation, evaluate, evaluation_goals
 from taco_bench.loop.policy import agent_policy
 from taco_bench.loop.stack import StackedStages, reconcile_pending
 from taco_bench.loop.stage_loop import MethodFailed, StageOutcome, StageRun, checked_actions
@@ -236,7 +236,7 @@ STOPPED_EVALUATING = ("before its evaluation ended (a method that does not learn
                       "checkpoint: it is evaluated again)")
 
 
-def evaluate_only(job: StageJob) -> list[dict[str, Any]]:
+def evaluate_only(job: StageJob) -> list[Evaluation]:
     """Methods that do not learn are scored once; their curve is flat by definition. The
     stage folder gets what a trained stage's has for the evidence: metrics.jsonl (its
     header and the one evaluation) and policy.pt."""
@@ -250,9 +250,7 @@ def evaluate_only(job: StageJob) -> list[dict[str, Any]]:
     # nothing (no checkpoint: the stage is evaluated afresh each time it is asked for).
     result = evaluate_agent(agent, job.plan, ctx.request.vector_mode, ctx.device, failed,
                             lambda: raise_if_requested(STOPPED_EVALUATING))
-    point = {"env_steps": 0, "updates": 0, "success": result.per_task(),
-             "mean_success": result.mean_success,
-             "returns": dict(zip(result.tasks, result.returns.mean(axis=1).tolist()))}
+    point = Evaluation.of(result, env_steps=0, updates=0)
     stage_dir.mkdir(parents=True, exist_ok=True)
     # Evaluated afresh each time the run is asked for; the sinks start at the first
     # write, after the cut, and take the stage up as a resumed one (no line twice).
@@ -260,10 +258,10 @@ def evaluate_only(job: StageJob) -> list[dict[str, Any]]:
     try:
         log.truncate(0)
         log.write("header", **ctx.header(job.plan))
-        log.write("eval", wall_time=0.0, **point)
+        log.write("eval", wall_time=0.0, **point.to_json())
     finally:
         log.close()
-    save_checkpoint(stage_dir / POLICY, {"policy": policy, "eval": point})
+    save_checkpoint(stage_dir / POLICY, {"policy": policy, "eval": point.to_json()})
     video_dir = stage_video_dir(ctx.request, stage_dir)
     if video_dir is not None:
         # From the state it evaluated with: a policy that draws (random) acts again

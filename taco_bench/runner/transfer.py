@@ -11,12 +11,12 @@ record exist first and hands them in.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
 
 from taco_bench.cards.plan import StagePlan
 from taco_bench.cards.schema import to_plain
 from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
 from taco_bench.envs.registration import single_task_id
+from taco_bench.loop.evaluation import Evaluation
 from taco_bench.methods.base import Method
 from taco_bench.records.parts import ScratchResult, TargetEnv, TargetResult
 from taco_bench.records.protocol_metrics import seed_transfer_costs
@@ -76,7 +76,7 @@ def run_transfer(ctxs: Sequence[Context], sources: Sequence[Mapping[str, SourceP
                 walls = [wall + outcome.wall_time for wall, outcome in zip(walls, outcomes)]
             else:
                 curves = [evaluate_only(job) for job in jobs]
-                reached = [0 if protocol.reached(curve[-1]["mean_success"]) else None
+                reached = [0 if protocol.reached(curve[-1].mean_success) else None
                            for curve in curves]
             for i, (curve, reached_at) in enumerate(zip(curves, reached)):
                 targets[i].append(_target_result(
@@ -89,7 +89,7 @@ def run_transfer(ctxs: Sequence[Context], sources: Sequence[Mapping[str, SourceP
         targets=tuple(seed_targets))) for seed_targets, wall in zip(targets, walls)]
 
 
-def _target_result(plan: StagePlan, source_set: str, evals: Sequence[Mapping[str, Any]],
+def _target_result(plan: StagePlan, source_set: str, evals: Sequence[Evaluation],
                    reached_at: int | None, source: SourcePolicy | None,
                    scratch: Mapping[str, TargetResult] | None) -> TargetResult:
     task, stage = plan.tasks[0], plan.stage
@@ -101,7 +101,7 @@ def _target_result(plan: StagePlan, source_set: str, evals: Sequence[Mapping[str
                      transfer_cost=cost, relative_transfer_cost=relative)
     return TargetResult(
         task=task, source=source_set, reached=reached_at is not None, n=reached_at,
-        step_cap=stage.total_env_steps, final_success=evals[-1]["mean_success"],
+        step_cap=stage.total_env_steps, final_success=evals[-1].mean_success,
         env=TargetEnv(id=plan.env_id, kwargs=dict(plan.env_kwargs),
                       episode_length=stage.episode_length),
         curve=curve_of(evals), source_run=None if source is None else source.run, **costs)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -29,7 +30,6 @@ import socket
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 from taco_bench.cards.files import UnknownNameError
 from taco_bench.cards.protocols import BUDGETS, FULL_BUDGET, load_protocol
@@ -58,8 +58,8 @@ from taco_bench.sweep.engines import (
     engine_module,
     ray_temp_dir_problem,
 )
-from taco_bench.sweep.execute import FINISHED, node_state
-from taco_bench.sweep.plan import SweepSpec, build_plan, describe, env_steps, misfits
+from taco_bench.sweep.execute import FINISHED, NodeOutcome, node_state
+from taco_bench.sweep.plan import Node, SweepSpec, build_plan, describe, env_steps, misfits
 
 PROGRESS = "sweep.json"
 LOCK = ".sweep.lock"  # held (flock) by the sweep running in this --out
@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _estimate(plan: list[dict[str, Any]], states: dict[str, str], budget: str) -> str:
+def _estimate(plan: list[Node], states: dict[str, str], budget: str) -> str:
     """Hours of training left, from the speed this machine last measured (bench accel
     writes it), or 'unknown'."""
     from taco_bench.bench.accel import last_speed
@@ -163,17 +163,16 @@ def _estimate(plan: list[dict[str, Any]], states: dict[str, str], budget: str) -
     speed = last_speed()
     if speed is None:
         return "unknown (no speed measured on this machine: python -m taco_bench.bench accel)"
-    steps = sum(env_steps(_node(node), budget) for node in plan
-                if states[node["name"]] != "finished")
+    steps = sum(env_steps(node, budget) for node in plan if states[node.name] != "finished")
     return (f"at most {steps / speed / 3600:.1f} h of runs at {speed:.0f} env steps/s "
             "(bench accel)")
 
 
-def summary(outcomes: list[dict[str, Any]]) -> str:
+def summary(outcomes: list[NodeOutcome]) -> str:
     lines = ["| node | state | wall | records |", "|---|---|---|---|"]
     for o in outcomes:
-        where = ", ".join(o.get("records", [])) or o.get("error", "")
-        lines.append(f"| {o['name']} | {o['state']} | {o.get('wall_s', 0.0):.0f} s | {where} |")
+        where = ", ".join(o.records) or o.error or ""
+        lines.append(f"| {o.name} | {o.state} | {o.wall_s:.0f} s | {where} |")
     return "\n".join(lines)
 
 
@@ -214,7 +213,7 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
                          vector_mode=args.vector_mode, compile=args.compile,
                          log=parse_sinks(args.log), cpus_per_run=args.cpus_per_run,
                          gpus_per_run=args.gpus_per_run)
-        plan = [node.as_dict() for node in build_plan(spec)]
+        plan = build_plan(spec)
     except (UnknownNameError, CardError, ValueError, SinkError) as err:
         print(f"error: {one_line(err)}", file=sys.stderr)
         return EXIT_USAGE
@@ -252,73 +251,65 @@ def _main(args: argparse.Namespace, argv: list[str]) -> int:
         return EXIT_INTERRUPTED
 
 
-def node_states(plan: list[dict[str, Any]], spec: SweepSpec) -> dict[str, str]:
+def node_states(plan: list[Node], spec: SweepSpec) -> dict[str, str]:
     """Each node's state; a node whose folder cannot be read (a corrupt run.json,
     result.json or checkpoint) 'fails: <why>': that node fails, the others run."""
-    spec_dict, states = spec.as_dict(), {}
+    states = {}
     for node in plan:
         try:
-            states[node["name"]] = node_state(node, spec_dict)
+            states[node.name] = node_state(node, spec)
         except ResultError as err:
-            states[node["name"]] = (f"fails: {one_line(err)} (move its run folder away to "
-                                    "run that run again)")
+            states[node.name] = (f"fails: {one_line(err)} (move its run folder away to "
+                                 "run that run again)")
         except (RunDirError, CheckpointError, OSError) as err:
-            states[node["name"]] = f"fails: {one_line(err)}"
+            states[node.name] = f"fails: {one_line(err)}"
         except Exception as err:  # e.g. a run.json of JSON that is not an object
-            states[node["name"]] = f"fails: {type(err).__name__}: {one_line(err)}"
+            states[node.name] = f"fails: {type(err).__name__}: {one_line(err)}"
     return states
 
 
-def _describe(plan: list[dict[str, Any]], spec: SweepSpec) -> str:
+def _describe(plan: list[Node], spec: SweepSpec) -> str:
     states = node_states(plan, spec)
-    return describe([_node(n) for n in plan], states, _estimate(plan, states, spec.budget),
-                    spec.budget)
+    return describe(plan, states, _estimate(plan, states, spec.budget), spec.budget)
 
 
-def _sweep(args: argparse.Namespace, spec: SweepSpec, plan: list[dict[str, Any]],
+def _sweep(args: argparse.Namespace, spec: SweepSpec, plan: list[Node],
            argv: list[str]) -> int:
     """The sweep itself, with --out held and the signals asking for a clean stop."""
     print(_describe(plan, spec), flush=True)
-    spec_dict = spec.as_dict()
     progress = Path(spec.out) / PROGRESS
-    outcomes: dict[str, dict[str, Any]] = {}
+    outcomes: dict[str, NodeOutcome] = {}
     started = time.perf_counter()
 
     def write_progress() -> None:
         atomic_write_text(progress, json.dumps({
-            "spec": spec_dict, "nodes": len(plan), "done": len(outcomes),
+            "spec": dataclasses.asdict(spec), "nodes": len(plan), "done": len(outcomes),
             "elapsed_s": time.perf_counter() - started,
-            "states": {n["name"]: outcomes.get(n["name"], {}).get("state", "waiting")
-                       for n in plan}, "outcomes": list(outcomes.values())}, indent=2) + "\n")
+            "states": {n.name: outcomes[n.name].state if n.name in outcomes else "waiting"
+                       for n in plan},
+            "outcomes": [o.to_json() for o in outcomes.values()]}, indent=2) + "\n")
 
-    def on_outcome(outcome: dict[str, Any]) -> None:
-        outcomes[outcome["name"]] = outcome
-        print(f"[{len(outcomes)}/{len(plan)}] {outcome['name']}: {outcome['state']}"
-              + (f" ({outcome['error']})" if outcome.get("error") else ""), flush=True)
+    def on_outcome(outcome: NodeOutcome) -> None:
+        outcomes[outcome.name] = outcome
+        print(f"[{len(outcomes)}/{len(plan)}] {outcome.name}: {outcome.state}"
+              + (f" ({outcome.error})" if outcome.error else ""), flush=True)
         write_progress()
 
     try:
-        results = ENGINES[args.engine].run(plan, spec_dict, on_outcome, args)
+        results = ENGINES[args.engine].run(plan, spec, on_outcome, args)
     except KeyboardInterrupt:  # the second signal: at once, from the last checkpoints
         write_progress()
         raise
     signum = stopping.requested()
     if signum is not None:
         write_progress()
-        finished = sum(o["state"] in FINISHED for o in outcomes.values())
+        finished = sum(o.state in FINISHED for o in outcomes.values())
         print(f"{stopping.Stopped(signum)}: the sweep stopped cleanly, {finished} of "
               f"{len(plan)} node(s) done, those in flight at a checkpoint; continue with: "
               f"{continue_command(argv, spec.out)}", file=sys.stderr)
         return stopping.Stopped(signum).exit_status
     print(summary(results))
-    return 0 if all(o["state"] in FINISHED for o in results) else 1
-
-
-def _node(data: dict[str, Any]):
-    from taco_bench.sweep.plan import Node
-
-    return Node(**{**data, "seeds": tuple(data["seeds"]), "needs": tuple(data["needs"]),
-                   "folders": tuple(data["folders"])})
+    return 0 if all(o.state in FINISHED for o in results) else 1
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Where a plan's nodes run: here (``local``), on a Ray cluster (``ray``), or as Slurm jobs
 through submitit (``slurm``). Every engine runs the same :func:`execute` on the same
-node dicts; each reports every outcome as it comes to ``on_outcome``.
+nodes (frozen dataclasses, pickled to a worker); each reports every outcome as it comes
+to ``on_outcome``.
 
 Ray: a node is a task with ``num_cpus`` / ``num_gpus`` from the plan, taking its needs'
 results as arguments (so it starts as soon as they finish and resources allow) and
@@ -25,12 +26,12 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from taco_bench.loop import stopping
-from taco_bench.sweep.execute import execute
+from taco_bench.sweep.execute import NodeOutcome, execute
+from taco_bench.sweep.plan import Node, SweepSpec
 
-Outcome = dict[str, Any]
+Outcome = NodeOutcome
 RAY_RETRIES = 3  # a lost node or a killed worker, not an error of the run's own
 
 
@@ -77,7 +78,7 @@ def _engine_module(name: str):
                             "'taco-bench[sweep]'") from None
 
 
-def run_local(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
+def run_local(plan: Sequence[Node], spec: SweepSpec,
               on_outcome: Callable[[Outcome], None]) -> list[Outcome]:
     """Every node in this process, in the plan's order (needs come first); the caller
     holds the signals (a stop asked ends the node in flight at its next checkpoint and
@@ -86,18 +87,22 @@ def run_local(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
     for node in plan:
         if stopping.requested() is not None:
             break
-        done[node["name"]] = execute(node, spec, *(done[n] for n in node["needs"]),
-                                     own_signals=False)
-        on_outcome(done[node["name"]])
-    return [done[node["name"]] for node in plan if node["name"] in done]
+        done[node.name] = execute(node, spec, *(done[n] for n in node.needs),
+                                  own_signals=False)
+        on_outcome(done[node.name])
+    return [done[node.name] for node in plan if node.name in done]
 
 
 def _stopped(name: str) -> Outcome:
-    return {"name": name, "state": "stopped", "wall_s": 0.0, "records": [],
-            "error": "stopped by the sweep's driver"}
+    return NodeOutcome(name, "stopped", error="stopped by the sweep's driver")
 
 
-def run_ray(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
+def _lost(name: str, err: Exception) -> Outcome:
+    """The outcome of a node whose worker or job died under it (not its run's error)."""
+    return NodeOutcome(name, "failed", error=f"{type(err).__name__}: {err}")
+
+
+def run_ray(plan: Sequence[Node], spec: SweepSpec,
             on_outcome: Callable[[Outcome], None], address: str | None = None
             ) -> list[Outcome]:
     """Every node as a Ray task on the cluster at ``address``: None starts a cluster of
@@ -119,13 +124,13 @@ def run_ray(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
         largest = max((n["Resources"].get("CPU", 0) for n in ray.nodes() if n["Alive"]),
                       default=1)
         remote = ray.remote(max_retries=RAY_RETRIES, retry_exceptions=False)(execute)
-        refs: dict[str, Any] = {}
+        refs: dict[str, object] = {}  # Ray's object refs, by node
         for node in plan:  # needs first, so their refs exist
-            options = {"num_cpus": min(node["cpus"], largest), "num_gpus": node["gpus"],
-                       "name": node["name"]}
-            refs[node["name"]] = remote.options(**options).remote(
-                node, spec, *(refs[n] for n in node["needs"]))
-        outcomes: dict[Any, Outcome] = {}
+            options = {"num_cpus": min(node.cpus, largest), "num_gpus": node.gpus,
+                       "name": node.name}
+            refs[node.name] = remote.options(**options).remote(
+                node, spec, *(refs[n] for n in node.needs))
+        outcomes: dict[object, Outcome] = {}
         pending = list(refs.values())
         names = {ref: name for name, ref in refs.items()}
         cancelled = False
@@ -142,25 +147,24 @@ def run_ray(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
                     if cancelled:  # stopped at a checkpoint, or never begun
                         continue
                     # retries spent: the worker kept dying
-                    outcomes[ref] = {"name": names[ref], "state": "failed", "wall_s": 0.0,
-                                     "records": [], "error": f"{type(err).__name__}: {err}"}
+                    outcomes[ref] = _lost(names[ref], err)
                 on_outcome(outcomes[ref])
-        return [outcomes[refs[node["name"]]] for node in plan if refs[node["name"]] in outcomes]
+        return [outcomes[refs[node.name]] for node in plan if refs[node.name] in outcomes]
     finally:
         if started_here:
             ray.shutdown()
 
 
-def run_slurm(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
+def run_slurm(plan: Sequence[Node], spec: SweepSpec,
               on_outcome: Callable[[Outcome], None], cluster: str | None = None,
               partition: str | None = None, time_min: int = 24 * 60,
               poll_s: float = 5.0) -> list[Outcome]:
     """Every node as a job of submitit's executor (``cluster``: None picks Slurm when it is
     there; 'local' runs the jobs as processes here, as the tests do)."""
     submitit = _engine_module("submitit")
-    folder = Path(spec["out"]) / "sweep-logs" / "submitit"
+    folder = Path(spec.out) / "sweep-logs" / "submitit"
     done: dict[str, Outcome] = {}
-    running: dict[str, Any] = {}
+    running: dict[str, object] = {}  # submitit's jobs, by node
     waiting = list(plan)
     cancelled = False
     while waiting or running:
@@ -170,31 +174,29 @@ def run_slurm(plan: Sequence[dict[str, Any]], spec: dict[str, Any],
                 cancelled = True
                 for job in running.values():  # a SIGTERM: a stop at its next checkpoint
                     job.cancel(check=False)
-        for node in [n for n in waiting if all(need in done for need in n["needs"])]:
+        for node in [n for n in waiting if all(need in done for need in n.needs)]:
             waiting.remove(node)
             executor = submitit.AutoExecutor(folder=folder, cluster=cluster)
-            options: dict[str, Any] = {"timeout_min": time_min, "name": node["name"],
-                                       "cpus_per_task": max(1, int(node["cpus"]))}
-            if node["gpus"]:
-                options["gpus_per_node"] = max(1, round(node["gpus"]))
+            options: dict[str, str | int] = {"timeout_min": time_min, "name": node.name,
+                                             "cpus_per_task": max(1, int(node.cpus))}
+            if node.gpus:
+                options["gpus_per_node"] = max(1, round(node.gpus))
             if partition is not None:
                 options["slurm_partition"] = partition
             executor.update_parameters(**options)
-            running[node["name"]] = executor.submit(
-                execute, node, spec, *(done[n] for n in node["needs"]))
+            running[node.name] = executor.submit(
+                execute, node, spec, *(done[n] for n in node.needs))
         for name, job in list(running.items()):
             if job.done():
                 try:
                     done[name] = job.result()
                 except Exception as err:  # the job itself died (time limit, node lost)
-                    done[name] = _stopped(name) if cancelled else {
-                        "name": name, "state": "failed", "wall_s": 0.0, "records": [],
-                        "error": f"{type(err).__name__}: {err}"}
+                    done[name] = _stopped(name) if cancelled else _lost(name, err)
                 del running[name]
                 on_outcome(done[name])
         if running:
             time.sleep(poll_s)
-    return [done[node["name"]] for node in plan if node["name"] in done]
+    return [done[node.name] for node in plan if node.name in done]
 
 
 @dataclass(frozen=True)
@@ -202,7 +204,7 @@ class Engine:
     """How ``--engine NAME`` runs a plan: ``run(plan, spec, on_outcome, options)``, where
     ``options`` are the sweep's command-line options, and the package it runs on."""
 
-    run: Callable[[Sequence[dict[str, Any]], dict[str, Any], Callable[[Outcome], None],
+    run: Callable[[Sequence[Node], SweepSpec, Callable[[Outcome], None],
                    argparse.Namespace], list[Outcome]]
     package: str | None  # None: nothing beyond taco-bench
 

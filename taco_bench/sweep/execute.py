@@ -9,32 +9,50 @@ import os
 import threading
 import time
 import traceback
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
 
 from taco_bench.envs.cores import CPUS_GRANTED
 from taco_bench.store.reading import InputFileError, load_json
 from taco_bench.store.run_files import CHECKPOINT, RESULT_FILE
+from taco_bench.sweep.plan import Node, SweepSpec
 
 LOG_DIR = "sweep-logs"  # under the sweep's --out: one log per node
 
 
-def _requests(node: dict[str, Any], spec: dict[str, Any]):
+@dataclass(frozen=True)
+class NodeOutcome:
+    """How a node ended, as every engine reports it (and the sweep's progress file)."""
+
+    name: str
+    state: str  # ran, resumed, finished, stopped, failed or skipped
+    wall_s: float = 0.0
+    records: tuple[str, ...] = ()  # its result records (a source node: its run folders)
+    error: str | None = None  # why it stopped, failed or was skipped
+    pid: int | None = None  # the process it ran in (None: it never started)
+
+    def to_json(self) -> dict[str, object]:
+        """Its JSON object, without the fields it does not have."""
+        return {key: list(value) if key == "records" else value
+                for key, value in asdict(self).items() if value is not None}
+
+
+def _requests(node: Node, spec: SweepSpec):
     from taco_bench.cards.protocols import load_protocol
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.request import RunRequest
 
-    seeds = tuple(node["seeds"])
-    protocol = load_protocol(node["protocol"])
-    return [RunRequest(method=get_method(node["method"]), protocol=protocol,
-                       budget=spec["budget"], seed=seed, out=Path(spec["out"]),
-                       device=spec["device"], vector_mode=spec["vector_mode"],
-                       compile=spec["compile"], stack=seeds if len(seeds) > 1 else (),
-                       log=tuple(spec.get("log", ())))
+    seeds = node.seeds
+    protocol = load_protocol(node.protocol)
+    return [RunRequest(method=get_method(node.method), protocol=protocol,
+                       budget=spec.budget, seed=seed, out=Path(spec.out),
+                       device=spec.device, vector_mode=spec.vector_mode,
+                       compile=spec.compile, stack=seeds if len(seeds) > 1 else (),
+                       log=spec.log)
             for seed in seeds]
 
 
-def node_state(node: dict[str, Any], spec: dict[str, Any]) -> str:
+def node_state(node: Node, spec: SweepSpec) -> str:
     """'finished', 'started' (a folder with a checkpoint or a run.json) or 'new'; raises
     (RunDirError, ResultError, CheckpointError) where a folder's run.json, result.json
     or checkpoint cannot be read."""
@@ -42,7 +60,7 @@ def node_state(node: dict[str, Any], spec: dict[str, Any]) -> str:
     from taco_bench.store.run_files import REQUEST_FILE
 
     requests = _requests(node, spec)
-    if node["kind"] == "run":
+    if node.kind == "run":
         started = [r for r in requests if (run_dir_for(r) / REQUEST_FILE).exists()]
         for request in started:  # a run.json that does not parse fails here, not later
             _check_request_file(run_dir_for(request) / REQUEST_FILE)
@@ -75,28 +93,28 @@ def _check_request_file(path: Path) -> None:
                       "folder away to run that run afresh)")
 
 
-def _source_folders(node: dict[str, Any], spec: dict[str, Any]) -> list[Path]:
+def _source_folders(node: Node, spec: SweepSpec) -> list[Path]:
     from taco_bench.store.run_files import folder_name
 
-    root = (Path(spec["out"]) / "sources" / folder_name(node["method"]) / node["source_set"]
-            / spec["budget"])
-    return [root / f"seed-{seed}-{node['source_key']}" for seed in node["seeds"]]
+    root = (Path(spec.out) / "sources" / folder_name(node.method) / node.source_set
+            / spec.budget)
+    return [root / f"seed-{seed}-{node.source_key}" for seed in node.seeds]
 
 
-def _finished_records(node: dict[str, Any], spec: dict[str, Any]) -> list[str]:
+def _finished_records(node: Node, spec: SweepSpec) -> tuple[str, ...]:
     from taco_bench.runner.request import run_dir_for
 
-    if node["kind"] == "run":
-        return [str(run_dir_for(r) / RESULT_FILE) for r in _requests(node, spec)]
-    return [str(folder) for folder in _source_folders(node, spec)]
+    if node.kind == "run":
+        return tuple(str(run_dir_for(r) / RESULT_FILE) for r in _requests(node, spec))
+    return tuple(str(folder) for folder in _source_folders(node, spec))
 
 
 FINISHED = ("ran", "resumed", "finished")  # the states of a node that got to its end
 
 
-def execute(node: dict[str, Any], spec: dict[str, Any], *needed: dict[str, Any],
-            own_signals: bool = True) -> dict[str, Any]:
-    """Run ``node`` (a plan node as a dict) of ``spec``; ``needed`` are the outcomes of
+def execute(node: Node, spec: SweepSpec, *needed: NodeOutcome,
+            own_signals: bool = True) -> NodeOutcome:
+    """Run ``node`` (a plan node) of ``spec``; ``needed`` are the outcomes of
     the nodes it needs (an engine passes them, so that it waits for them). Output goes
     to ``<out>/sweep-logs/<name>.log``; returns the node's outcome, never raises but
     on a second signal (KeyboardInterrupt). SIGINT and SIGTERM stop its runs at their
@@ -111,28 +129,27 @@ def execute(node: dict[str, Any], spec: dict[str, Any], *needed: dict[str, Any],
         return _execute(node, spec, needed)
 
 
-def _execute(node: dict[str, Any], spec: dict[str, Any], needed: tuple[dict[str, Any], ...]
-             ) -> dict[str, Any]:
+def _execute(node: Node, spec: SweepSpec, needed: tuple[NodeOutcome, ...]) -> NodeOutcome:
     from taco_bench.loop.stopping import Stopped
 
     start = time.perf_counter()
-    outcome: dict[str, Any] = {"name": node["name"], "pid": os.getpid(), "records": []}
-    failed = [n["name"] for n in needed if n["state"] not in FINISHED]
+    failed = [n.name for n in needed if n.state not in FINISHED]
     if failed:
-        return {**outcome, "state": "skipped", "wall_s": 0.0,
-                "error": f"needs {', '.join(failed)}, which did not finish"}
-    log = Path(spec["out"]) / LOG_DIR / f"{node['name']}.log"
+        return NodeOutcome(node.name, "skipped", pid=os.getpid(),
+                           error=f"needs {', '.join(failed)}, which did not finish")
+    outcome = NodeOutcome(node.name, "failed", pid=os.getpid())
+    log = Path(spec.out) / LOG_DIR / f"{node.name}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
-    os.environ[CPUS_GRANTED] = str(node["cpus"])  # the env workers size to the grant
-    (log.parent / f"{node['name']}.pid").write_text(str(os.getpid()))
+    os.environ[CPUS_GRANTED] = str(node.cpus)  # the env workers size to the grant
+    (log.parent / f"{node.name}.pid").write_text(str(os.getpid()))
     try:
         before = node_state(node, spec)
         with open(log, "a", encoding="utf-8") as handle, \
                 contextlib.redirect_stdout(handle), contextlib.redirect_stderr(handle):
-            print(f"== {node['name']} ({before}) in process {os.getpid()}", flush=True)
+            print(f"== {node.name} ({before}) in process {os.getpid()}", flush=True)
             if before == "finished":  # reported, never run again nor its record rewritten
-                outcome["records"] = _finished_records(node, spec)
-            elif node["kind"] == "run":
+                records = _finished_records(node, spec)
+            elif node.kind == "run":
                 from taco_bench.runner.protocol import run_protocols
                 from taco_bench.runner.request import run_dir_for
                 from taco_bench.store.run_files import REQUEST_FILE
@@ -142,21 +159,20 @@ def _execute(node: dict[str, Any], spec: dict[str, Any], needed: tuple[dict[str,
                 # restart: a retried run has no one to ask whether to redo a stage that
                 # was stopped before its first checkpoint
                 run_protocols(requests, resumes, restart=True)
-                outcome["records"] = [str(run_dir_for(r) / RESULT_FILE) for r in requests]
+                records = tuple(str(run_dir_for(r) / RESULT_FILE) for r in requests)
             else:
                 from taco_bench.runner.protocol import train_sources
 
-                outcome["records"] = train_sources(_requests(node, spec), restart=True)
+                records = tuple(train_sources(_requests(node, spec), restart=True))
         state = "finished" if before == "finished" else ("resumed" if before == "started"
                                                           else "ran")
-        outcome.update(state=state)
+        outcome = replace(outcome, state=state, records=records)
     except Stopped as stop:  # at a checkpoint: the next sweep resumes it
         with open(log, "a", encoding="utf-8") as handle:
             handle.write(f"{stop} at a checkpoint\n")
-        outcome.update(state="stopped", error=f"{stop} at a checkpoint")
+        outcome = replace(outcome, state="stopped", error=f"{stop} at a checkpoint")
     except Exception as err:  # a run that fails for a reason of its own fails alone
         with open(log, "a", encoding="utf-8") as handle:
             handle.write(traceback.format_exc())
-        outcome.update(state="failed", error=f"{type(err).__name__}: {err} (log: {log})")
-    outcome["wall_s"] = time.perf_counter() - start
-    return outcome
+        outcome = replace(outcome, error=f"{type(err).__name__}: {err} (log: {log})")
+    return replace(outcome, wall_s=time.perf_counter() - start)

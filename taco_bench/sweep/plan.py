@@ -13,16 +13,15 @@ Three kinds of node, each trained once and shared by every node that needs it:
 * the baseline is itself a ``run`` node (sac on the transfer protocol), shared by
   every method's transfer of that protocol, budget and seed.
 
-The plan is data (JSON-able dicts of strings and numbers), so that an engine can ship
+The plan is data (frozen dataclasses of strings and numbers), so that an engine can ship
 a node to another process or machine, and :func:`execute` can run it there.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from taco_bench.cards.overrides import Overrides
 from taco_bench.cards.protocols import ProtocolCard, load_protocol
@@ -46,9 +45,6 @@ class Node:
     source_set: str = ""  # a source node: the task set it trains on...
     source_key: str = ""  # ...and the key of its runs (runner/sources.py)
 
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
 
 @dataclass(frozen=True)
 class SweepSpec:
@@ -66,9 +62,6 @@ class SweepSpec:
     log: tuple[str, ...] = ()  # --log sinks of every run (logs/sinks.py)
     cpus_per_run: float | None = None  # None: the stage's envs + 1 (the learner)
     gpus_per_run: float | None = None  # None: 1 a stack, 0.25 a lone seed on CUDA, else 0
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def seeds_of(spec: SweepSpec, protocol: ProtocolCard) -> tuple[int, ...]:

@@ -17,7 +17,6 @@ import json
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 from taco_bench.cards.tasksets import metaworld_task_names
 from taco_bench.logs.metrics_file import read_metrics
@@ -107,7 +106,7 @@ def tidy_rows(path: Path, run: str) -> Iterator[tuple]:
                f"transfer/{field}", value)
 
 
-def _target_outcome(path: Path) -> dict[str, Any]:
+def _target_outcome(path: Path) -> dict[str, str | float]:
     """A transfer target stage's outcome from its run's record (n, reached, the costs;
     empty where the stage is no target of a finished transfer run). Absent numbers
     (n/a: not reached) are left empty, not zero."""

@@ -220,6 +220,7 @@ def _check_fact(path: Path, field: str, name: str, fact: Any) -> None:
         raise ResultError(path, f"{field}.value", f"{value!r}: must be {want} or {NOT_STATED!r}")
 
 
+# reported.toml's blocks as TOML tables: checked here field by field, shown as written
 def load_reported(path: Path | None = None) -> dict[str, list[dict[str, Any]]]:
     """reported.toml (kind -> blocks), every block checked: a table, a protocol card, rows,
     and each MEASURED fact with its citation. A bad file fails the page, naming the file
@@ -272,7 +273,7 @@ def _show(value: Any) -> str:
     return f"{value:,}" if type(value) is int else str(value)
 
 
-def _card_protocol(card: ProtocolCard) -> dict[str, Any]:
+def _card_protocol(card: ProtocolCard) -> dict[str, int]:
     """The MEASURED facts a card fixes, as reported.toml words them (a transfer card's
     train stage is each target's: its steps are the cap n_max)."""
     stage = card.full.train

@@ -19,6 +19,9 @@ import numpy as np
 
 from taco_bench.bench.sizes import FULL, BenchSize
 
+# A bench's figures as the JSON it prints and writes (--json): open, each bench its own.
+Figures = dict[str, Any]
+
 MODES = {"eager": None, "compiled": "default", "graph": "reduce-overhead"}
 SPEED_FILE = "speed.json"  # in taco-bench's cache: the last real run's env steps/s
 
@@ -73,7 +76,7 @@ def _learners(method: str, stack: int, device, size: BenchSize = FULL):
 
 
 def bench_updates(method: str, stack: int, modes: list[str], device,
-                  size: BenchSize = FULL) -> dict[str, Any]:
+                  size: BenchSize = FULL) -> Figures:
     """Update ms of ``stack`` seeds of ``method`` in each mode, and the eager update's
     share of torch's matmul rate at the same shapes."""
     import torch
@@ -82,7 +85,7 @@ def bench_updates(method: str, stack: int, modes: list[str], device,
     from taco_bench.bench.update import WARMUP_UPDATES, capture_matmuls, replay_matmuls
 
     rounds, updates = size.rounds, size.update_calls
-    out: dict[str, Any] = {"method": method, "stack": stack}
+    out: Figures = {"method": method, "stack": stack}
     for mode in modes:
         if mode == "graph" and device.type != "cuda":
             out[f"{mode}_ms"] = None  # CUDA graphs need CUDA
@@ -116,7 +119,7 @@ def bench_updates(method: str, stack: int, modes: list[str], device,
     return out
 
 
-def bench_vector_step(stack: int, steps: int = 300, prebuild: bool = True) -> dict[str, Any]:
+def bench_vector_step(stack: int, steps: int = 300, prebuild: bool = True) -> Figures:
     """ms per lockstep step of ``stack`` MT10 vector envs of 10 (each seed's own, on its
     share of the cores, as a stacked run builds them), every worker stepping at once."""
     import gymnasium as gym
@@ -208,7 +211,7 @@ def project_mtrl(update_ms: float, vector_step_ms: float, act_ms: float, store_m
 
 
 def real_run(method: str, stack: int, env_steps: int, device_name: str, out: str,
-             compile_mode: str | None, settings: tuple[str, ...] = ()) -> dict[str, Any]:
+             compile_mode: str | None, settings: tuple[str, ...] = ()) -> Figures:
     """``mtrl-mt10``'s full stage cut to ``env_steps`` a seed (its exploration, batch and
     evaluation kept), ``stack`` seeds stacked, through the real runner; the steady env
     steps/s from its last train lines (past exploration) and its wall time."""
@@ -240,7 +243,7 @@ def real_run(method: str, stack: int, env_steps: int, device_name: str, out: str
 
 def bench_accel(device_name: str, methods: list[str], stacks: list[int], modes: list[str],
                 real_steps: int, real_stack: int, out: str,
-                json_path: str | None = None, size: BenchSize = FULL) -> dict[str, Any]:
+                json_path: str | None = None, size: BenchSize = FULL) -> Figures:
     """Everything above, in one run, with the projections; prints one table. With
     ``json_path``, the figures so far are written there after every part (a run cut
     short by a time limit keeps what it measured). Only a ``FULL`` run's real speed is
@@ -255,7 +258,7 @@ def bench_accel(device_name: str, methods: list[str], stacks: list[int], modes: 
                 json.dump(figures, handle, indent=2)
 
     device = torch.device(device_name)
-    figures: dict[str, Any] = {"device": device_name, "torch": torch.__version__,
+    figures: Figures = {"device": device_name, "torch": torch.__version__,
                                "gpu": torch.cuda.get_device_name() if device.type == "cuda"
                                else None, "updates": [], "vector_steps": [], "projections": []}
     # the cheap parts first: a run cut short by its time limit still projects its rows
@@ -297,18 +300,18 @@ def bench_accel(device_name: str, methods: list[str], stacks: list[int], modes: 
     return figures
 
 
-def fastest(row: dict[str, Any], modes: list[str]) -> str:
+def fastest(row: Figures, modes: list[str]) -> str:
     """The mode whose update was fastest in ``row`` (what a user would run)."""
     return min((m for m in modes if row.get(f"{m}_ms")), key=lambda m: row[f"{m}_ms"])
 
 
-def _update_row(row: dict[str, Any], modes: list[str]) -> str:
+def _update_row(row: Figures, modes: list[str]) -> str:
     cells = [f"{m} {row[m + '_ms']:.2f} ms" if row.get(m + "_ms") else f"{m} n/a"
              for m in modes]
     return f"{row['method']} S={row['stack']}: " + ", ".join(cells)
 
 
-def table(figures: dict[str, Any], modes: list[str]) -> str:
+def table(figures: Figures, modes: list[str]) -> str:
     """The figures as one markdown table, then the projections and the real run."""
     head = ["method", "S", *(f"{m} ms" for m in modes), "matmul ms",
             *(f"{m} / matmul rate" for m in modes)]
@@ -341,14 +344,14 @@ def table(figures: dict[str, Any], modes: list[str]) -> str:
 
 
 def bench_ratios(methods: list[str], device_name: str, rounds: int = 8,
-                 size: BenchSize = FULL) -> dict[str, Any]:
+                 size: BenchSize = FULL) -> Figures:
     """Per method, interleaved round by round on one device (a shared machine's speed
     drifts; medians of per-round ratios do not): the compiled update's time over the
     eager one's, and the throughput of 2 stacked seeds over two lone updates."""
     import torch
 
     device = torch.device(device_name)
-    figures: dict[str, Any] = {}
+    figures: Figures = {}
     for method in methods:
         _, _, eager = _learners(method, 1, device, size)
         _, compiled_agent, compiled = _learners(method, 1, device, size)

@@ -59,7 +59,7 @@ def card_names(kind: str, root: Path | None = None) -> list[str]:
     return sorted(p.stem for p in folder.glob("*.toml")) if folder.is_dir() else []
 
 
-def read_toml(path: Path) -> dict[str, Any]:
+def read_toml(path: Path) -> dict[str, Any]:  # a table as read: a schema builds it
     """A card file's table: a regular UTF-8 file of at most CARD_LIMIT bytes, valid TOML."""
     try:
         return tomllib.loads(read_text_limited(path, CARD_LIMIT, "card"))

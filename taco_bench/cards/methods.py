@@ -69,6 +69,7 @@ class _CardHeader:
     description: str = param(help="what the method is")
     paper_name: str = param("", help="the method's name in the paper's tables")
     follows: str = param("", help="the papers and official code the card follows")
+    # each method's own hyper-parameters: open here, built into its config class
     config: Mapping[str, Any] = param(help="hyper-parameters, checked against the method")
     sources: Mapping[str, str] = param(help="config key -> where its value comes from")
     differences: tuple[Difference, ...] = param((), help="known departures, with reasons")
@@ -106,7 +107,7 @@ class MethodCard:
     def hash(self) -> str:
         return content_hash(self.as_dict())
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, Any]:  # the card's plain form (its config is open)
         """What the results depend on (and the hash covers): not the citations."""
         return {
             "name": self.name,
@@ -121,7 +122,7 @@ class MethodCard:
         return "; ".join(f"v{c.version}: {c.what}" for c in sorted(
             self.changes, key=lambda c: c.version) if c.version > version)
 
-    def with_config(self, changes: Mapping[str, Any], source: str) -> MethodCard:
+    def with_config(self, changes: Mapping[str, Any], source: str) -> MethodCard:  # --set's
         """The card with some hyper-parameters replaced, validated like the file."""
         config = replace(self.config, changes, source)
         return dataclasses.replace(self, config=config)

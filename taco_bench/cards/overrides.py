@@ -31,13 +31,14 @@ STAGE_PREFIXES = ("train", "source")
 
 @dataclass(frozen=True)
 class Overrides:
+    # a user's --set values, as given: open until the method's config builds them
     method: dict[str, Any] = field(default_factory=dict)
     stages: dict[str, dict[str, Any]] = field(default_factory=dict)  # "train"/"source"/"*"
 
     def __bool__(self) -> bool:
         return bool(self.method or self.stages)
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, Any]:  # the --set values above
         flat = {f"method.{k}": v for k, v in self.method.items()}
         for stage, values in self.stages.items():
             for key, value in values.items():

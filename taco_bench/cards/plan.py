@@ -25,6 +25,10 @@ from taco_bench.cards.protocols import ProtocolCard, Stage, load_protocol, snaps
 from taco_bench.cards.schema import to_plain
 from taco_bench.cards.seeding import RunSeeds, derive_seeds
 
+# What a stage's env is made with beyond its id (the agent's task indices, its tasks),
+# handed to gymnasium.make as is: open, as gymnasium's keyword arguments are.
+EnvKwargs = Mapping[str, Any]
+
 StageName = Literal["train", "source"]  # the budget's two stages (cards/protocols.Budget)
 Role = Literal["mtrl", "source", "target"]  # what a stage is in its run (headers say it)
 
@@ -44,7 +48,7 @@ class StagePlan:
     role: Role | None = None
     env_id: str | None = None
     tasks: tuple[str, ...] = ()  # the env's tasks, in its slot order
-    env_kwargs: Mapping[str, Any] = field(default_factory=dict)  # e.g. task_indices
+    env_kwargs: EnvKwargs = field(default_factory=dict)  # e.g. task_indices
     threshold: float | None = None  # transfer targets: the success that counts as reached
     stop_when_reached: bool = False  # ...and training stops there (finetune transfer)
 
@@ -58,7 +62,7 @@ class StagePlan:
                                    seeds=derive_seeds(seed, self.stage.num_envs))
 
     def on_env(self, role: Role, env_id: str, tasks: tuple[str, ...],
-               env_kwargs: Mapping[str, Any] | None = None) -> StagePlan:
+               env_kwargs: EnvKwargs | None = None) -> StagePlan:
         """The stage on one env. A transfer target also gets the protocol's success
         threshold, and stops at it in finetune mode (its cost needs no more)."""
         target = role == "target"

@@ -80,6 +80,7 @@ class Stage:
         help="env steps between checkpoints; a multiple of num_envs * episode_length, "
         "so that checkpoints fall on episode boundaries and resume exactly"
     )
+    # a method's hyper-parameters a stage sets: open, checked against each method's config
     method_overrides: Mapping[str, Any] = param(
         factory=lambda: MappingProxyType({}),
         help="method-card values this stage replaces (smoke budgets shrink networks)",

@@ -197,6 +197,7 @@ def _convert(value: Any, tp: Any, source: str, path: str, words: Vocabulary) -> 
     raise words.error(source, path, words.mismatch(tp, value))
 
 
+# ``data``: a table as read (TOML, JSON): open until this builds it
 def build(cls: type, data: Mapping[str, Any], source: str | Path, prefix: str = "",
           words: Vocabulary = CARD_WORDS) -> Any:
     """Build dataclass ``cls`` from ``data``, validating every field."""
@@ -259,7 +260,7 @@ def content_hash(obj: Any) -> str:
     return "sha256:" + hashlib.sha256(canonical.encode()).hexdigest()
 
 
-def replace(card: Any, changes: Mapping[str, Any], source: str) -> Any:
+def replace(card: Any, changes: Mapping[str, Any], source: str) -> Any:  # --set's, open
     """A copy of ``card`` with ``changes`` applied and validated like the card itself."""
     data = to_plain(card)
     data.update(changes)

@@ -13,10 +13,11 @@ has every member named here.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
+
+from taco_bench.store.checkpoint import State
 
 Episode = tuple[int, int]  # (slot of the task in the env's task list, goal index)
 
@@ -54,12 +55,12 @@ def build_task_envs(envs: gym.vector.VectorEnv) -> None:
     envs.call(BUILD_TASK_ENVS)
 
 
-def rng_states(envs: gym.vector.VectorEnv) -> list[dict[str, Any]]:
+def rng_states(envs: gym.vector.VectorEnv) -> list[State]:
     """Each sub-env's RNG state (plain Python: it goes into checkpoints)."""
     return [generator.bit_generator.state for generator in envs.get_attr(RNG)]
 
 
-def set_rng_states(envs: gym.vector.VectorEnv, states: Sequence[dict[str, Any]]) -> None:
+def set_rng_states(envs: gym.vector.VectorEnv, states: Sequence[State]) -> None:
     generators = []
     for state in states:
         generator = np.random.Generator(np.random.PCG64())

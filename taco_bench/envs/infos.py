@@ -14,7 +14,7 @@ _FINAL_KEYS = frozenset({"final_obs", "final_info", "_final_obs", "_final_info"}
 def permute_info(info: dict, index: np.ndarray, final_index: np.ndarray) -> dict:
     """``info`` with every per-env array taken at ``index``; the entries about the
     episodes that just ended (SAME_STEP's ``final_*``) at ``final_index``."""
-    permuted: dict[str, Any] = {}
+    permuted: dict[str, Any] = {}  # a gymnasium info: open by its API
     for key, value in info.items():
         at = final_index if key in _FINAL_KEYS else index
         permuted[key] = permute_info(value, at, at) if isinstance(value, dict) else value[at]
@@ -26,7 +26,7 @@ def merge_infos(parts: Sequence[dict], sizes: Sequence[int]) -> dict:
     keys = []
     for part in parts:
         keys += [k for k in part if not k.startswith("_") and k not in keys]
-    merged: dict[str, Any] = {}
+    merged: dict[str, Any] = {}  # a gymnasium info: open by its API
     for key in keys:
         values = [part.get(key) for part in parts]
         if any(isinstance(v, dict) for v in values):

@@ -173,6 +173,7 @@ class TaskSetEnv(gym.Env):
             return np.concatenate([obs, self._one_hots[self._current]])
         return obs
 
+    # gymnasium's info dicts and reset options: open by its API
     def _info(self, info: dict[str, Any]) -> dict[str, Any]:
         info["task_index"] = self.task_indices[self._current]
         info["task_name"] = self.tasks[self._current]

@@ -25,6 +25,9 @@ from taco_bench.store.reading import (
     read_text_limited,
 )
 
+# One line of a stage's metrics.jsonl as its JSON object; its "kind" says its fields
+# (header, train, eval). Open: a method's diagnostics and a plugin's fields ride in it.
+MetricsLine = dict[str, Any]
 
 def _plain(value: Any) -> Any:
     """JSON-ready: numpy scalars to Python, NaN/inf to None (JSON has neither)."""
@@ -136,7 +139,7 @@ def _parsed(text: str | bytes) -> tuple[Any, str | None]:
     return value, None
 
 
-def read_metrics(path: Path, kind: str | None = None) -> list[dict[str, Any]]:
+def read_metrics(path: Path, kind: str | None = None) -> list[MetricsLine]:
     """The file's lines (of ``kind`` only, if given); a line that is not a JSON object
     raises MetricsFileError naming the file and the line."""
     lines = []

@@ -11,18 +11,21 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from taco_bench.logs.metrics_file import MetricsLine
 
 STEP_KEY = "env_steps"  # every sink's x axis
 HEADER_KIND = "header"  # the run's cards and versions: text, not scalars
 
 
-def header_of(lines: list[dict[str, Any]]) -> dict[str, Any] | None:
+def header_of(lines: list[MetricsLine]) -> MetricsLine | None:
     """The header line of a metrics file's lines (its cards, seed, versions), or None."""
     return next((line for line in lines if line.get("kind") == HEADER_KIND), None)
 
 
-def line_step(line: dict[str, Any], last_step: int) -> int:
+def line_step(line: MetricsLine, last_step: int) -> int:
     """The env step a line belongs to (a line without one belongs to the last seen)."""
     step = line.get(STEP_KEY)
     return int(step) if isinstance(step, (int, float)) and not isinstance(step, bool) else (
@@ -45,7 +48,7 @@ def _leaves(value: Any, path: tuple[str, ...]) -> Iterator[tuple[tuple[str, ...]
     # strings, None (a task with no finished episode yet), lists of records: not scalars
 
 
-def line_scalars(line: dict[str, Any]) -> dict[str, float]:
+def line_scalars(line: MetricsLine) -> dict[str, float]:
     """``{"<kind>/<path>": value}`` for every finite number in the line but its step."""
     kind = str(line.get("kind", "metrics"))
     if kind == HEADER_KIND:

@@ -31,8 +31,9 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
+from taco_bench.logs.metrics_file import MetricsLine
 from taco_bench.logs.scalars import (
     HEADER_KIND,
     STEP_KEY,
@@ -52,10 +53,10 @@ class SinkError(RuntimeError):
 
 
 class Sink(Protocol):
-    def start(self, kept: list[dict[str, Any]]) -> None:
+    def start(self, kept: list[MetricsLine]) -> None:
         """Open, given the lines the metrics file holds now (empty for a new stage)."""
 
-    def emit(self, line: dict[str, Any]) -> None: ...
+    def emit(self, line: MetricsLine) -> None: ...
 
     def close(self) -> None: ...
 
@@ -88,7 +89,7 @@ def make_sinks(names: tuple[str, ...], stage_dir: Path) -> list[Sink]:
     return [SINKS[name].make(stage_dir) for name in names]
 
 
-def run_name(stage_dir: Path, header: dict[str, Any]) -> str:
+def run_name(stage_dir: Path, header: MetricsLine) -> str:
     """``<protocol>/<method>/<budget>/seed-<n>[/<target>]``: the stage's place in --out."""
     parts = Path(stage_dir).resolve().parts
     protocol = header.get("protocol", {}).get("name")
@@ -103,7 +104,7 @@ class TensorBoardSink:
         self.writer = None
         self.step = 0
 
-    def start(self, kept: list[dict[str, Any]]) -> None:
+    def start(self, kept: list[MetricsLine]) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
         resumed = self.log_dir.is_dir() and any(self.log_dir.glob("events.out.tfevents.*"))
@@ -123,7 +124,7 @@ class TensorBoardSink:
         for line in replay:
             self.emit(line)
 
-    def emit(self, line: dict[str, Any]) -> None:
+    def emit(self, line: MetricsLine) -> None:
         self.step = line_step(line, self.step)
         if line.get("kind") == HEADER_KIND:
             cards = json.dumps(line, indent=2, sort_keys=True)
@@ -164,7 +165,7 @@ class WandbSink:
             raise SinkError(f"{self.state_path} is unreadable ({err}); delete it to start a "
                             "new W&B run for this stage (the metrics are untouched)") from None
 
-    def start(self, kept: list[dict[str, Any]]) -> None:
+    def start(self, kept: list[MetricsLine]) -> None:
         import wandb
 
         from taco_bench.logs.wandb_log import logged_steps
@@ -189,7 +190,7 @@ class WandbSink:
         for line in kept:
             self.emit(line)
 
-    def emit(self, line: dict[str, Any]) -> None:
+    def emit(self, line: MetricsLine) -> None:
         self.line += 1
         self.step = line_step(line, self.step)
         scalars = line_scalars(line)

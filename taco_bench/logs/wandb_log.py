@@ -54,7 +54,7 @@ def _payloads(data: bytes) -> Iterator[bytes]:
         pos = end
 
 
-def history_rows(path: Path) -> list[dict[str, Any]]:
+def history_rows(path: Path) -> list[dict[str, Any]]:  # W&B's own rows, as it wrote them
     """The history rows of one ``.wandb`` file, each ``{key: value, "_step": n}``."""
     from wandb.proto import wandb_internal_pb2
 

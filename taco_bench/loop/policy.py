@@ -16,6 +16,7 @@ import torch
 
 from taco_bench.loop.evaluation import Policy
 from taco_bench.methods.base import Method
+from taco_bench.store.checkpoint import State
 
 
 @contextlib.contextmanager
@@ -61,10 +62,10 @@ class UniformExplorer:
     def __call__(self, num_envs: int) -> np.ndarray:
         return self.rng.uniform(-1.0, 1.0, size=(num_envs, self.action_dim)).astype(np.float32)
 
-    def state(self) -> dict[str, Any]:
+    def state(self) -> State:
         return self.rng.bit_generator.state
 
-    def restore(self, state: dict[str, Any]) -> None:
+    def restore(self, state: State) -> None:
         self.rng.bit_generator.state = state
 
 

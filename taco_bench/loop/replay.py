@@ -15,13 +15,14 @@ that an update never waits for the host: no index array crosses to the device.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 import torch
 
 from taco_bench.loop.batch_layout import BatchLayout
 from taco_bench.methods.base import Batch
+from taco_bench.store.checkpoint import State
 
 # The per-transition stores, in the order ``ReplayBuffer.add`` takes them.
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
@@ -181,7 +182,7 @@ class ReplayBuffer:
         )
 
     # -- checkpoints: tensors and plain Python only (torch.load(weights_only=True)) ---
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self) -> State:
         n = self.size
         return {
             "capacity": self.capacity,
@@ -195,7 +196,7 @@ class ReplayBuffer:
             **({"device_rng": self.generator.get_state()} if self.sampler == "device" else {}),
         }
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: State) -> None:
         if state["capacity"] != self.capacity:
             raise ValueError(f"checkpoint replay capacity {state['capacity']} differs from "
                              f"this run's {self.capacity}")

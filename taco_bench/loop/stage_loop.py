@@ -23,22 +23,21 @@ from __future__ import annotations
 import contextlib
 import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-from taco_bench.cards.plan import StagePlan
+from taco_bench.cards.plan import EnvKwargs, StagePlan
 from taco_bench.cards.protocols import Stage, reaches
 from taco_bench.cards.seeding import RunSeeds
 from taco_bench.envs import episodes
 from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import VectorMode, make_vector_env
-from taco_bench.logs.metrics_file import MetricsLog, cover_problem
+from taco_bench.logs.metrics_file import MetricsLine, MetricsLog, cover_problem
 from taco_bench.logs.sinks import make_sinks
 from taco_bench.loop import stopping
 from taco_bench.loop.allocator import keep_freed_memory
@@ -49,7 +48,7 @@ from taco_bench.loop.progress import Progress, SeedProgress
 from taco_bench.loop.replay import ReplayBuffer
 from taco_bench.loop.window import TrainWindow
 from taco_bench.methods.base import Batch, Method
-from taco_bench.store.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from taco_bench.store.checkpoint import CheckpointError, State, load_checkpoint, save_checkpoint
 from taco_bench.store.run_files import BEST, CHECKPOINT, METRICS, POLICY, RunDirError, snapshot_file
 
 INFO_KEYS = ("success", "task_index")  # all the loop reads from the envs' infos
@@ -94,7 +93,7 @@ class StageRun:
     run_dir: Path
     device: torch.device
     vector_mode: VectorMode
-    header: dict[str, Any]  # recorded as the first metrics line (cards, seeds, versions)
+    header: MetricsLine  # recorded as the first metrics line (cards, seeds, versions)
     task_probs: Sequence[float] | None = None  # P over the env's tasks (None: uniform)
     label: str = ""
     log_sinks: tuple[str, ...] = ()  # --log: TensorBoard / W&B beside metrics.jsonl
@@ -123,7 +122,7 @@ class StageRun:
         return self.plan.tasks
 
     @property
-    def env_kwargs(self) -> Mapping[str, Any]:  # e.g. task_indices
+    def env_kwargs(self) -> EnvKwargs:  # e.g. task_indices
         return self.plan.env_kwargs
 
     @property
@@ -179,7 +178,7 @@ def checkpoint_due(env_steps: int, boundary: int, interval: int) -> bool:
     return env_steps // interval > (env_steps - boundary) // interval
 
 
-def still_finished(state: dict[str, Any], total_vector_steps: int,
+def still_finished(state: State, total_vector_steps: int,
                    continue_finished: bool) -> bool:
     """Whether a run resumed from checkpoint ``state`` has nothing left to do."""
     shorter = state["vstep"] < total_vector_steps

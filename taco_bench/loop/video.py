@@ -22,13 +22,14 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 if TYPE_CHECKING:  # the envs and Meta-World load when a video is made, not with the CLI
     import gymnasium as gym
 
+    from taco_bench.cards.plan import EnvKwargs
     from taco_bench.cards.protocols import Stage
     from taco_bench.loop.evaluation import EvalResult, Policy
 
@@ -113,7 +114,7 @@ class Mp4:
             self.partial.unlink(missing_ok=True)
 
 
-def recording_envs(env_id: str, stage: Stage, env_kwargs: dict[str, Any],
+def recording_envs(env_id: str, stage: Stage, env_kwargs: EnvKwargs,
                    goal_seed: int) -> gym.vector.VectorEnv:
     """Envs like the stage's evaluation envs, in this process, that render frames."""
     import gymnasium as gym
@@ -167,7 +168,7 @@ def record_videos(policy: Policy, envs: gym.vector.VectorEnv, tasks: Sequence[st
 
 
 def record_stage_videos(policy: Policy, env_id: str, stage: Stage,
-                        env_kwargs: dict[str, Any], tasks: Sequence[str], goals: np.ndarray,
+                        env_kwargs: EnvKwargs, tasks: Sequence[str], goals: np.ndarray,
                         goal_seed: int, out_dir: Path, evaluated: EvalResult | None,
                         label: str) -> None:
     """The stage's videos (see :func:`record_videos`), said in a line."""

@@ -13,16 +13,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from typing import Any
 
 import numpy as np
 import torch
+
+from taco_bench.store.checkpoint import State
 
 
 class TrainWindow:
     def __init__(self, tasks: Sequence[str], start_steps: int):
         self.tasks = tuple(tasks)
-        self.losses: dict[str, Any] = {}
+        self.losses: dict[str, float | torch.Tensor] = {}  # summed: a loss stays on device
         self.updates = 0
         self.episodes = np.zeros(len(self.tasks))
         self.successes = np.zeros(len(self.tasks))
@@ -30,7 +31,7 @@ class TrainWindow:
         self.start_steps = start_steps  # env steps when the window opened
         self.start = time.perf_counter()
 
-    def add_update(self, stats: Mapping[str, Any]) -> None:
+    def add_update(self, stats: Mapping[str, float | torch.Tensor]) -> None:
         for key, value in stats.items():
             self.losses[key] = self.losses.get(key, 0.0) + value
         self.updates += 1
@@ -45,7 +46,7 @@ class TrainWindow:
     def is_empty(self) -> bool:
         return not self.updates and not self.episodes.any()
 
-    def fields(self, env_steps: int) -> dict[str, Any]:
+    def fields(self, env_steps: int) -> dict[str, float | dict[str, float]]:
         """The window's part of a train line at ``env_steps``."""
         seconds = max(time.perf_counter() - self.start, 1e-9)
         return {
@@ -62,7 +63,7 @@ class TrainWindow:
         }
 
     # -- checkpoints (the keys are those of checkpoints written before this class) --------
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self) -> State:
         return {"losses": {k: v.detach().cpu() if torch.is_tensor(v) else v
                            for k, v in self.losses.items()},
                 "updates": self.updates, "episodes": self.episodes.tolist(),
@@ -70,7 +71,7 @@ class TrainWindow:
                 "start_steps": self.start_steps}
 
     @classmethod
-    def from_state(cls, tasks: Sequence[str], state: Mapping[str, Any],
+    def from_state(cls, tasks: Sequence[str], state: State,
                    device: torch.device) -> TrainWindow:
         window = cls(tasks, state["start_steps"])
         window.losses = {k: v.to(device) if torch.is_tensor(v) else v

@@ -31,6 +31,11 @@ import numpy as np
 import torch
 
 from taco_bench.cards.protocols import PROTOCOL_KINDS, TRANSFER_MODES
+from taco_bench.store.checkpoint import State
+
+# A method's own figures for its metrics' train lines (JSON-able): open by nature, each
+# method (a plugin's too) reports what it has.
+Diagnostics = dict[str, Any]
 
 
 @dataclass
@@ -79,7 +84,7 @@ class TaskSpec:
 class TransferSource:
     """What a transfer starts from: a trained source run's best policy."""
 
-    state: dict[str, Any]  # the source agent's state_dict() at its best evaluation
+    state: State  # the source agent's state_dict() at its best evaluation
     spec: TaskSpec  # the tasks it was trained on, in its order
     mode: str  # the protocol's transfer mode: 'finetune' or 'fixed-phi'
 
@@ -148,20 +153,20 @@ class Method(abc.ABC):
         on the method's device, so that nothing waits for the device, or floats)."""
 
     @abc.abstractmethod
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self) -> State:
         """Everything needed to continue exactly: tensors and plain Python only."""
 
     @abc.abstractmethod
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: State) -> None:
         """Restore what :meth:`state_dict` returned (tensors arrive on the CPU)."""
 
-    def policy_state(self) -> dict[str, Any]:
+    def policy_state(self) -> State:
         """What acting needs and nothing more (tensors and plain Python): the final
         policy a result record's evidence holds the hash of, and a reviewer
         re-evaluates. The default is the whole state_dict."""
         return self.state_dict()
 
-    def load_policy_state(self, state: dict[str, Any]) -> None:
+    def load_policy_state(self, state: State) -> None:
         """Restore what :meth:`policy_state` returned, into a freshly built agent."""
         self.load_state_dict(state)
 
@@ -181,7 +186,7 @@ class Method(abc.ABC):
         return None
 
     def propose_task_probs(self, env_steps: int
-                           ) -> tuple[Sequence[float], dict[str, Any]] | None:
+                           ) -> tuple[Sequence[float], Diagnostics] | None:
         """At each episode boundary: a new P and a record for the metrics, or None."""
         return None
 
@@ -194,7 +199,7 @@ class Method(abc.ABC):
         """Per-task SAC temperatures for the metrics' train lines (empty: none)."""
         return ()
 
-    def diagnostics(self) -> dict[str, Any]:
+    def diagnostics(self) -> Diagnostics:
         """Extra JSON-able fields for the metrics' train lines."""
         return {}
 

@@ -33,6 +33,7 @@ from taco_bench.nn.care import (
     tie_parameters,
     with_task_encoding,
 )
+from taco_bench.store.checkpoint import State
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -145,11 +146,11 @@ class CARE(SACAgent):
     def modules(self) -> dict[str, nn.Module]:
         return {**super().modules(), "task_encoder": self.task_encoder}
 
-    def policy_state(self) -> dict[str, Any]:
+    def policy_state(self) -> State:
         """The actor (its trunk, attention and the experts it shares) and the task
         encoder: all a deterministic evaluation runs."""
         return {**super().policy_state(), "task_encoder": self.task_encoder.state_dict()}
 
-    def load_policy_state(self, state: dict[str, Any]) -> None:
+    def load_policy_state(self, state: State) -> None:
         super().load_policy_state(state)
         self.task_encoder.load_state_dict(state["task_encoder"])

@@ -108,7 +108,7 @@ def tensors_to_tree(tensors: Mapping[str, torch.Tensor], template: Any, what: st
     return jax.tree_util.tree_unflatten(treedef, rebuilt)
 
 
-def batch_to_jax(batch: Any) -> dict[str, Any]:
+def batch_to_jax(batch: Any) -> dict[str, Any]:  # field -> a JAX array (jax is optional)
     """A task-grouped :class:`~taco_bench.methods.base.Batch` as ``{field: JAX array}``
     (a pytree a jitted update takes), each field crossing as :func:`to_jax` does."""
     import dataclasses

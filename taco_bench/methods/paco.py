@@ -60,19 +60,20 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 import torch
 from torch import nn
 
 from taco_bench.cards.schema import CardError, param
-from taco_bench.methods.base import Batch, TaskSpec, TransferSource
+from taco_bench.methods.base import Batch, Diagnostics, TaskSpec, TransferSource
 from taco_bench.methods.sac import SACAgent, SACConfig, make_adam, network
 from taco_bench.methods.stacking import ACTOR_PHASE, CRITIC_PHASE, OptimizerSlice
 from taco_bench.nn.alf_init import alf_actor_init_, alf_critic_init_
 from taco_bench.nn.layers import INIT_SCHEMES, TaskContext
 from taco_bench.nn.mlp import COMPOSITIONAL, Family
+from taco_bench.store.checkpoint import State
 
 ACTOR_LOSS_STATES = ("current", "window")
 W_RESETS = ("dirichlet_present", "alf")
@@ -394,7 +395,7 @@ class PaCo(SACAgent):
             for w in self.w_parameters():
                 w.copy_(torch.where(can_reset[:, None], beta @ w, w))
 
-    def diagnostics(self) -> dict[str, Any]:
+    def diagnostics(self) -> Diagnostics:
         names = self.spec.task_names
         return {"maskouts": dict(zip(names, self.maskouts.tolist())),
                 "w_resets": dict(zip(names, self.resets.tolist()))}
@@ -463,7 +464,7 @@ class PaCo(SACAgent):
         return action.squeeze(1).cpu().numpy()
 
     # -- checkpoints ------------------------------------------------------------------------
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self) -> State:
         state = super().state_dict()
         state.update(w=self.w.detach().cpu(), critic_w=self.critic_w.detach().cpu(),
                      maskouts=self.maskouts.cpu(), resets=self.resets.cpu(),
@@ -473,21 +474,21 @@ class PaCo(SACAgent):
         return state
 
     @staticmethod
-    def task_weights(state: dict[str, Any]) -> np.ndarray:
+    def task_weights(state: State) -> np.ndarray:
         """Each task's compositional vector, W ``[tasks, K]``, from a saved
         :meth:`state_dict`: what ``python -m taco_bench.plot`` draws the PCA of, so that
         only the method knows where in its state w is."""
         return state["w"].numpy()
 
-    def policy_state(self) -> dict[str, Any]:
+    def policy_state(self) -> State:
         return {**super().policy_state(), "w": self.w.detach().cpu()}
 
-    def load_policy_state(self, state: dict[str, Any]) -> None:
+    def load_policy_state(self, state: State) -> None:
         super().load_policy_state(state)
         with torch.no_grad():
             self.w.copy_(state["w"])
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: State) -> None:
         if state["fixed_phi"] != self.fixed_phi:
             raise ValueError("checkpoint and agent disagree on fixed-phi")
         super().load_state_dict(state)

@@ -21,17 +21,18 @@ without conflicts (or with one task) this is multi-task SAC exactly.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import torch
 from torch import nn
 
-from taco_bench.methods.base import Batch
+from taco_bench.methods.base import Batch, Diagnostics
 from taco_bench.methods.sac import SACAgent
 from taco_bench.methods.stacking import ACTOR_PHASE, CRITIC_PHASE
 from taco_bench.nn.layers import TaskContext
 from taco_bench.nn.mlp import Family
 from taco_bench.nn.probed import PROBED_ONE_HOT
+from taco_bench.store.checkpoint import State
 
 
 def projection_coefficients(gram: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
@@ -172,7 +173,7 @@ class PCGrad(SACAgent):
     def compile_update(self, mode: str) -> bool:
         return False  # the probes are fresh tensors keyed by parameter every update
 
-    def diagnostics(self) -> dict[str, Any]:
+    def diagnostics(self) -> Diagnostics:
         """The mean fraction of task pairs whose gradients conflicted, per part, over
         the updates since the last train line."""
         mean = (self.conflicts / max(self.conflict_updates, 1)).tolist()
@@ -180,11 +181,11 @@ class PCGrad(SACAgent):
         self.conflict_updates = 0
         return {"conflicting_pairs": dict(zip(self.projected_parts(), mean))}
 
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self) -> State:
         return {**super().state_dict(), "conflicts": self.conflicts.cpu(),
                 "conflict_updates": self.conflict_updates}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: State) -> None:
         super().load_state_dict(state)
         self.conflicts.copy_(state["conflicts"])
         self.conflict_updates = state["conflict_updates"]

@@ -8,6 +8,7 @@ from typing import Any, ClassVar
 import torch
 
 from taco_bench.methods.base import Method, TaskSpec
+from taco_bench.store.checkpoint import State
 
 
 @dataclass(frozen=True)
@@ -36,8 +37,8 @@ class RandomMethod(Method):
     def update(self, batch: Any) -> dict[str, float]:
         return {}
 
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self) -> State:
         return {"generator": self.generator.get_state()}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: State) -> None:
         self.generator.set_state(state["generator"])

@@ -52,6 +52,7 @@ from taco_bench.methods.stacking import (
 )
 from taco_bench.nn.layers import INIT_SCHEMES, TaskContext, xavier_zero_bias_
 from taco_bench.nn.mlp import PLAIN, Family, TaskMLP
+from taco_bench.store.checkpoint import State
 
 LOG_2 = math.log(2.0)
 LOG_STD_TRANSFORMS = ("tanh", "clamp")
@@ -604,7 +605,7 @@ class SACAgent(Method):
     def modules(self) -> dict[str, nn.Module]:
         return {"actor": self.actor, "critics": self.critics, "targets": self.targets}
 
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self) -> State:
         return {
             "modules": {name: m.state_dict() for name, m in self.modules().items()},
             "log_alpha": self.log_alpha.detach().cpu(),
@@ -613,14 +614,14 @@ class SACAgent(Method):
             "updates": self.updates,
         }
 
-    def policy_state(self) -> dict[str, Any]:
+    def policy_state(self) -> State:
         """The actor: all a deterministic evaluation runs (PaCo adds its W)."""
         return {"actor": self.actor.state_dict()}
 
-    def load_policy_state(self, state: dict[str, Any]) -> None:
+    def load_policy_state(self, state: State) -> None:
         self.actor.load_state_dict(state["actor"])
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: State) -> None:
         for name, module in self.modules().items():
             module.load_state_dict(state["modules"][name])
         self.log_alpha.data.copy_(state["log_alpha"].to(self.device))

@@ -30,6 +30,7 @@ from torch import nn
 from taco_bench.methods.base import Batch
 from taco_bench.methods.clipping import clip_grad_norms
 from taco_bench.methods.compiled import compile_step
+from taco_bench.store.checkpoint import State
 
 # The losses of the two phases of a critic-first update (SACConfig.update_order), the
 # critics' and then the actor's and temperature's: defined here, beneath methods/sac.py,
@@ -70,14 +71,14 @@ class OptimizerSlice:
     def __init__(self, stacked: torch.optim.Optimizer, seed: int):
         self.stacked, self.seed = stacked, seed
 
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self) -> State:
         full = self.stacked.state_dict()
         state = {index: {key: value.clone() if key == "step" else value[self.seed].clone()
                          for key, value in entry.items()}
                  for index, entry in full["state"].items()}
         return {"state": state, "param_groups": full["param_groups"]}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: State) -> None:
         params = self.stacked.param_groups[0]["params"]
         for index, entry in state["state"].items():
             param = params[int(index)]

@@ -20,7 +20,9 @@ import numpy as np
 import torch
 
 from taco_bench.cards.schema import CardError, param
+from taco_bench.methods.base import Diagnostics
 from taco_bench.methods.paco import PaCo, PaCoConfig
+from taco_bench.store.checkpoint import State
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -97,7 +99,7 @@ class TaCoOnline(PaCo):
                 parts += [weight.flatten(1), bias.flatten(1)]
             return torch.cat(parts, dim=1)
 
-    def regroup(self) -> tuple[list[float], dict[str, Any]]:
+    def regroup(self) -> tuple[list[float], Diagnostics]:
         from sklearn.cluster import DBSCAN
 
         theta = self.task_parameters().double().cpu()
@@ -121,9 +123,9 @@ class TaCoOnline(PaCo):
             self.next_regroup += self.config.regroup_interval
         return self.regroup()
 
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self) -> State:
         return {**super().state_dict(), "next_regroup": self.next_regroup}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_state_dict(self, state: State) -> None:
         super().load_state_dict(state)
         self.next_regroup = state["next_regroup"]

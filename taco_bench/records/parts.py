@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
+from taco_bench.cards.plan import EnvKwargs
 from taco_bench.cards.schema import CardError, param, record_words
 
 
@@ -163,7 +164,7 @@ class MtrlEnv:
 class TargetEnv:
     id: str = param(help="the gymnasium id of the target's env")
     # what the env was made with: the agent's task indices (runner/stages.index_kwargs)
-    kwargs: Mapping[str, Any] = param(help="the env's keyword arguments")
+    kwargs: EnvKwargs = param(help="the env's keyword arguments")
     episode_length: int = param(help="env steps per episode")
 
 

@@ -28,7 +28,6 @@ import json
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from taco_bench.records.evidence_files import now_iso
 from taco_bench.records.markdown import cell_text
@@ -47,6 +46,10 @@ _ENTRY = ("record", "command", "taco-bench", "commit", "checked")  # what every 
 _SIGNED = ("signer", "signature")  # and what makes it count
 
 
+# One seed's stamp as stamps.json holds it: the record's digest, the command, the
+# taco-bench version and commit, when, and the signer and signature (text, or null).
+Stamp = dict[str, str | None]
+
 @dataclass(frozen=True)
 class Signing:
     """Who signs the stamps a re-evaluation writes: a name the allowed signers list, and
@@ -56,7 +59,7 @@ class Signing:
     key: Path
 
 
-def stamp_message(entry: Mapping[str, Any]) -> bytes:
+def stamp_message(entry: Stamp) -> bytes:
     """The bytes a stamp's signature is over: the entry less its signature, as
     canonical JSON (so that a changed version, command, record hash or signer breaks it)."""
     body = {key: value for key, value in entry.items() if key != "signature"}
@@ -70,7 +73,7 @@ def record_digest(record: RecordLike) -> str:
     return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
 
 
-def read_stamps(folder: Path) -> dict[str, dict[str, Any]]:
+def read_stamps(folder: Path) -> dict[str, Stamp]:
     """A row folder's stamps (``seed-<n>`` -> entry); none if it has no stamp file. A
     file that is not a stamp file is a ResultError naming it; an entry without a
     signature reads, and counts as no stamp (:func:`stamp_problems` names it)."""
@@ -90,14 +93,15 @@ def read_stamps(folder: Path) -> dict[str, dict[str, Any]]:
     for key, entry in stamps.items():
         if not (isinstance(entry, dict) and set(_ENTRY) <= set(entry)
                 <= set(_ENTRY) | set(_SIGNED) and entry["command"] in COMMANDS
-                and all(isinstance(entry.get(name, ""), str) for name in _SIGNED)):
+                and all(isinstance(entry.get(name, ""), str) for name in _SIGNED)
+                and all(value is None or isinstance(value, str) for value in entry.values())):
             raise ResultError(path, key, f"expected an entry with {', '.join(_ENTRY)}, a "
                               f"command of {' or '.join(COMMANDS)}, and a signer and "
-                              "signature (text)")
+                              "signature (text; every value text or null)")
     return stamps
 
 
-def stamp_problem(entry: Mapping[str, Any], allowed: list[AllowedSigner]) -> str | None:
+def stamp_problem(entry: Stamp, allowed: list[AllowedSigner]) -> str | None:
     """Why a stamp counts as none (unsigned, or its signature does not verify for its
     signer with a listed key), or None where it counts."""
     if not all(name in entry for name in _SIGNED):
@@ -110,7 +114,7 @@ def stamp_problem(entry: Mapping[str, Any], allowed: list[AllowedSigner]) -> str
 
 
 def counted_stamps(folder: Path, allowed: list[AllowedSigner]
-                   ) -> tuple[dict[str, dict[str, Any]], list[str]]:
+                   ) -> tuple[dict[str, Stamp], list[str]]:
     """(the row's stamps that count, a line for each that does not, naming it and why)."""
     stamps, counted, problems = read_stamps(folder), {}, []
     for key, entry in stamps.items():
@@ -139,7 +143,7 @@ def add_stamps(folder: Path, records: Iterable[Record], command: str,
     atomic_write_text(Path(folder) / STAMP_FILE, json.dumps(ordered, indent=2) + "\n")
 
 
-def row_mark(records: list[Record], stamps: Mapping[str, Mapping[str, Any]]
+def row_mark(records: list[Record], stamps: Mapping[str, Stamp]
              ) -> str:
     """What was checked of a row's ``records``, as its cell on the page says it
     (``stamps``: those that count, :func:`counted_stamps`)."""

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar
 
+from taco_bench.cards.plan import EnvKwargs
 from taco_bench.cards.protocols import BUDGETS
 from taco_bench.cards.schema import build, param, to_plain
 from taco_bench.records.parts import (
@@ -122,7 +123,7 @@ class StageEnv:
 
     env_id: str
     tasks: tuple[str, ...]
-    kwargs: Mapping[str, Any]  # the env's keyword arguments, as the run made it
+    kwargs: EnvKwargs  # the env's keyword arguments, as the run made it
     agent_tasks: tuple[str, ...]  # a target's agent from a source: its tasks, then the target
     role: str  # what the stage was in its run: "mtrl", or a transfer's "target"
 
@@ -470,7 +471,7 @@ def load_record(path: Path) -> Record:
     return Record.from_json(data, path)
 
 
-def read_record(path: Path) -> dict[str, Any]:
+def read_record(path: Path) -> dict[str, Any]:  # the JSON object: open by nature
     """The JSON object of :func:`load_record`, for code that holds records as JSON."""
     return load_record(path).to_json()
 

@@ -156,7 +156,7 @@ def slice_indices(numel: int) -> list[int]:
     return sorted({min(numel - 1, int(f * (numel - 1))) for f in SLICE_FRACTIONS})
 
 
-def summarise(tensor: torch.Tensor) -> dict[str, Any]:
+def summarise(tensor: torch.Tensor) -> dict[str, float | dict[str, float]]:
     """A tensor in a few numbers: its sum and L2 norm (in float64) and its values at
     fixed places of its flat (row-major, our layout) form."""
     flat = tensor.detach().double().flatten()

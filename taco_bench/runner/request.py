@@ -55,7 +55,7 @@ class RunRequest:
     log: tuple[str, ...] = ()  # --log: sinks fed from metrics.jsonl (logs/sinks.py)
     video: Path | None = None  # --video: the final evaluation's MP4s under it (loop/video.py)
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> dict[str, Any]:  # run.json's object (its --set values are open)
         return {"method": self.method.name, "protocol": self.protocol.name,
                 "budget": self.budget, "seed": self.seed, "out": str(self.out),
                 "device": self.device, "vector_mode": self.vector_mode,
@@ -70,7 +70,7 @@ def run_dir_for(request: RunRequest) -> Path:
             / request.budget / f"seed-{request.seed}")
 
 
-def _saved_request(run_dir: Path) -> dict[str, Any]:
+def _saved_request(run_dir: Path) -> dict[str, Any]:  # run.json as read, before its checks
     path = Path(run_dir) / REQUEST_FILE
     try:
         saved = load_json(path, "run request")

@@ -16,13 +16,12 @@ import shlex
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from taco_bench.cards.plan import StagePlan
 from taco_bench.cards.schema import content_hash, to_plain
 from taco_bench.cards.tasksets import TaskSetCard
 from taco_bench.envs.registration import task_set_id
-from taco_bench.logs.metrics_file import MetricsFileError, read_metrics
+from taco_bench.logs.metrics_file import MetricsFileError, MetricsLine, read_metrics
 from taco_bench.methods.base import TransferSource
 from taco_bench.records.parts import SourceRun
 from taco_bench.runner.agents import build_agent, task_spec
@@ -101,7 +100,7 @@ def source_policies(ctxs: Sequence[Context], source_set: TaskSetCard,
 
 
 def check_source(folder: Path, method: str, plan: StagePlan,
-                 source_set: TaskSetCard) -> dict[str, Any]:
+                 source_set: TaskSetCard) -> MetricsLine:
     """``--source RUN_DIR`` is what the transfer needs, checked like a record: a
     finished MTRL run of this method under this very card, on the pair's source set,
     with the protocol's source stage (the budget's, and no --set unless the transfer
@@ -143,7 +142,7 @@ def check_source(folder: Path, method: str, plan: StagePlan,
 
 
 def _best_of(folder: Path, source_set: TaskSetCard, mode: str,
-             header: dict[str, Any] | None = None) -> SourcePolicy:
+             header: MetricsLine | None = None) -> SourcePolicy:
     best = load_checkpoint(folder / BEST)
     trained_on = sorted(best["eval"]["success"])
     if set(trained_on) != set(source_set.tasks):

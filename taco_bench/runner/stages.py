@@ -13,7 +13,6 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -23,7 +22,7 @@ from taco_bench.cards.plan import BudgetPlan, StagePlan
 from taco_bench.cards.schema import content_hash, to_plain
 from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import make_vector_env
-from taco_bench.logs.metrics_file import MetricsLog, cover_problem
+from taco_bench.logs.metrics_file import MetricsLine, MetricsLog, cover_problem
 from taco_bench.logs.sinks import make_sinks
 from taco_bench.loop.drive import train_stage
 from taco_bench.loop.evaluation import EvalResult, Evaluation, evaluate, evaluation_goals
@@ -60,7 +59,7 @@ class Context:
     resuming: bool = False  # --resume: a started stage must have a checkpoint...
     restart: bool = False  # ...unless --restart says to start it over
 
-    def header(self, plan: StagePlan) -> dict[str, Any]:
+    def header(self, plan: StagePlan) -> MetricsLine:
         """A stage's first metrics line: what it is, and what every stage of the run shares."""
         card = plan.card
         header = {

@@ -19,6 +19,10 @@ from typing import Any
 from taco_bench.store.atomic import atomic_write_bytes
 from taco_bench.store.reading import CHECKPOINT_LIMIT, InputFileError, read_bytes_limited
 
+# A state as torch keeps it: tensors and plain values under its owner's names (a
+# method's state_dict(), a checkpoint's whole). Open by nature: each owner has its own.
+State = dict[str, Any]
+
 MAGIC = b"taco-bench-checkpoint"
 FORMAT_VERSION = 1
 
@@ -49,7 +53,7 @@ def _compact(value: Any) -> Any:
     return value
 
 
-def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+def save_checkpoint(path: Path, state: State) -> None:
     import torch
 
     buffer = io.BytesIO()
@@ -60,7 +64,7 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     atomic_write_bytes(Path(path), header + payload)
 
 
-def load_checkpoint(path: Path) -> dict[str, Any]:
+def load_checkpoint(path: Path) -> State:
     path = Path(path)
     hint = ("it was left untouched; restore it from a copy, or start a fresh run in a new "
             "--out folder")

@@ -273,7 +273,7 @@ def _show(value: Any) -> str:
     return f"{value:,}" if type(value) is int else str(value)
 
 
-def _card_protocol(card: ProtocolCard) -> dict[str, int]:
+def _card_protocol(card: ProtocolCard) -> dict[str, int | str]:
     """The MEASURED facts a card fixes, as reported.toml words them (a transfer card's
     train stage is each target's: its steps are the cap n_max)."""
     stage = card.full.train

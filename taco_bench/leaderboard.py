@@ -56,7 +56,7 @@ from taco_bench.cards.tasksets import load_task_set
 from taco_bench.export import os_error_line, output_problem
 from taco_bench.records import stats
 from taco_bench.records.locked_versions import version_mark
-from taco_bench.records.protocol_metrics import (
+from taco_bench.records.measures import (
     iqm,
     mean_std,
     mtrl_success,

@@ -30,7 +30,7 @@ from taco_bench.cards.protocols import load_protocol
 from taco_bench.export import EXIT_OS, EXIT_USAGE, os_error_line, output_problem
 from taco_bench.methods.registry import get_method
 from taco_bench.records import stats
-from taco_bench.records.protocol_metrics import relative_transfer_cost
+from taco_bench.records.measures import relative_transfer_cost
 from taco_bench.records.types import Record, RecordLike, ResultError, as_record, load_record
 from taco_bench.store.checkpoint import load_checkpoint
 from taco_bench.store.run_files import BEST, CHECKPOINT, RESULT_FILE

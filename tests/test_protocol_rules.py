@@ -8,7 +8,7 @@ import pytest
 
 from taco_bench.cards.protocols import load_protocol, protocol_names, reaches
 from taco_bench.evaluate import build_parser
-from taco_bench.records.protocol_metrics import steps_to_threshold
+from taco_bench.records.measures import steps_to_threshold
 from taco_bench.sweep.plan import SweepSpec, seeds_of
 
 

@@ -593,7 +593,7 @@ def test_dry_run_refuses_what_submit_would_and_writes_nothing(random_smoke, tmp_
 # -- what a run prints at its end --------------------------------------------------------------
 def _transfer_record(n, n_scratch, method="taco"):
     """A real transfer record (a smoke run's, in tests/data) with one target of these n."""
-    from taco_bench.records.protocol_metrics import seed_transfer_costs
+    from taco_bench.records.measures import seed_transfer_costs
 
     record = json.loads((Path(__file__).parent / "data" / "records"
                          / "transfer-3to1-paco.json").read_text())

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from taco_bench.records.protocol_metrics import (
+from taco_bench.records.measures import (
     iqm,
     probability_of_improvement_ci,
     stratified_bootstrap,
@@ -116,7 +116,7 @@ def probability_of_improvement_band(x: np.ndarray, y: np.ndarray, rng: np.random
                                     reps: int = REPS, confidence: float = CONFIDENCE
                                     ) -> tuple[float, float, float]:
     """(P(X > Y), lower, upper) of x ``[runs_x, tasks]`` against y ``[runs_y, tasks]``
-    (:func:`taco_bench.records.protocol_metrics.probability_of_improvement_ci`); records that score
+    (:func:`taco_bench.records.measures.probability_of_improvement_ci`); records that score
     other tasks are a StatsError."""
     if np.shape(x)[1] != np.shape(y)[1]:
         raise StatsError(f"x scores {np.shape(x)[1]} tasks, y {np.shape(y)[1]}")

@@ -23,7 +23,7 @@ def _number(value: float | None) -> str:
 def _cost_lines(target: TargetResult, scratch: ScratchResult, method: str,
                 threshold: float) -> list[str]:
     """The two costs with the numbers they come from, or in one short reason each why
-    they are undefined (records/protocol_metrics.py: a cost needs n, and n needs the
+    they are undefined (records/measures.py: a cost needs n, and n needs the
     threshold reached)."""
     ran, base = target.reached, scratch.reached
     if not ran and not base:

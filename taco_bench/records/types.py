@@ -374,7 +374,7 @@ class TransferRecord(Record):
     def protocol_problems(self, protocol: ProtocolCard, budget: str, learns: bool
                           ) -> list[Problem]:
         from taco_bench.cards.tasksets import load_task_set
-        from taco_bench.records.protocol_metrics import seed_transfer_costs, steps_to_threshold
+        from taco_bench.records.measures import seed_transfer_costs, steps_to_threshold
 
         full = protocol.budget(budget)
         problems: list[Problem] = []

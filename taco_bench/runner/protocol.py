@@ -55,7 +55,7 @@ from taco_bench.runner.request import (
 )
 from taco_bench.runner.results import RecordBody, curve_of
 from taco_bench.runner.sources import SourcePolicy, source_dir, source_policies
-from taco_bench.runner.stages import Context, StageJob, evaluate_only, say, train_jobs
+from taco_bench.runner.stages import Context, StageJob, evaluate_only, run_stage_jobs, say
 from taco_bench.runner.transfer import run_transfer
 from taco_bench.store.atomic import atomic_write_text
 from taco_bench.store.run_files import (
@@ -80,7 +80,7 @@ def _run_mtrl(ctxs: Sequence[Context]) -> list[RecordBody]:
                      ctx.run_dir, f"{ctx.request.method.name} {protocol.name} s{plan.seed}")
             for ctx, plan in zip(ctxs, plans)]
     if jobs[0].agent.learns:
-        runs = [(outcome.evals, outcome.wall_time) for outcome in train_jobs(jobs)]
+        runs = [(outcome.evals, outcome.wall_time) for outcome in run_stage_jobs(jobs)]
     else:
         runs = [(evaluate_only(job), 0.0) for job in jobs]
     stage, card = plans[0].stage, plans[0].card
@@ -234,7 +234,7 @@ def _context(request: RunRequest, plan: BudgetPlan, device, resuming: bool, rest
     return ctx
 
 
-def train_sources(requests: Sequence[RunRequest], restart: bool = False) -> list[str]:
+def run_sources(requests: Sequence[RunRequest], restart: bool = False) -> list[str]:
     """Train (or finish) the source runs that transfer ``requests`` (a group of seeds)
     start from, without the transfer itself: what a sweep runs first, once, for every
     protocol that shares them. Returns the source folders."""

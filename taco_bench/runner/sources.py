@@ -25,7 +25,7 @@ from taco_bench.logs.metrics_file import MetricsFileError, MetricsLine, read_met
 from taco_bench.methods.base import TransferSource
 from taco_bench.records.parts import SourceRun
 from taco_bench.runner.agents import build_agent, task_spec
-from taco_bench.runner.stages import Context, StageJob, say, train_jobs
+from taco_bench.runner.stages import Context, StageJob, run_stage_jobs, say
 from taco_bench.store.checkpoint import load_checkpoint
 from taco_bench.store.run_files import (
     BEST,
@@ -94,7 +94,7 @@ def source_policies(ctxs: Sequence[Context], source_set: TaskSetCard,
         jobs.append(StageJob(ctx, seeded, agent, folder,
                              f"source {source_set.name} s{ctx.request.seed}"))
     if jobs:
-        train_jobs(jobs)
+        run_stage_jobs(jobs)
     mode = plan.protocol.transfer_mode
     return [_best_of(folder, source_set, mode) for folder in folders]
 

@@ -112,7 +112,7 @@ class StageJob:
     label: str
 
 
-def train_jobs(jobs: Sequence[StageJob]) -> list[StageOutcome]:
+def run_stage_jobs(jobs: Sequence[StageJob]) -> list[StageOutcome]:
     """Train one stage for each job's seed: a lone stage for one job, and for several
     (``--stack``) their stages in lockstep with one stacked update."""
     runs = []

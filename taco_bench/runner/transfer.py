@@ -18,13 +18,20 @@ from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
 from taco_bench.envs.registration import single_task_id
 from taco_bench.loop.evaluation import Evaluation
 from taco_bench.methods.base import Method
+from taco_bench.records.measures import seed_transfer_costs
 from taco_bench.records.parts import ScratchResult, TargetEnv, TargetResult
-from taco_bench.records.protocol_metrics import seed_transfer_costs
 from taco_bench.records.types import TransferRecord
 from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.results import RecordBody, curve_of
 from taco_bench.runner.sources import SourcePolicy
-from taco_bench.runner.stages import Context, StageJob, evaluate_only, index_kwargs, say, train_jobs
+from taco_bench.runner.stages import (
+    Context,
+    StageJob,
+    evaluate_only,
+    index_kwargs,
+    run_stage_jobs,
+    say,
+)
 
 
 def _target_agent(ctx: Context, plan: StagePlan, task: str,
@@ -70,7 +77,7 @@ def run_transfer(ctxs: Sequence[Context], sources: Sequence[Mapping[str, SourceP
             pair_sources = [mine.get(pair.source) for mine in sources]
             jobs = _target_jobs(ctxs, pair_sources, pair.source, task)
             if jobs[0].agent.learns:
-                outcomes = train_jobs(jobs)
+                outcomes = run_stage_jobs(jobs)
                 curves = [outcome.evals for outcome in outcomes]
                 reached = [outcome.reached_at for outcome in outcomes]
                 walls = [wall + outcome.wall_time for wall, outcome in zip(walls, outcomes)]

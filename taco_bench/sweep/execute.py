@@ -161,9 +161,9 @@ def _execute(node: Node, spec: SweepSpec, needed: tuple[NodeOutcome, ...]) -> No
                 run_protocols(requests, resumes, restart=True)
                 records = tuple(str(run_dir_for(r) / RESULT_FILE) for r in requests)
             else:
-                from taco_bench.runner.protocol import train_sources
+                from taco_bench.runner.protocol import run_sources
 
-                records = tuple(train_sources(_requests(node, spec), restart=True))
+                records = tuple(run_sources(_requests(node, spec), restart=True))
         state = "finished" if before == "finished" else ("resumed" if before == "started"
                                                           else "ran")
         outcome = replace(outcome, state=state, records=records)

@@ -1,4 +1,6 @@
-"""Protocol metrics as pure functions over arrays (rliable style).
+"""The protocols' measures as pure functions over arrays (rliable style): what a run or a
+table reports (success, n, alpha, the transfer costs, IQM and its intervals). "Metrics"
+in this package names a stage's log, metrics.jsonl (logs/metrics_file.py), only.
 
 Shapes are in the docstrings: ``runs`` are seeds, ``tasks`` are tasks or transfer
 targets. Every bootstrap takes an explicit ``numpy.random.Generator``.

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from taco_bench.records.protocol_metrics import (
+from taco_bench.records.measures import (
     iqm,
     mean_std,
     mtrl_success,

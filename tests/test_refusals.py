@@ -184,16 +184,17 @@ def test_a_method_card_version_below_1_is_refused(card_root, tmp_path, capsys):
 def test_a_record_naming_a_protocol_alias_is_refused_by_submit(smoke_runs):
     """results/ files records by the card's name: a record that says 'mtrl' (an edit; runs
     write the card's name) would be filed apart from its protocol's."""
-    from taco_bench.records.types import read_record
+    from taco_bench.records.types import Record, load_record
     from taco_bench.submit import check_record, pinned_versions
 
     smoke_runs.get("random", "mtrl-mt10")
     path = smoke_runs.out / "mtrl-mt10" / "random" / "smoke" / "seed-0" / "result.json"
-    record = read_record(path)
+    record = load_record(path)
     # a rehearsal (a smoke record is otherwise refused for its budget alone)
     assert not any("alias" in p for p in check_record(path, record, pinned_versions(),
                                                       dry_run=True))
-    record["protocol"]["name"] = "mtrl"
-    problems = check_record(path, record, pinned_versions(), dry_run=True)
+    edited = record.to_json()
+    edited["protocol"]["name"] = "mtrl"
+    problems = check_record(path, Record.from_json(edited), pinned_versions(), dry_run=True)
     assert any("protocol.name: 'mtrl' is an alias of the protocol card 'mtrl-mt10'" in p
                for p in problems)

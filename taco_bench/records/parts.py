@@ -82,21 +82,6 @@ class EvalPoint:
 Curve = Annotated[tuple[EvalPoint, ...], check_curve]
 
 
-def success_auc(curve: tuple[EvalPoint, ...]) -> float:
-    """The area under a curve's mean success over env steps (trapezoid rule) divided by
-    the env steps it spans: the stage's average success, in [0, 1], which rewards
-    learning early where the final success cannot tell. A curve of one evaluation (a
-    method that does not learn) spans nothing: its value is that evaluation's."""
-    steps = [point.env_steps for point in curve]
-    means = [point.mean_success for point in curve]
-    span = steps[-1] - steps[0]
-    if span == 0:
-        return means[-1]
-    area = sum((right - left) * (low + high) / 2
-               for left, right, low, high in zip(steps, steps[1:], means, means[1:]))
-    return area / span
-
-
 # -- what every record names ----------------------------------------------------------------
 @dataclass(frozen=True, kw_only=True)
 class StageFiles:

@@ -10,8 +10,9 @@ what every consumer asks of a record whatever its kind: its stages and their cur
 how to evaluate a stage's policy again, its scores for the statistics, its transfer
 targets (an MTRL run has none), the multi-task runs its policies rest on, its summary,
 and whether it agrees with its protocol card. A consumer asks the record and never
-reads its ``kind``. A metric derived from the curves is a function in ``parts`` and a
-method on :class:`StageResult` or :class:`Record` (:func:`success_auc` is one).
+reads its ``kind``. A metric derived from the curves is a function here and a property
+of :class:`StageResult` (:func:`success_auc` is one): a new metric touches this file
+alone, and ``plot.py`` for its figure.
 
 Validation raises :class:`ResultError` naming the field and the reason, and never uses
 ``assert``, so that it holds under ``python -O`` too.
@@ -45,7 +46,6 @@ from taco_bench.records.parts import (
     ResultError,
     StageFiles,
     TargetResult,
-    success_auc,
 )
 from taco_bench.records.provenance import PINNED
 from taco_bench.records.summary import SCRATCH_LABEL, target_lines
@@ -90,6 +90,23 @@ def _check_seed(seed: int, source: str, path: str) -> None:
 def _check_targets(targets: tuple[TargetResult, ...], source: str, path: str) -> None:
     if not targets:
         raise ResultError(source, path, "no targets")
+
+
+# -- metrics derived from the curves: a function here, and a property of StageResult
+# (and, where a run has one number for it, a method of Record) -------------------------
+def success_auc(curve: tuple[EvalPoint, ...]) -> float:
+    """The area under a curve's mean success over env steps (trapezoid rule) divided by
+    the env steps it spans: the stage's average success, in [0, 1], which rewards
+    learning early where the final success cannot tell. A curve of one evaluation (a
+    method that does not learn) spans nothing: its value is that evaluation's."""
+    steps = [point.env_steps for point in curve]
+    means = [point.mean_success for point in curve]
+    span = steps[-1] - steps[0]
+    if span == 0:
+        return means[-1]
+    area = sum((right - left) * (low + high) / 2
+               for left, right, low, high in zip(steps, steps[1:], means, means[1:]))
+    return area / span
 
 
 @dataclass(frozen=True)

@@ -62,6 +62,24 @@ def test_every_record_a_smoke_run_writes_reads_back_to_the_same_bytes(smoke_runs
     assert len(paths) >= 3 and kinds == {"mtrl", "transfer"}
 
 
+def test_a_key_a_record_leaves_out_stays_out_and_a_null_stays_null():
+    """SAC-scratch's own transfer record has no scratch and no cost keys; another
+    method's has both, a cost null where it is undefined; a version-2 record has no
+    snapshots. Written again, each is as it was (the JSON of the runs before the types)."""
+    data = _json("transfer-3to1-paco.json")
+    own = copy.deepcopy(data)
+    for target in own["targets"]:
+        for key in ("scratch", "transfer_cost", "relative_transfer_cost"):
+            del target[key]
+    assert Record.from_json(own).to_json() == own
+    assert data["targets"][0]["transfer_cost"] is None  # a null kept as null
+    assert Record.from_json(data).to_json() == data
+    older = _json("mtrl-mt10-paco.json")
+    older["schema_version"] = 2
+    del older["evidence"]["final"]["snapshots"], older["execution"]
+    assert Record.from_json(older).to_json() == older
+
+
 def test_the_kind_picks_the_type_and_to_json_is_a_copy():
     mtrl, transfer = _json("mtrl-mt10-paco.json"), _json("transfer-3to1-paco.json")
     assert type(Record.from_json(mtrl)) is MtrlRecord

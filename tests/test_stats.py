@@ -3,6 +3,9 @@ aggregate figure that carries them."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -152,14 +155,30 @@ def test_improvement_of_x_over_y_and_of_y_over_x_sum_to_one(x, y):
 
 
 # -- from records, and the figure ---------------------------------------------------------
+# Real smoke records (tests/data/records) with the method, seed and scores changed: a
+# record is a whole record, whatever reads it.
+RECORDS = Path(__file__).parent / "data" / "records"
+
+
+def _real(name: str, method: str, seed: int) -> dict:
+    record = json.loads((RECORDS / name).read_text())
+    record["method"]["name"], record["seed"] = method, seed
+    return record
+
+
 def _mtrl(method, seed, success):
-    return {"kind": "mtrl", "protocol": {"name": "p"}, "method": {"name": method},
-            "seed": seed, "metrics": {"success": success}}
+    record = _real("mtrl-mt10-paco.json", method, seed)
+    record["protocol"]["name"] = "p"
+    record["metrics"]["success"] = success
+    return record
 
 
 def _transfer(method, seed, finals):
-    return {"kind": "transfer", "protocol": {"name": "q"}, "method": {"name": method},
-            "seed": seed, "targets": [{"task": t, "final_success": v} for t, v in finals]}
+    record = _real("transfer-3to1-paco.json", method, seed)
+    record["protocol"]["name"] = "q"
+    first = record["targets"][0]
+    record["targets"] = [{**first, "task": t, "final_success": v} for t, v in finals]
+    return record
 
 
 def test_score_matrices_hold_each_records_scores_by_task():

@@ -14,7 +14,7 @@ import hashlib
 import json
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Literal, Union
 
@@ -79,7 +79,8 @@ def record_words(error: type[CardError]) -> Vocabulary:
 
 
 def param(default: Any = MISSING, *, help: str, factory: Any = MISSING,
-          unhashed_default: bool = False, absent_at_default: bool = False) -> Any:
+          unhashed_default: bool = False, absent_at_default: bool = False,
+          absent_when: Callable[[Any], bool] | None = None) -> Any:
     """A dataclass field with its help text (shown in docs/FIDELITY.md and in the card
     errors that name the field).
 
@@ -88,8 +89,16 @@ def param(default: Any = MISSING, *, help: str, factory: Any = MISSING,
     its default. A field added to a card after records were made under it takes this,
     with the value the code used before as its default: every card that does not set it
     keeps its hash, so those records stay valid; a card that sets another value hashes
-    it."""
-    metadata = {"help": help, "unhashed_default": unhashed_default}
+    it.
+
+    ``absent_at_default``: the same for a record's field, in a record's words: a key a
+    record leaves out while it holds its default (a baseline's own record has no costs
+    against itself; a version-1 record, no evidence), so that a record read and written
+    again is the same bytes. ``absent_when``: a key a record leaves out when this says so
+    of the record's part holding it (a target's costs: whenever it has no SAC-scratch
+    result, though a cost is null where it has one and the cost is undefined)."""
+    metadata = {"help": help, "unhashed_default": unhashed_default or absent_at_default,
+                "absent_when": absent_when}
     if factory is not MISSING:
         return dataclasses.field(default_factory=factory, metadata=metadata)
     return dataclasses.field(default=default, metadata=metadata)
@@ -235,8 +244,11 @@ def build(cls: type, data: Mapping[str, Any], source: str | Path, prefix: str = 
     return card
 
 
-def _unhashed(f: dataclasses.Field, value: Any) -> bool:
-    """Whether ``value`` of field ``f`` is left out of the card's plain form (see param)."""
+def _left_out(obj: Any, f: dataclasses.Field) -> bool:
+    """Whether field ``f`` of ``obj`` is left out of its plain form (see :func:`param`)."""
+    value, absent_when = getattr(obj, f.name), f.metadata.get("absent_when")
+    if absent_when is not None and absent_when(obj):
+        return True
     return f.metadata.get("unhashed_default", False) and value == f.default
 
 
@@ -246,7 +258,7 @@ def to_plain(obj: Any) -> Any:
     them back their default."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-                if not _unhashed(f, getattr(obj, f.name))}
+                if not _left_out(obj, f)}
     if isinstance(obj, Mapping):
         return {str(k): to_plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

@@ -177,6 +177,12 @@ class SourceRun:
     stage: Mapping[str, Any] | None = param(help="its stage")
 
 
+def _without_scratch(target: TargetResult) -> bool:
+    """A target's costs are keys of its record only beside SAC-scratch's result (null
+    where undefined); SAC-scratch's own record, which has none, has no cost keys."""
+    return target.scratch is None
+
+
 @dataclass(frozen=True, kw_only=True)
 class TargetResult:
     """One target of a transfer record: its curve, its n and its costs."""
@@ -193,9 +199,10 @@ class TargetResult:
     scratch: ScratchResult | None = param(
         None, absent_at_default=True, help="SAC-scratch on it (not in SAC-scratch's own)")
     transfer_cost: float | None = param(
-        None, absent_at_default=True, help="n / SAC-scratch's n, where both reached")
+        None, absent_when=_without_scratch, help="n / SAC-scratch's n, where both reached")
     relative_transfer_cost: float | None = param(
-        None, absent_at_default=True, help="the cost with each n over its success fraction")
+        None, absent_when=_without_scratch,
+        help="the cost with each n over its success fraction")
 
     def validate(self, source: str) -> None:
         n = self.n

@@ -5,8 +5,10 @@ from __future__ import annotations
 import subprocess
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
+if TYPE_CHECKING:  # torch is heavy: a record's reader (records/types.py) needs PINNED only
+    import torch
 
 PINNED = ("taco-bench", "torch", "metaworld", "mujoco", "gymnasium", "numpy")
 _PACKAGE_DIR = Path(__file__).resolve().parent
@@ -41,5 +43,7 @@ def git_state() -> dict[str, object]:
 
 def device_description(device: torch.device) -> str:
     if device.type == "cuda":
+        import torch
+
         return f"cuda:{torch.cuda.get_device_name(device)}"
     return "cpu"

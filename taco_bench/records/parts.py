@@ -5,8 +5,9 @@ writes them, in the records' words: :data:`RECORD_WORDS`).
 A field's type says what the JSON holds; ``Annotated[..., check]`` adds what a type
 cannot say (a rate within [0, 1], a sha256 digest, evaluations in order), and a part's
 ``validate`` what ties its fields together (a reached target has its n). A key a record
-leaves out while it holds its default is declared ``absent_at_default``, so that a
-record read and written again is the same bytes.
+leaves out while it holds its default is declared ``absent_at_default`` (or
+``absent_when`` a sibling says so: a target's costs beside no SAC-scratch result), so
+that a record read and written again is the same bytes.
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ class ResultError(CardError):
         super().__init__(source, field, reason)
         # a record's error names its field even when the field is the whole record
         self.args = (f"{source}: {field}: {reason}",)
-
 
 
 RECORD_WORDS = record_words(ResultError)

@@ -124,9 +124,9 @@ def test_the_inputs_rebuild_from_their_seeds(fixture, fresh, replayed):
     """The fixture stores seeds, not tensors: our code must rebuild the same bytes."""
     batch, noise, _, _ = replayed
     digests = fixture["inputs"]["digests"]
-    assert golden.digest(golden.agent_tensors(fresh)) == digests["weights"]
-    assert golden.digest(golden.batch_tensors(batch)) == digests["batch"]
-    assert golden.digest({"noise": noise}) == digests["noise"]
+    assert golden.input_mismatches(digests, {
+        "weights": golden.agent_tensors(fresh), "batch": golden.batch_tensors(batch),
+        "noise": {"noise": noise}}) == []
 
 
 def test_the_fixture_names_its_source(fixture):
@@ -151,7 +151,7 @@ def test_losses_and_gradient_norms_match_the_official_update(fixture, replayed, 
 @pytest.mark.parametrize("step", ["1", "10"])
 def test_parameters_and_temperatures_match_the_official_update(fixture, replayed, step):
     _, _, _, after = replayed
-    rtol, atol = PARAM_TOL[int(step)]
+    rtol, atol = PARAM_TOL[1] if step == "1" else golden.later_update_tolerance(*PARAM_TOL[10])
     shared.assert_params_match(fixture["after"][step], after[step], rtol, atol)
 
 

@@ -299,12 +299,7 @@ def fixture(names: dict[str, tuple[str, str]], digests: dict[str, str],
                             "task_counts": layout.task_counts(agent.spec.num_tasks).tolist()}
     return {
         "what": what,
-        "repository": PACO_REPOSITORY,
-        "commit": PACO_COMMIT,
-        "alf": {"repository": ALF_REPOSITORY, "branch": ALF_BRANCH, "commit": ALF_COMMIT},
-        "regenerate": REGENERATE if method == "paco" else f"{REGENERATE} --method {method}",
-        "shims": {**SHIMS, "prelude (before ALF imports)": PRELUDE},
-        "driven": __doc__[__doc__.index("How ALF is driven"):].strip(),
+        **provenance(REGENERATE if method == "paco" else f"{REGENERATE} --method {method}"),
         "inputs": inputs,
         "target_entropy": result["target_entropy"],
         "updates": result["updates"],
@@ -316,16 +311,27 @@ def fixture(names: dict[str, tuple[str, str]], digests: dict[str, str],
     }
 
 
+def provenance(regenerate: str) -> dict[str, Any]:
+    """Where a fixture's numbers come from: the official code at its commits, the one
+    command that makes them again, every shim, and how ALF is driven."""
+    return {
+        "repository": PACO_REPOSITORY,
+        "commit": PACO_COMMIT,
+        "alf": {"repository": ALF_REPOSITORY, "branch": ALF_BRANCH, "commit": ALF_COMMIT},
+        "regenerate": regenerate,
+        "shims": {**SHIMS, "prelude (before ALF imports)": PRELUDE},
+        "driven": __doc__[__doc__.index("How ALF is driven"):].strip(),
+    }
+
+
 def init_fixture(init: dict[str, Any]) -> dict[str, Any]:
     return {
         "what": ("PaCo's networks as the official code starts them (PaCoMTSacAlgorithm on "
                  "ALF, built as its MT10 config has it, torch seeded with the weight seed): "
                  "per tensor, in our layout, whether the K sets start identical and the "
                  "first set's moments and percentiles 1..99 (see scripts/golden_paco.py)"),
-        "repository": PACO_REPOSITORY,
-        "commit": PACO_COMMIT,
-        "alf": {"repository": ALF_REPOSITORY, "branch": ALF_BRANCH, "commit": ALF_COMMIT},
-        "regenerate": f"{REGENERATE} --method paco",
+        # drawn in the same child process as paco.json's run, with the same shims
+        **provenance(f"{REGENERATE} --method paco"),
         "weight_seed": WEIGHT_SEED,
         "percentiles": list(PERCENTILES),
         "tensors": init,

@@ -97,6 +97,13 @@ def test_the_critics_start_apart_and_the_targets_as_copies(alf):
                                ours[f"critics.1.layers.{i}.phi_weight"])
 
 
+def test_the_fixture_names_its_source_and_shims(alf):
+    assert alf["repository"] == "TToTMooN/paco-mtrl" and len(alf["commit"]) == 40
+    assert alf["alf"]["branch"] == "PaCo_ALF" and len(alf["alf"]["commit"]) == 40
+    assert alf["regenerate"].startswith("python scripts/golden_paco.py")
+    assert alf["shims"] == json.loads((FIXTURE.parent / "paco.json").read_text())["shims"]
+
+
 def test_the_identity_gain_is_alfs_numerical_integral():
     # alf/initializers.py:25-51: 1 / sqrt(sum(pdf(z) z^2) dz) over [-5, 5) in float32
     assert identity_gain() == pytest.approx(1.0000076, abs=1e-7)

@@ -9,6 +9,7 @@ envs' streams.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
@@ -68,9 +69,7 @@ class Evaluation:
                    data["mean_success"], dict(data.get("returns", {})))
 
     def to_json(self) -> dict[str, object]:
-        return {"env_steps": self.env_steps, "updates": self.updates,
-                "success": self.success, "mean_success": self.mean_success,
-                "returns": self.returns}
+        return dataclasses.asdict(self)  # the eval line's keys, in its order
 
 
 def goal_orders(num_tasks: int, seed: int) -> np.ndarray:

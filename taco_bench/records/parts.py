@@ -20,7 +20,9 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from taco_bench.cards.plan import EnvKwargs
+from taco_bench.cards.protocols import BUDGETS
 from taco_bench.cards.schema import CardError, param, record_words
+from taco_bench.records.provenance import PINNED
 
 
 class ResultError(CardError):
@@ -137,7 +139,7 @@ class Execution:
     stacked: int | None = param(help="how many seeds ran as one stack, or null for one")
 
 
-# -- what a transfer target holds -------------------------------------------------------------
+# -- the envs a record's stages ran on, and what a transfer target holds ------------------
 @dataclass(frozen=True, kw_only=True)
 class MtrlEnv:
     id: str = param(help="the gymnasium id of the task set's env")
@@ -221,23 +223,57 @@ class MtrlMetrics:
     mean_success: Rate = param(help="their mean")
 
 
+READABLE_VERSIONS = (1, 2, 3)  # 1 and 2 read on (the board marks them); submit needs 3
+
+
+def check_version(version: int, source: str, path: str) -> None:
+    if version not in READABLE_VERSIONS:
+        readable = " or ".join(map(str, READABLE_VERSIONS))
+        raise ResultError(source, path, f"this taco-bench reads version {readable}, got "
+                          f"{version}")
+
+
+def check_budget(budget: str, source: str, path: str) -> None:
+    if budget not in BUDGETS:
+        expected = " or ".join(f"'{name}'" for name in BUDGETS)
+        raise ResultError(source, path, f"expected {expected}, got '{budget}'")
+
+
+def check_seed(seed: int, source: str, path: str) -> None:
+    if seed < 0:
+        raise ResultError(source, path, "must be >= 0")
+
+
 @dataclass(frozen=True, kw_only=True)
 class RunHeader:
-    """What a run's record shares with each of its stages' metrics headers."""
+    """What a run's record shares with each of its stages' metrics headers: the record
+    types extend it (records/types.py), the runner writes it into every stage's header."""
 
-    schema_version: int = param(help="the record schema's version")
+    schema_version: Annotated[int, check_version] = param(help="the record schema's version")
     protocol: ProtocolRef = param(help="the protocol card it ran")
-    budget: str = param(help="the protocol's budget")
-    seed: int = param(help="the seed")
+    budget: Annotated[str, check_budget] = param(help="the protocol's budget")
+    seed: Annotated[int, check_seed] = param(help="the seed")
     # a user's --set values, KEY -> value as given: open by nature
     overrides: Mapping[str, Any] = param(help="the --set values")
     overridden: bool = param(help="whether --set changed any value")
     versions: Mapping[str, str | None] = param(help="the pinned packages' versions")
     git: GitState = param(help="the checkout it ran from")
     device: str = param(help="what it ran on")
-    task_descriptions: CardRef = param(help="the task descriptions card")
-    execution: Execution = param(help="how it was executed (speed only)")
+    # runs before these were kept have none (always set since)
+    task_descriptions: CardRef | None = param(None, absent_at_default=True,
+                                              help="the task descriptions card")
+    execution: Execution | None = param(None, absent_at_default=True,
+                                        help="how it was executed (speed only)")
+
+    def validate(self, source: str) -> None:
+        if self.overrides and not self.overridden:
+            raise ResultError(source, "overridden", f"is false, and overrides lists "
+                              f"{', '.join(sorted(self.overrides))}: a run with --set values "
+                              "is overridden (the record was edited)")
+        for package in PINNED:
+            if package not in self.versions:
+                raise ResultError(source, f"versions.{package}", "missing")
 
     def fields(self) -> dict[str, object]:
-        """Its fields by name, typed: what a record of the run is built with."""
-        return {name: getattr(self, name) for name in self.__dataclass_fields__}
+        """Its own fields by name, typed: what a record of the run is built with."""
+        return {name: getattr(self, name) for name in RunHeader.__dataclass_fields__}

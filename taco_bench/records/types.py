@@ -20,7 +20,6 @@ Validation raises :class:`ResultError` naming the field and the reason, and neve
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from collections.abc import Mapping
@@ -29,25 +28,21 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar
 
 from taco_bench.cards.plan import EnvKwargs
-from taco_bench.cards.protocols import BUDGETS
 from taco_bench.cards.schema import build, param, to_plain
 from taco_bench.records.parts import (
     RECORD_WORDS,
-    CardRef,
     Curve,
     EvalPoint,
-    Execution,
-    GitState,
     MethodRef,
     MtrlEnv,
     MtrlMetrics,
     Problem,
-    ProtocolRef,
     ResultError,
+    RunHeader,
     StageFiles,
     TargetResult,
+    check_version,
 )
-from taco_bench.records.provenance import PINNED
 from taco_bench.records.summary import SCRATCH_LABEL, target_lines
 from taco_bench.records.times import check_times
 from taco_bench.store.atomic import atomic_write_bytes
@@ -64,27 +59,8 @@ __all__ = ["SCRATCH_LABEL", "Curve", "EvalPoint", "MtrlRecord", "Record", "Resul
 # 2: records carry evidence (hashes of each stage's metrics and policy); 3: and of the
 # policies of a few evenly spaced evaluation points of each stage (snapshots)
 SCHEMA_VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)  # 1 and 2 read on (the board marks them); submit needs 3
 STAGE_FILES = {"metrics": METRICS, "policy": POLICY}  # what a record's evidence hashes
 TOLERANCE = 1e-9  # aggregates are means of a few numbers: recomputed, they agree to this
-
-
-def _check_version(version: int, source: str, path: str) -> None:
-    if version not in READABLE_VERSIONS:
-        readable = " or ".join(map(str, READABLE_VERSIONS))
-        raise ResultError(source, path, f"this taco-bench reads version {readable}, got "
-                          f"{version}")
-
-
-def _check_budget(budget: str, source: str, path: str) -> None:
-    if budget not in BUDGETS:
-        expected = " or ".join(f"'{name}'" for name in BUDGETS)
-        raise ResultError(source, path, f"expected {expected}, got '{budget}'")
-
-
-def _check_seed(seed: int, source: str, path: str) -> None:
-    if seed < 0:
-        raise ResultError(source, path, "must be >= 0")
 
 
 def _check_targets(targets: tuple[TargetResult, ...], source: str, path: str) -> None:
@@ -157,51 +133,30 @@ class MultitaskRun:
 
 # -- the record types -----------------------------------------------------------------------
 @dataclass(frozen=True, kw_only=True)
-class Record:
-    """What every result record holds, whatever its kind (the run's header)."""
+class Record(RunHeader):
+    """What every result record holds, whatever its kind: the run's header, and what its
+    run made."""
 
     KIND: ClassVar[str]  # its "kind" in the JSON
     SCORE: ClassVar[str]  # what one score of it is (the statistics' and the figures' words)
 
-    schema_version: Annotated[int, _check_version] = param(help="the record schema's version")
     evidence: Mapping[str, StageFiles] | None = param(
         None, absent_at_default=True, help="each stage's files' hashes (version 2 on)")
     kind: str = param(help="'mtrl' or 'transfer'")
-    protocol: ProtocolRef = param(help="the protocol card it ran")
     method: MethodRef = param(help="the method it ran")
-    budget: Annotated[str, _check_budget] = param(help="the protocol's budget")
-    seed: Annotated[int, _check_seed] = param(help="the seed")
-    overridden: bool = param(help="whether --set changed any value")
-    # a user's --set values, KEY -> value as given: open by nature
-    overrides: Mapping[str, Any] = param(help="the --set values")
-    versions: Mapping[str, str | None] = param(help="the pinned packages' versions")
-    git: GitState = param(help="the checkout it ran from")
-    device: str = param(help="what it ran on")
     wall_time: float = param(help="seconds its stages trained")
     created: str = param(help="when it was written (ISO 8601, with its UTC offset)")
     # the protocol card's stage as the run resolved it (to_plain of cards.protocols.Stage):
     # checked against the card by protocol_problems, and read as written by older cards
     stage: Mapping[str, Any] = param(help="the stage it trained")
-    task_descriptions: CardRef | None = param(None, absent_at_default=True,
-                                              help="the task descriptions card")
-    execution: Execution | None = param(None, absent_at_default=True,
-                                        help="how it was executed (speed only)")
 
     def validate(self, source: str) -> None:
-        if self.kind != self.KIND:
-            raise ResultError(source, "kind", f"expected '{self.KIND}', got '{self.kind}'")
+        super().validate(source)
         if self.schema_version >= 2 and self.evidence is None:
             raise ResultError(source, "evidence", "missing")
         for stage, files in (self.evidence or {}).items():
             if self.schema_version >= 3 and files.snapshots is None:
                 raise ResultError(source, f"evidence.{stage}.snapshots", "missing")
-        if self.overrides and not self.overridden:
-            raise ResultError(source, "overridden", f"is false, and overrides lists "
-                              f"{', '.join(sorted(self.overrides))}: a run with --set values "
-                              "is overridden (the record was edited)")
-        for package in PINNED:
-            if package not in self.versions:
-                raise ResultError(source, f"versions.{package}", "missing")
         for field, reason in check_times(self.created, self.wall_time):
             raise ResultError(source, field, reason)
 
@@ -211,9 +166,9 @@ class Record:
         source = str(source)
         if not isinstance(data, Mapping):
             raise ResultError(source, "(top)", "a result record is a JSON object")
-        if "schema_version" in data:  # a newer schema is said first: its kinds may be new
-            build(_Version, {"schema_version": data["schema_version"]}, source,
-                  words=RECORD_WORDS)
+        version = data.get("schema_version")
+        if isinstance(version, int) and not isinstance(version, bool):
+            check_version(version, source, "schema_version")  # first: its kinds may be new
         kind = data.get("kind")
         if not isinstance(kind, str):
             raise ResultError(source, "kind", "missing" if kind is None else
@@ -292,13 +247,6 @@ class Record:
         return self._summary(head) + ([] if path is None else [f"result record: {path}"])
 
 
-@dataclass(frozen=True)
-class _Version:
-    """A record's schema version alone: read before its kind (see Record.from_json)."""
-
-    schema_version: Annotated[int, _check_version] = param(help="the record schema's version")
-
-
 @dataclass(frozen=True, kw_only=True)
 class MtrlRecord(Record):
     """A multi-task run: one stage, its curve over the task set and the final success."""
@@ -306,6 +254,7 @@ class MtrlRecord(Record):
     KIND: ClassVar[str] = "mtrl"
     SCORE: ClassVar[str] = "final success per task"
 
+    kind: str = param(KIND, help="'mtrl'")
     env: MtrlEnv = param(help="the task set's env")
     curve: Curve = param(help="its evaluations")
     metrics: MtrlMetrics = param(help="the final policy's success")
@@ -364,6 +313,7 @@ class TransferRecord(Record):
     KIND: ClassVar[str] = "transfer"
     SCORE: ClassVar[str] = "final success per target"
 
+    kind: str = param(KIND, help="'transfer'")
     # the source stage as the run resolved it (a plain card form, like ``stage``)
     source_stage: Mapping[str, Any] | None = param(help="the source runs' stage, or null")
     transfer_mode: str = param(help="'finetune' or 'fixed_phi'")
@@ -471,8 +421,9 @@ def record_text(record: RecordLike) -> str:
 def write_record(path: Path, record: Record) -> None:
     """Write ``record`` once it reads back as itself: what is written is what a reader
     of the file accepts (a record the runner built wrong fails here, not at submit)."""
-    Record.from_json(record.to_json(), path)
-    atomic_write_bytes(Path(path), record_text(record).encode())
+    data = record.to_json()
+    Record.from_json(data, path)
+    atomic_write_bytes(Path(path), record_text(data).encode())
 
 
 def load_record(path: Path) -> Record:
@@ -497,11 +448,6 @@ def validate_record(record: Any, source: str = "<record>") -> None:
     """Raise a ResultError naming the first field of ``record`` that is not as the schema
     says, with the reason."""
     Record.from_json(record, source)
-
-
-def with_evidence(record: Record, evidence: Mapping[str, StageFiles]) -> Record:
-    """``record`` bound to its stages' files (the evidence is hashed once they exist)."""
-    return dataclasses.replace(record, evidence=evidence)
 
 
 # -- against the protocol -------------------------------------------------------------------

@@ -8,6 +8,7 @@ hashes of the stages' files (the evidence) are added.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -15,7 +16,7 @@ from typing import TYPE_CHECKING
 from taco_bench.loop.evaluation import Evaluation
 from taco_bench.records.evidence_files import now_iso, record_snapshot_steps, stage_evidence
 from taco_bench.records.parts import EvalPoint, MethodRef
-from taco_bench.records.types import Record, with_evidence
+from taco_bench.records.types import Record
 from taco_bench.store.run_files import stage_folder
 
 if TYPE_CHECKING:
@@ -45,7 +46,8 @@ class RecordBody:
         method = MethodRef(name=ctx.request.method.name, hash=self.card.hash,
                            distribution=ctx.request.method.distribution,
                            card=self.card.as_dict())
-        record = self.kind(**ctx.common.fields(), kind=self.kind.KIND, method=method,
+        record = self.kind(**ctx.common.fields(), method=method,
                            wall_time=self.wall_time, created=now_iso(), **self.fields)
         folders = {stage: stage_folder(ctx.run_dir, stage) for stage in record.stages()}
-        return with_evidence(record, stage_evidence(folders, record_snapshot_steps(record)))
+        evidence = stage_evidence(folders, record_snapshot_steps(record))
+        return dataclasses.replace(record, evidence=evidence)

@@ -56,13 +56,6 @@ def _layers(net: nn.Module) -> list[CompositionalLinear]:
     return layers
 
 
-def _set_identical(layer: CompositionalLinear, first: torch.Tensor) -> None:
-    """Every one of the K sets a copy of ``first`` [in, out]; the bias 0."""
-    with torch.no_grad():
-        layer.phi_weight.copy_(first.expand_as(layer.phi_weight))
-        layer.phi_bias.zero_()
-
-
 def _drawn(layer: CompositionalLinear) -> torch.Tensor:
     """An empty [in, out] like one set. ALF draws a set as [out, in]; every initialiser
     here is symmetric in the layout or element-wise, so the distribution is the same."""
@@ -73,11 +66,11 @@ def alf_actor_init_(actor: nn.Module) -> None:
     """The actor: Xavier-uniform hidden layers, the output scaled truncated normal."""
     *hidden, output = _layers(actor)
     for layer in hidden:
-        _set_identical(layer, nn.init.xavier_uniform_(_drawn(layer)))
+        layer.start_identical_(nn.init.xavier_uniform_(_drawn(layer)))
     fan_in = output.phi_weight.shape[1]
     std = PROJECTION_GAIN * identity_gain() / math.sqrt(fan_in) / TRUNCATED_NORMAL_STD
     first = nn.init.trunc_normal_(_drawn(output), a=-2.0, b=2.0).mul_(std)
-    _set_identical(output, first)
+    output.start_identical_(first)
 
 
 def alf_critic_init_(critic: nn.Module) -> None:
@@ -86,5 +79,5 @@ def alf_critic_init_(critic: nn.Module) -> None:
     for layer in hidden:
         fan_in = layer.phi_weight.shape[1]
         bound = math.sqrt(3.0) * CRITIC_GAIN * identity_gain() / math.sqrt(fan_in)
-        _set_identical(layer, _drawn(layer).uniform_(-bound, bound))
-    _set_identical(output, _drawn(output).uniform_(-CRITIC_OUTPUT_BOUND, CRITIC_OUTPUT_BOUND))
+        layer.start_identical_(_drawn(layer).uniform_(-bound, bound))
+    output.start_identical_(_drawn(output).uniform_(-CRITIC_OUTPUT_BOUND, CRITIC_OUTPUT_BOUND))

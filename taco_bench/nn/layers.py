@@ -68,9 +68,7 @@ def xavier_zero_bias_(module: nn.Module) -> None:
             nn.init.zeros_(layer.bias)
         elif isinstance(layer, CompositionalLinear):
             # one draw for all K sets: the K copies start identical, as in the PaCo code
-            first = nn.init.xavier_uniform_(torch.empty_like(layer.phi_weight[0]))
-            layer.phi_weight.data.copy_(first.expand_as(layer.phi_weight))
-            nn.init.zeros_(layer.phi_bias)
+            layer.start_identical_(nn.init.xavier_uniform_(torch.empty_like(layer.phi_weight[0])))
         else:
             raise ValueError(f"init_scheme 'xavier_uniform_zero_bias' does not know the layer "
                              f"{type(layer).__name__}; teach nn.layers.xavier_zero_bias_ it")
@@ -152,6 +150,14 @@ class CompositionalLinear(nn.Module):
         bias = _uniform_(torch.empty(out_features), in_features)
         self.phi_weight = nn.Parameter(weight.expand(num_sets, -1, -1).clone())
         self.phi_bias = nn.Parameter(bias.expand(num_sets, -1).clone())
+
+    def start_identical_(self, first: torch.Tensor) -> None:
+        """Every one of the K sets a copy of ``first`` [in, out], every bias 0: how the
+        PaCo code starts a layer under any initialiser (kernel_identical_init,
+        bias_init_value 0)."""
+        with torch.no_grad():
+            self.phi_weight.copy_(first.expand_as(self.phi_weight))
+            self.phi_bias.zero_()
 
     def compose(self, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """([C, in, out], [C, 1, out]): sum_k w[c, k] Phi[k], as one matmul over K."""

@@ -86,6 +86,9 @@ def split_task(metric: str, tasks: frozenset[str]) -> tuple[str, str]:
 
 def tidy_rows(path: Path, run: str) -> Iterator[tuple]:
     tasks = frozenset(metaworld_task_names())
+    # Every line taken whole (a method's own kinds and fields too), and the header as the
+    # JSON it is: export reads a bench's files as well as a run's (records/parts's
+    # StageHeader is a run stage's), so what a header lacks is an empty cell, not an error.
     lines = read_metrics(path)  # names a line that is not a JSON object
     header = header_of(lines)
     if header is None:

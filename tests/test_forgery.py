@@ -28,6 +28,7 @@ from conftest import tiny_stage
 
 from taco_bench import leaderboard, submit
 from taco_bench.cards.files import cards_root
+from taco_bench.logs.lines import OpenHeader
 from taco_bench.records.evidence_files import file_sha256
 from taco_bench.runner.verification import ALPHA, GPU_RECHECK_FACTOR, fisher_p
 from taco_bench.store.run_files import snapshot_file
@@ -461,7 +462,7 @@ def test_a_stage_that_trains_past_its_threshold_keeps_its_policy_at_n(tmp_path):
     agent = ReachExpert(random_agent.config, random_agent.spec, torch.device("cpu"), 0)
     outcome = train_stage(StageRun(plan=plan, agent=agent, run_dir=tmp_path / "run",
                                    device=torch.device("cpu"), vector_mode="sync",
-                                   header={"test": "kept at n"}))
+                                   header=OpenHeader({"test": "kept at n"})))
     assert outcome.reached_at == 0 and outcome.env_steps == 300  # trained on past n
     kept = sorted(int(p.stem) for p in (tmp_path / "run" / "snapshots").iterdir())
     assert kept == [0, *plan.snapshot_steps] == [0, 60, 120, 180, 240]

@@ -415,6 +415,21 @@ def test_a_malformed_metrics_file_is_named_with_its_line(tiny_runs, tmp_path, ca
     assert not (tmp_path / "t.csv").exists()
 
 
+@pytest.mark.parametrize("kind,field", [("eval", "success"), ("header", "seed")])
+def test_a_metrics_line_without_a_field_of_its_kind_is_named_with_the_field(
+        tiny_runs, tmp_path, capsys, kind, field):
+    """A line that parses but lacks a field its kind holds: submit names the file, the
+    line and the field (verification took the eval line as a dict and died on the
+    missing key: a traceback)."""
+    path = seed_dir(tiny_runs, 0) / "metrics.jsonl"
+    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    number = next(i for i, line in enumerate(lines, 1) if line["kind"] == kind)
+    del lines[number - 1][field]
+    path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    assert submit_to(tiny_runs, tmp_path) == 1
+    assert f"{path}:{number}: {field}: missing (a '{kind}' line)" in capsys.readouterr().err
+
+
 def test_verify_refuses_a_success_forged_with_every_file_made_to_match(tiny_runs, tmp_path,
                                                                      capsys):
     """A forger who edits the record, its metrics.jsonl and the hash in step passes every

@@ -10,6 +10,7 @@ import torch
 from taco_bench.cards.plan import bench_plan
 from taco_bench.cards.protocols import Stage
 from taco_bench.envs.registration import single_task_id
+from taco_bench.logs.lines import OpenHeader
 from taco_bench.logs.metrics_file import read_metrics
 from taco_bench.logs.scalars import line_scalars
 from taco_bench.loop.drive import train_loop
@@ -74,7 +75,7 @@ def test_train_lines_hold_the_returns_of_the_episodes_since_the_last(tmp_path):
     agent = build_agent(card, task_spec(("reach",)), torch.device("cpu"), plan.seeds.method)
     loop = RecordedLoop(StageRun(plan=plan, agent=agent, run_dir=tmp_path,
                                  device=torch.device("cpu"), vector_mode="sync",
-                                 header={"test": "train lines"}))
+                                 header=OpenHeader({"test": "train lines"})))
     train_loop(loop)
     lines = [line for line in read_metrics(tmp_path / "metrics.jsonl") if line["kind"] == "train"]
     assert [line["env_steps"] for line in lines] == [40, 80, 100]  # and the stage's end

@@ -14,6 +14,7 @@ from taco_bench.cards.plan import bench_plan
 from taco_bench.cards.protocols import Stage
 from taco_bench.envs.registration import single_task_id
 from taco_bench.evaluate import main as evaluate_main
+from taco_bench.logs.lines import OpenHeader
 from taco_bench.loop.drive import train_stage
 from taco_bench.loop.stage_loop import StageRun
 from taco_bench.loop.video import (
@@ -98,7 +99,8 @@ def test_a_stage_films_its_final_evaluation(tmp_path, capsys, video_works):
     plan = bench_plan(stage, get_method("random").card(), 0, single_task_id("reach"),
                       ("reach",))
     run = StageRun(plan=plan, agent=agent, run_dir=tmp_path / "run",
-                   device=torch.device("cpu"), vector_mode="sync", header={"test": "video"},
+                   device=torch.device("cpu"), vector_mode="sync",
+                   header=OpenHeader({"test": "video"}),
                    video_dir=tmp_path / "videos")
     train_stage(run)
     out = capsys.readouterr()

@@ -218,7 +218,8 @@ def real_run(method: str, stack: int, env_steps: int, device_name: str, out: str
     from pathlib import Path
 
     from taco_bench.cards.protocols import load_protocol
-    from taco_bench.logs.metrics_file import read_metrics
+    from taco_bench.logs.lines import TrainLine
+    from taco_bench.logs.metrics_file import read_lines
     from taco_bench.methods.registry import get_method
     from taco_bench.runner.protocol import RunRequest, run_dir_for, run_protocols
     from taco_bench.store.run_files import METRICS
@@ -234,8 +235,8 @@ def real_run(method: str, stack: int, env_steps: int, device_name: str, out: str
     start = time.perf_counter()
     run_protocols(requests)
     wall = time.perf_counter() - start
-    lines = read_metrics(run_dir_for(requests[0]) / METRICS, "train")
-    steady = [line["env_steps_per_s"] for line in lines[1:]] or [lines[-1]["env_steps_per_s"]]
+    lines = read_lines(run_dir_for(requests[0]) / METRICS, TrainLine)
+    steady = [line.env_steps_per_s for line in lines[1:]] or [lines[-1].env_steps_per_s]
     return {"method": method, "stack": stack, "env_steps_per_seed": env_steps,
             "wall_s": wall, "steady_env_steps_per_s": stack * statistics.median(steady),
             "compile": compile_mode}

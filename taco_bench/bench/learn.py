@@ -22,6 +22,7 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
     from taco_bench.cards.plan import bench_plan
     from taco_bench.cards.protocols import Stage
     from taco_bench.envs.registration import single_task_id
+    from taco_bench.logs.lines import OpenHeader
     from taco_bench.loop.drive import train_stage
     from taco_bench.loop.stage_loop import StageRun
     from taco_bench.methods.registry import get_method
@@ -41,7 +42,7 @@ def learn_single_task(task: str, seed: int, env_steps: int, out: str, batch_size
     suffix = "" if compile_mode is None else f"-compiled-{compile_mode}"
     run = StageRun(plan=plan, agent=agent, run_dir=Path(out) / f"sac-{task}-seed{seed}{suffix}",
                    device=device, vector_mode=vector_mode,
-                   header={"bench": "learn", "seed": seed}, label=f"sac {task} s{seed}")
+                   header=OpenHeader({"bench": "learn", "seed": seed}), label=f"sac {task} s{seed}")
     outcome = train_stage(run)
     curve = [(e.env_steps, e.mean_success) for e in outcome.evals]
     return {"task": task, "seed": seed, "steps_to_0.9": outcome.reached_at, "curve": curve,
@@ -94,6 +95,7 @@ def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_inter
     from taco_bench.cards.plan import bench_plan
     from taco_bench.cards.protocols import load_protocol
     from taco_bench.envs.registration import task_set_id
+    from taco_bench.logs.lines import OpenHeader
     from taco_bench.loop.drive import train_stage
     from taco_bench.loop.stage_loop import BenchOptions, StageRun
     from taco_bench.store.run_files import CHECKPOINT
@@ -107,8 +109,8 @@ def learn_mtrl(method: str, task_set: str, seed: int, env_steps: int, eval_inter
     plan = bench_plan(stage, card, seed, task_set_id(tasks), tuple(tasks.tasks))
     run = StageRun(plan=plan, agent=agent, run_dir=_mtrl_run_dir(out, method, task_set, seed),
                    device=torch.device("cpu"), vector_mode="async",
-                   header={"bench": "learn-mtrl", "method": method, "seed": seed,
-                           "set": list(settings)},
+                   header=OpenHeader({"bench": "learn-mtrl", "method": method, "seed": seed,
+                                      "set": list(settings)}),
                    task_probs=probs, label=f"{method} {task_set} s{seed}")
     outcome = train_stage(run, resume=(run.run_dir / CHECKPOINT).exists(),
                           # --steps past a finished run's end: train on

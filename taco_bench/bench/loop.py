@@ -35,6 +35,7 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str,
     from taco_bench.cards.protocols import Stage
     from taco_bench.cards.tasksets import load_task_set
     from taco_bench.envs.registration import task_set_id
+    from taco_bench.logs.lines import OpenHeader
     from taco_bench.loop.drive import train_stage
     from taco_bench.loop.stage_loop import BenchOptions, StageRun
     from taco_bench.methods.registry import get_method
@@ -55,7 +56,8 @@ def _loop_run(method: str, vector_steps: int, updates: bool, out: str,
     agent = _mt10_agent(method, card, plan.seeds.method)
     run_dir = Path(tempfile.mkdtemp(dir=out))
     run = StageRun(plan=plan, agent=agent, run_dir=run_dir, device=device,
-                   vector_mode="async", header={"bench": "loop"}, label=f"{method} loop")
+                   vector_mode="async", header=OpenHeader({"bench": "loop"}),
+                   label=f"{method} loop")
     options = BenchOptions(prebuild_envs=size.prebuild,  # as the raw env it is held against
                            collect_only=not updates)
     outcome = train_stage(run, options=options)

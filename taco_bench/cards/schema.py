@@ -20,6 +20,10 @@ from typing import Any, Literal, Union
 
 MISSING = dataclasses.MISSING
 
+# A table as read (TOML, JSON), open until :func:`build` makes it its type; and a card's
+# plain form (:func:`to_plain`) where a record or a header keeps it as its JSON.
+Table = Mapping[str, Any]
+
 
 class CardError(ValueError):
     """A card (or an override of one) is malformed: names the file, field and fix."""
@@ -206,8 +210,7 @@ def _convert(value: Any, tp: Any, source: str, path: str, words: Vocabulary) -> 
     raise words.error(source, path, words.mismatch(tp, value))
 
 
-# ``data``: a table as read (TOML, JSON): open until this builds it
-def build(cls: type, data: Mapping[str, Any], source: str | Path, prefix: str = "",
+def build(cls: type, data: Table, source: str | Path, prefix: str = "",
           words: Vocabulary = CARD_WORDS) -> Any:
     """Build dataclass ``cls`` from ``data``, validating every field."""
     source = str(source)

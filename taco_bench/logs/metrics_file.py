@@ -1,7 +1,8 @@
 """The metrics JSONL of a run: one JSON object per line, appended and flushed.
 
 Lines carry a ``kind`` ("header", "train", "eval", or a method's own, e.g.
-"task_groups"). A checkpoint remembers the file's size, and a resumed run cuts the
+"task_groups"), and each kind is a type (logs/lines.py): :meth:`MetricsLog.write` takes
+one, and :func:`read_lines` reads a kind back as its type. A checkpoint remembers the file's size, and a resumed run cuts the
 file back to it, so the lines after a resume are exactly those an uninterrupted
 run writes. Sinks (logs/sinks.py: TensorBoard, W&B) see each line after it is in
 the file, and start, at the first line written or at close, from the lines the file
@@ -13,10 +14,12 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
+from taco_bench.cards.schema import CardError, Table
+from taco_bench.logs.lines import Line, MetricsLine
 from taco_bench.store.reading import (
     METRICS_LIMIT,
     InputFileError,
@@ -25,13 +28,12 @@ from taco_bench.store.reading import (
     read_text_limited,
 )
 
-# One line of a stage's metrics.jsonl as its JSON object; its "kind" says its fields
-# (header, train, eval). Open: a method's diagnostics and a plugin's fields ride in it.
-MetricsLine = dict[str, Any]
+T = TypeVar("T", covariant=True)  # the type a line's kind reads as
+
 
 def _plain(value: Any) -> Any:
     """JSON-ready: numpy scalars to Python, NaN/inf to None (JSON has neither)."""
-    if isinstance(value, dict):
+    if isinstance(value, Mapping):
         return {str(k): _plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [_plain(v) for v in value]
@@ -62,15 +64,17 @@ class MetricsLog:
             for sink in self._sinks:
                 sink.start(kept)
 
-    def write(self, kind: str, **fields: Any) -> None:
-        line = {"kind": kind, **_plain(fields)}
+    def write(self, line: Line) -> None:
+        """Append ``line`` (logs/lines.py: its kind first, then its fields) and hand its
+        JSON object to the sinks."""
+        data = {"kind": line.kind, **_plain(line.fields())}
         self._ours = True
         if self._sinks:
             self._start_sinks()
-        self._handle.write(json.dumps(line) + "\n")
+        self._handle.write(json.dumps(data) + "\n")
         self._handle.flush()
         for sink in self._sinks:
-            sink.emit(line)
+            sink.emit(data)
 
     def size(self) -> int:
         self._handle.flush()
@@ -103,6 +107,10 @@ class MetricsLog:
 
 class MetricsFileError(ValueError):
     """A metrics file is not whole JSON lines, or not the lines its checkpoint says."""
+
+
+class MetricsLineError(MetricsFileError):
+    """A line of a metrics file is JSON, but not the fields its kind declares."""
 
 
 def cover_problem(path: Path, size: int) -> str | None:
@@ -139,10 +147,13 @@ def _parsed(text: str | bytes) -> tuple[Any, str | None]:
     return value, None
 
 
-def read_metrics(path: Path, kind: str | None = None) -> list[MetricsLine]:
-    """The file's lines (of ``kind`` only, if given); a line that is not a JSON object
-    raises MetricsFileError naming the file and the line."""
-    lines = []
+_RESTORE = ("the file was cut or edited since its run wrote it: restore it, or start its "
+            "stage over (evaluate --resume RUN_DIR --restart)")
+
+
+def _numbered(path: Path) -> Iterator[tuple[int, MetricsLine]]:
+    """The file's lines with their numbers; a line that is not a JSON object raises
+    MetricsFileError naming the file and the line."""
     try:  # a regular file within its limit: never /dev/zero, a FIFO or a file no run wrote
         text = read_text_limited(path, METRICS_LIMIT, "metrics file")
     except InputFileError as err:
@@ -153,9 +164,33 @@ def read_metrics(path: Path, kind: str | None = None) -> list[MetricsLine]:
             continue
         record, problem = _parsed(line)
         if problem:
-            raise MetricsFileError(f"{path}:{number}: {problem}; the file was cut or "
-                                   "edited since its run wrote it: restore it, or start "
-                                   "its stage over (evaluate --resume RUN_DIR --restart)")
-        if kind is None or record.get("kind") == kind:
-            lines.append(record)
+            raise MetricsFileError(f"{path}:{number}: {problem}; {_RESTORE}")
+        yield number, record
+
+
+def read_metrics(path: Path, kind: str | None = None) -> list[MetricsLine]:
+    """The file's lines as JSON objects (of ``kind`` only, if given): what takes a line
+    whole (the sinks, export). Raises MetricsFileError naming the file and the line."""
+    return [line for _, line in _numbered(path) if kind is None or line.get("kind") == kind]
+
+
+class LineType(Protocol[T]):
+    kind: str
+
+    def from_json(self, data: Table, source: str) -> T: ...
+
+
+def read_lines(path: Path, line_type: LineType[T]) -> list[T]:
+    """The file's lines of ``line_type``'s kind, as that type (logs/lines.py, or a run's
+    header: records/parts.StageHeader). A line that is not a JSON object raises
+    MetricsFileError; one whose fields are not its kind's, MetricsLineError naming the
+    file, the line, the field and why."""
+    lines = []
+    for number, data in _numbered(path):
+        if data.get("kind") != line_type.kind:
+            continue
+        try:
+            lines.append(line_type.from_json(data, f"{path}:{number}"))
+        except CardError as err:
+            raise MetricsLineError(f"{err} (a {line_type.kind!r} line); {_RESTORE}") from None
     return lines

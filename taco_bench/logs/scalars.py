@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from taco_bench.logs.metrics_file import MetricsLine
+    from taco_bench.logs.lines import MetricsLine
 
 STEP_KEY = "env_steps"  # every sink's x axis
 HEADER_KIND = "header"  # the run's cards and versions: text, not scalars

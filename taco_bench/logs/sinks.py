@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
-from taco_bench.logs.metrics_file import MetricsLine
+from taco_bench.logs.lines import MetricsLine
 from taco_bench.logs.scalars import (
     HEADER_KIND,
     STEP_KEY,

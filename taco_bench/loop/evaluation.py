@@ -9,8 +9,7 @@ envs' streams.
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -18,6 +17,7 @@ import numpy as np
 
 from taco_bench.envs.episodes import force_episodes
 from taco_bench.envs.goals import NUM_GOALS
+from taco_bench.logs.lines import Evaluation
 
 # (observations [E, obs_dim], task indices [E]) -> actions [E, action_dim]
 Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -45,31 +45,11 @@ class EvalResult:
     def per_task(self) -> dict[str, float]:
         return {task: float(rate) for task, rate in zip(self.tasks, self.success_rate)}
 
-
-@dataclass(frozen=True)
-class Evaluation:
-    """One evaluation point of a stage, as the loop returns it and logs it (its eval
-    line in metrics.jsonl; a checkpoint keeps its JSON form, :meth:`to_json`)."""
-
-    env_steps: int
-    updates: int
-    success: dict[str, float]  # per task
-    mean_success: float
-    returns: dict[str, float]  # mean episode return per task
-
-    @classmethod
-    def of(cls, result: EvalResult, env_steps: int, updates: int) -> Evaluation:
-        returns = dict(zip(result.tasks, result.returns.mean(axis=1).tolist()))
-        return cls(env_steps, updates, result.per_task(), result.mean_success, returns)
-
-    @classmethod
-    def from_json(cls, data: Mapping[str, object]) -> Evaluation:
-        """The point a checkpoint kept (one written before returns were kept has none)."""
-        return cls(data["env_steps"], data["updates"], dict(data["success"]),
-                   data["mean_success"], dict(data.get("returns", {})))
-
-    def to_json(self) -> dict[str, object]:
-        return dataclasses.asdict(self)  # the eval line's keys, in its order
+    def at(self, env_steps: int, updates: int) -> Evaluation:
+        """This outcome as the evaluation point of a stage at ``env_steps``."""
+        returns = dict(zip(self.tasks, self.returns.mean(axis=1).tolist()))
+        return Evaluation(env_steps=env_steps, updates=updates, success=self.per_task(),
+                          mean_success=self.mean_success, returns=returns)
 
 
 def goal_orders(num_tasks: int, seed: int) -> np.ndarray:

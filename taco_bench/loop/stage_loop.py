@@ -37,12 +37,13 @@ from taco_bench.cards.seeding import RunSeeds
 from taco_bench.envs import episodes
 from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import VectorMode, make_vector_env
-from taco_bench.logs.metrics_file import MetricsLine, MetricsLog, cover_problem
+from taco_bench.logs.lines import ContinuedLine, EvalLine, Evaluation, Header, MethodLine, TrainLine
+from taco_bench.logs.metrics_file import MetricsLog, cover_problem
 from taco_bench.logs.sinks import make_sinks
 from taco_bench.loop import stopping
 from taco_bench.loop.allocator import keep_freed_memory
 from taco_bench.loop.batch_layout import make_layout, probs_over_agent_tasks
-from taco_bench.loop.evaluation import EvalResult, Evaluation, evaluate, evaluation_goals
+from taco_bench.loop.evaluation import EvalResult, evaluate, evaluation_goals
 from taco_bench.loop.policy import UniformExplorer, agent_policy
 from taco_bench.loop.progress import Progress, SeedProgress
 from taco_bench.loop.replay import ReplayBuffer
@@ -93,7 +94,7 @@ class StageRun:
     run_dir: Path
     device: torch.device
     vector_mode: VectorMode
-    header: MetricsLine  # recorded as the first metrics line (cards, seeds, versions)
+    header: Header  # recorded as the first metrics line (cards, seeds, versions)
     task_probs: Sequence[float] | None = None  # P over the env's tasks (None: uniform)
     label: str = ""
     log_sinks: tuple[str, ...] = ()  # --log: TensorBoard / W&B beside metrics.jsonl
@@ -273,10 +274,10 @@ class StageLoop:
     def evaluate(self, env_steps: int) -> EvalResult:
         result = evaluate(self.eval_policy, self.eval_envs, self.run.tasks, self.goals)
         self.last_eval = result
-        point = Evaluation.of(result, env_steps, self.agent.updates)
+        point = result.at(env_steps, self.agent.updates)
         self.evals.append(point)
-        record = point.to_json()  # as the eval line and the checkpoints keep it
-        self.log.write("eval", wall_time=self.wall_time(), **record)
+        self.log.write(EvalLine.of(point, self.wall_time()))
+        record = point.to_json()  # as the checkpoints keep it
         threshold = self.run.success_threshold
         first_reach = (threshold is not None and self.reached_at is None
                        and reaches(result.mean_success, threshold))
@@ -298,17 +299,12 @@ class StageLoop:
         return result
 
     def log_train(self, env_steps: int) -> None:
-        fields = self.window.fields(env_steps)
         temperatures = dict(zip(self.agent.spec.task_names, self.agent.temperatures()))
-        self.log.write("train", env_steps=env_steps, updates=self.agent.updates,
-                       wall_time=self.wall_time(),
-                       env_steps_per_s=fields["env_steps_per_s"],
-                       updates_per_s=fields["updates_per_s"], losses=fields["losses"],
-                       temperature=temperatures, train_success=fields["train_success"],
-                       train_return=fields["train_return"],
-                       train_mean_success=fields["train_mean_success"],
-                       train_mean_return=fields["train_mean_return"],
-                       seconds=dict(self.timers), **self.agent.diagnostics())
+        self.log.write(TrainLine(env_steps=env_steps, updates=self.agent.updates,
+                                 wall_time=self.wall_time(), temperature=temperatures,
+                                 seconds=dict(self.timers),
+                                 diagnostics=self.agent.diagnostics(),
+                                 **self.window.fields(env_steps)))
         self.window = TrainWindow(self.run.tasks, self.vstep * self.num_envs)
 
     # -- checkpoints ----------------------------------------------------------------------
@@ -326,7 +322,7 @@ class StageLoop:
             "window": self.window.state_dict(),
             "env_episodes": [list(e) for e in episodes.current_episodes(self.envs)],
             "env_rngs": episodes.rng_states(self.envs),
-            "fingerprint": self.run.header.get("fingerprint"),
+            "fingerprint": self.run.header.fingerprint,
         }
         save_checkpoint(self.run.run_dir / self.checkpoint_name, state)
         self.saved_vstep = self.vstep
@@ -341,7 +337,7 @@ class StageLoop:
 
     def restore(self) -> tuple[np.ndarray, np.ndarray]:
         state = load_checkpoint(self.run.run_dir / CHECKPOINT)
-        if state.get("fingerprint") != self.run.header.get("fingerprint"):
+        if state.get("fingerprint") != self.run.header.fingerprint:
             raise CheckpointError(
                 f"{self.run.run_dir / CHECKPOINT} belongs to another configuration (method, "
                 "cards, overrides or seed differ); resume with the command that started it")
@@ -354,7 +350,8 @@ class StageLoop:
         self.finished = still_finished(state, self.total_vector_steps,
                                        self.options.continue_finished)
         self.vstep, self.best = state["vstep"], state["best"]
-        self.evals = [Evaluation.from_json(point) for point in state["evals"]]
+        self.evals = [Evaluation.from_json(point, f"{self.run.run_dir / CHECKPOINT}: evals")
+                      for point in state["evals"]]
         self.reached_at, self.elapsed = state["reached_at"], state["wall_time"]
         self.log.truncate(state["metrics_size"])
         if state["finished"] and not self.finished:
@@ -362,7 +359,7 @@ class StageLoop:
             # number of episodes), and the episodes in progress start again: the run
             # differs from one trained straight through by those partial episodes.
             done, total = self.vstep * self.num_envs, self.stage.total_env_steps
-            self.log.write("continued", env_steps=done, total_env_steps=total)
+            self.log.write(ContinuedLine(env_steps=done, total_env_steps=total))
             print(f"{self.run.run_dir}: continuing a finished {done}-step run to {total} "
                   "steps (the episodes in progress at its end start again)", flush=True)
         self.agent.load_state_dict(state["agent"])
@@ -430,7 +427,7 @@ class StageLoop:
                       f"{CHECKPOINT})", flush=True)
         else:
             self.finished = False
-            self.log.write("header", **self.run.header)
+            self.log.write(self.run.header)
             obs, info = self.envs.reset(seed=list(self.run.seeds.env_seeds))
             self.obs, self.task_ids = obs, np.asarray(info["task_index"])
             self.evaluate(0)
@@ -600,4 +597,4 @@ class StageLoop:
         env_probs = [probs[self.agent.spec.task_names.index(t)] for t in self.run.tasks]
         self.set_probs(env_probs)
         episodes.set_task_probs(self.envs, env_probs)
-        self.log.write("task_groups", env_steps=self.vstep * self.num_envs, **record)
+        self.log.write(MethodLine("task_groups", self.vstep * self.num_envs, record))

@@ -12,16 +12,25 @@ that a record read and written again is the same bytes.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar
 
-from taco_bench.cards.plan import EnvKwargs
+from taco_bench.cards.plan import EnvKwargs, Role
 from taco_bench.cards.protocols import BUDGETS
-from taco_bench.cards.schema import CardError, param, record_words
+from taco_bench.cards.schema import (
+    CardError,
+    Table,
+    build,
+    content_hash,
+    param,
+    record_words,
+    to_plain,
+)
 from taco_bench.records.provenance import PINNED
 
 
@@ -277,3 +286,57 @@ class RunHeader:
     def fields(self) -> dict[str, object]:
         """Its own fields by name, typed: what a record of the run is built with."""
         return {name: getattr(self, name) for name in RunHeader.__dataclass_fields__}
+
+
+# -- a stage's metrics header: the run's header and what the stage is ---------------------
+@dataclass(frozen=True, kw_only=True)
+class StageMethod:
+    """The method a stage ran, as its header names it (the card in full: a source run's
+    header is what a transfer checks it by)."""
+
+    name: str = param(help="the method's name")
+    hash: str = param(help="its card's content hash")
+    card: Table = param(help="its card, resolved")  # open, as a record's is (MethodRef)
+    distribution: str = param(help="the Python distribution it came from")
+
+
+@dataclass(frozen=True, kw_only=True)
+class StageEnv:
+    id: str = param(help="the gymnasium id of the stage's env")
+    kwargs: EnvKwargs = param(help="the env's keyword arguments")
+
+
+FINGERPRINTED = ("role", "stage", "method", "env", "protocol", "budget", "seed", "overrides")
+
+
+@dataclass(frozen=True, kw_only=True)
+class StageHeader(RunHeader):
+    """A stage's first metrics line (logs/lines.Header): the run's header, which its
+    record repeats, and what this stage is. Written and read back (verification,
+    ``--source``) through this one declaration."""
+
+    kind: ClassVar[str] = "header"
+    role: Role = param(help="what the stage is in its run")
+    stage: Table = param(help="the stage's values, resolved")  # as SourceRun keeps it
+    method: StageMethod = param(help="the method it ran")
+    env: StageEnv = param(help="the env it trained and was evaluated on")
+    fingerprint: str = param(help="the hash of what it ran; a checkpoint must match it")
+
+    @classmethod
+    def of(cls, run: RunHeader, *, role: Role, stage: Table,
+           method: StageMethod, env: StageEnv) -> StageHeader:
+        """The header of a stage of ``run``, fingerprinted: the hash of its role, stage,
+        method, env, protocol, budget, seed and overrides (what a resume must match)."""
+        unprinted = cls(**run.fields(), role=role, stage=stage, method=method, env=env,
+                        fingerprint="")
+        plain = to_plain(unprinted)
+        return dataclasses.replace(unprinted, fingerprint=content_hash(
+            {key: plain[key] for key in FINGERPRINTED}))
+
+    @classmethod
+    def from_json(cls, data: Table, source: str) -> StageHeader:
+        return build(cls, {k: v for k, v in data.items() if k != "kind"}, source,
+                     words=RECORD_WORDS)
+
+    def fields(self) -> Table:
+        return to_plain(self)

@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from taco_bench.loop.evaluation import Evaluation
+from taco_bench.logs.lines import Evaluation
 from taco_bench.records.evidence_files import now_iso, record_snapshot_steps, stage_evidence
 from taco_bench.records.parts import EvalPoint, MethodRef
 from taco_bench.records.types import Record

@@ -21,9 +21,9 @@ from taco_bench.cards.plan import StagePlan
 from taco_bench.cards.schema import content_hash, to_plain
 from taco_bench.cards.tasksets import TaskSetCard
 from taco_bench.envs.registration import task_set_id
-from taco_bench.logs.metrics_file import MetricsFileError, MetricsLine, read_metrics
+from taco_bench.logs.metrics_file import MetricsFileError, read_lines
 from taco_bench.methods.base import TransferSource
-from taco_bench.records.parts import SourceRun
+from taco_bench.records.parts import SourceRun, StageHeader
 from taco_bench.runner.agents import build_agent, task_spec
 from taco_bench.runner.stages import Context, StageJob, run_stage_jobs, say
 from taco_bench.store.checkpoint import load_checkpoint
@@ -100,7 +100,7 @@ def source_policies(ctxs: Sequence[Context], source_set: TaskSetCard,
 
 
 def check_source(folder: Path, method: str, plan: StagePlan,
-                 source_set: TaskSetCard) -> MetricsLine:
+                 source_set: TaskSetCard) -> StageHeader:
     """``--source RUN_DIR`` is what the transfer needs, checked like a record: a
     finished MTRL run of this method under this very card, on the pair's source set,
     with the protocol's source stage (the budget's, and no --set unless the transfer
@@ -116,18 +116,17 @@ def check_source(folder: Path, method: str, plan: StagePlan,
                    "--source, and it finishes the source run first")
         raise RunDirError(f"--source {folder} has not finished: {how}")
     try:
-        lines = read_metrics(folder / METRICS, "header")
+        lines = read_lines(folder / METRICS, StageHeader)
     except MetricsFileError as err:
         raise RunDirError(f"--source {folder}: {err}") from None
     if not lines:
         raise RunDirError(f"--source {folder}: its {METRICS} has no header line")
     header = lines[0]
-    ran = header.get("method", {})
     wanted = {
-        "method": (ran.get("name"), method),
-        "method card": (ran.get("hash"), plan.card.hash),
-        "tasks": (header.get("env", {}).get("id"), task_set_id(source_set)),
-        "stage": (header.get("stage"), to_plain(plan.stage)),
+        "method": (header.method.name, method),
+        "method card": (header.method.hash, plan.card.hash),
+        "tasks": (header.env.id, task_set_id(source_set)),
+        "stage": (header.stage, to_plain(plan.stage)),
     }
     for what, (got, need) in wanted.items():
         if got != need:
@@ -142,20 +141,20 @@ def check_source(folder: Path, method: str, plan: StagePlan,
 
 
 def _best_of(folder: Path, source_set: TaskSetCard, mode: str,
-             header: MetricsLine | None = None) -> SourcePolicy:
+             header: StageHeader | None = None) -> SourcePolicy:
     best = load_checkpoint(folder / BEST)
     trained_on = sorted(best["eval"]["success"])
     if set(trained_on) != set(source_set.tasks):
         raise RunDirError(f"{folder} was trained on {', '.join(trained_on)}, not on the "
                           f"source set {source_set.name} ({', '.join(source_set.tasks)})")
     if header is None:
-        header = read_metrics(folder / METRICS, "header")[0]
+        header = read_lines(folder / METRICS, StageHeader)[0]
     run = SourceRun(dir=str(folder), task_set=source_set.name, tasks=source_set.tasks,
                     best_env_steps=best["eval"]["env_steps"],
                     best_mean_success=best["eval"]["mean_success"],
                     # what the source run was, from its own header (the transfer may name it)
-                    method=header["method"]["name"], method_hash=header["method"]["hash"],
-                    budget=header.get("budget"), stage=header.get("stage"))
+                    method=header.method.name, method_hash=header.method.hash,
+                    budget=header.budget, stage=to_plain(header.stage))
     say(f"source policy: {folder} (best evaluation {run.best_mean_success:.3f} at "
         f"{run.best_env_steps} env steps)")
     return SourcePolicy(TransferSource(best["agent"], task_spec(source_set.tasks), mode), run)

@@ -19,19 +19,20 @@ import numpy as np
 import torch
 
 from taco_bench.cards.plan import BudgetPlan, StagePlan
-from taco_bench.cards.schema import content_hash, to_plain
+from taco_bench.cards.schema import to_plain
 from taco_bench.envs.cores import stack_cores
 from taco_bench.envs.vector import make_vector_env
-from taco_bench.logs.metrics_file import MetricsLine, MetricsLog, cover_problem
+from taco_bench.logs.lines import EvalLine, Evaluation
+from taco_bench.logs.metrics_file import MetricsLog, cover_problem
 from taco_bench.logs.sinks import make_sinks
 from taco_bench.loop.drive import train_stage
-from taco_bench.loop.evaluation import EvalResult, Evaluation, evaluate, evaluation_goals
+from taco_bench.loop.evaluation import EvalResult, evaluate, evaluation_goals
 from taco_bench.loop.policy import agent_policy
 from taco_bench.loop.stack import StackedStages, reconcile_pending
 from taco_bench.loop.stage_loop import MethodFailed, StageOutcome, StageRun, checked_actions
 from taco_bench.loop.stopping import raise_if_requested
 from taco_bench.methods.base import Method
-from taco_bench.records.parts import RunHeader
+from taco_bench.records.parts import RunHeader, StageEnv, StageHeader, StageMethod
 from taco_bench.runner.request import RunRequest, stage_video_dir
 from taco_bench.store.atomic import remove_orphans
 from taco_bench.store.checkpoint import load_checkpoint, save_checkpoint
@@ -59,18 +60,14 @@ class Context:
     resuming: bool = False  # --resume: a started stage must have a checkpoint...
     restart: bool = False  # ...unless --restart says to start it over
 
-    def header(self, plan: StagePlan) -> MetricsLine:
+    def header(self, plan: StagePlan) -> StageHeader:
         """A stage's first metrics line: what it is, and what every stage of the run shares."""
         card = plan.card
-        header = {
-            **to_plain(self.common), "role": plan.role, "stage": to_plain(plan.stage),
-            "method": {"name": card.name, "hash": card.hash, "card": card.as_dict(),
-                       "distribution": self.request.method.distribution},
-            "env": {"id": plan.env_id, "kwargs": dict(plan.env_kwargs)},
-        }
-        header["fingerprint"] = content_hash({k: header[k] for k in (
-            "role", "stage", "method", "env", "protocol", "budget", "seed", "overrides")})
-        return header
+        return StageHeader.of(
+            self.common, role=plan.role, stage=to_plain(plan.stage),
+            method=StageMethod(name=card.name, hash=card.hash, card=card.as_dict(),
+                               distribution=self.request.method.distribution),
+            env=StageEnv(id=plan.env_id, kwargs=dict(plan.env_kwargs)))
 
 
 def env_probs(agent: Method, plan: StagePlan) -> list[float] | None:
@@ -249,15 +246,15 @@ def evaluate_only(job: StageJob) -> list[Evaluation]:
     # nothing (no checkpoint: the stage is evaluated afresh each time it is asked for).
     result = evaluate_agent(agent, job.plan, ctx.request.vector_mode, ctx.device, failed,
                             lambda: raise_if_requested(STOPPED_EVALUATING))
-    point = Evaluation.of(result, env_steps=0, updates=0)
+    point = result.at(env_steps=0, updates=0)
     stage_dir.mkdir(parents=True, exist_ok=True)
     # Evaluated afresh each time the run is asked for; the sinks start at the first
     # write, after the cut, and take the stage up as a resumed one (no line twice).
     log = MetricsLog(stage_dir / METRICS, make_sinks(ctx.request.log, stage_dir))
     try:
         log.truncate(0)
-        log.write("header", **ctx.header(job.plan))
-        log.write("eval", wall_time=0.0, **point.to_json())
+        log.write(ctx.header(job.plan))
+        log.write(EvalLine.of(point, wall_time=0.0))
     finally:
         log.close()
     save_checkpoint(stage_dir / POLICY, {"policy": policy, "eval": point.to_json()})

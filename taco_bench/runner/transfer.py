@@ -16,7 +16,7 @@ from taco_bench.cards.plan import StagePlan
 from taco_bench.cards.schema import to_plain
 from taco_bench.cards.tasksets import load_task_set, task_descriptions_card
 from taco_bench.envs.registration import single_task_id
-from taco_bench.loop.evaluation import Evaluation
+from taco_bench.logs.lines import Evaluation
 from taco_bench.methods.base import Method
 from taco_bench.records.measures import seed_transfer_costs
 from taco_bench.records.parts import ScratchResult, TargetEnv, TargetResult

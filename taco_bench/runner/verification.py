@@ -98,7 +98,8 @@ def _evidence_problems(record: Record, files: Mapping[str, Mapping[str, Path]]
     is: 'metrics', 'policy', 'snapshots.<env steps>'): each file there with the hash the
     evidence names; the evidence names the record's stages and snapshot points; each
     metrics file's header is the record's run and its eval lines are the curve."""
-    from taco_bench.logs.metrics_file import MetricsFileError, read_metrics
+    from taco_bench.logs.lines import EvalLine
+    from taco_bench.logs.metrics_file import MetricsFileError, read_lines
 
     evidence, version = record.evidence, record.schema_version
     if version < 2 or evidence is None:
@@ -142,11 +143,11 @@ def _evidence_problems(record: Record, files: Mapping[str, Mapping[str, Path]]
         if not metrics.exists():
             continue
         try:
-            lines = read_metrics(metrics, "eval")
+            lines = read_lines(metrics, EvalLine)
         except MetricsFileError as err:
             problems.append((f"metrics ({stage})", str(err)))
             continue
-        logged = [(line["env_steps"], line["success"]) for line in lines]
+        logged = [(line.env_steps, dict(line.success)) for line in lines]
         if logged != [(point.env_steps, dict(point.success)) for point in curve]:
             problems.append((f"curve ({stage})", "differs from the eval lines of its "
                              "metrics.jsonl"))
@@ -160,24 +161,28 @@ def _rates(success: Mapping[str, float]) -> str:
 def _header_problems(record: Record, metrics_files: Mapping[str, Path]) -> list[Problem]:
     """Each stage's metrics header says it ran this protocol card, budget, seed and
     method card: a record copied into another seed's name does not pass."""
-    from taco_bench.logs.metrics_file import MetricsFileError, read_metrics
+    from taco_bench.logs.metrics_file import MetricsFileError, MetricsLineError, read_lines
+    from taco_bench.records.parts import StageHeader
 
     problems: list[Problem] = []
     for stage, path in metrics_files.items():
         if not path.exists():
             continue
         try:
-            headers = read_metrics(path, "header")
+            headers = read_lines(path, StageHeader)
+        except MetricsLineError as err:
+            problems.append((f"metrics ({stage})", str(err)))
+            continue
         except MetricsFileError:
-            continue  # said once, by the curve's check
+            continue  # not JSON lines: said once, by the curve's check
         if not headers:
             problems.append((f"metrics ({stage})", f"{path} has no header line"))
             continue
         header = headers[0]
-        for key, said in (("seed", record.seed), ("budget", record.budget),
-                          ("protocol", record.protocol_hash), ("method", record.method_hash)):
-            ran = header.get(key)
-            ran = ran.get("hash") if isinstance(ran, dict) else ran
+        for key, said, ran in (
+                ("seed", record.seed, header.seed), ("budget", record.budget, header.budget),
+                ("protocol", record.protocol_hash, header.protocol.hash),
+                ("method", record.method_hash, header.method.hash)):
             if ran != said:
                 problems.append((key, f"the record says {said}, its run ({path}) was "
                                  f"{ran}"))

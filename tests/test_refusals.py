@@ -7,21 +7,17 @@ state to use), and leaves ``--out`` as it was, so the corrected command runs the
 
 from __future__ import annotations
 
-import json
+import shutil
 import subprocess
 import sys
 import textwrap
 
 import pytest
 
-from taco_bench.cards.plan import plan_budget
 from taco_bench.cards.protocols import load_protocol
-from taco_bench.cards.schema import CardError, to_plain
-from taco_bench.cards.tasksets import load_task_set
+from taco_bench.cards.schema import CardError
 from taco_bench.envs.cores import CPUS_GRANTED
-from taco_bench.envs.registration import task_set_id
 from taco_bench.evaluate import main as evaluate_main
-from taco_bench.methods.registry import get_method
 from taco_bench.store.checkpoint import save_checkpoint
 from taco_bench.sweep.__main__ import main as sweep_main
 
@@ -69,18 +65,11 @@ def test_a_scratch_method_that_names_no_method_is_refused_at_load(card_root, tmp
 
 
 # 6. a --source whose best.pt does not load ----------------------------------------------
-def _finished_source(folder):
-    """A source folder that passes every check of its header and checkpoint (what a
-    finished smoke source run of taco on MT10 leaves), without training one."""
-    protocol = load_protocol("transfer-mt10")
-    source = plan_budget(protocol, "smoke", get_method("taco").card()).source
-    stage, card = source.stage, source.card
-    source_set = load_task_set(protocol.transfers[0].source)
-    folder.mkdir(parents=True)
-    save_checkpoint(folder / "checkpoint.pt", {"finished": True})
-    header = {"kind": "header", "method": {"name": "taco", "hash": card.hash},
-              "env": {"id": task_set_id(source_set)}, "stage": to_plain(stage)}
-    (folder / "metrics.jsonl").write_text(json.dumps(header) + "\n")
+def _finished_source(smoke_runs, folder):
+    """A copy of a finished smoke source run of taco on MT10: its header and checkpoint
+    pass every check of --source (the run transfer-mt10 starts from is taco's MTRL run)."""
+    smoke_runs.get("taco", "transfer-mt10")
+    shutil.copytree(smoke_runs.out / "mtrl-mt10" / "taco" / "smoke" / "seed-0", folder)
     return folder
 
 
@@ -88,9 +77,9 @@ def _finished_source(folder):
     ("corrupt", "is truncated or corrupt (checksum mismatch)"),
     ("no-eval", "is not a best-policy checkpoint"),
 ])
-def test_a_source_whose_best_policy_does_not_load_is_refused(tmp_path, capsys, damage,
-                                                             message):
-    source = _finished_source(tmp_path / "source")
+def test_a_source_whose_best_policy_does_not_load_is_refused(smoke_runs, tmp_path, capsys,
+                                                             damage, message):
+    source = _finished_source(smoke_runs, tmp_path / "source")
     if damage == "corrupt":
         save_checkpoint(source / "best.pt", {"agent": {}, "eval": {}})
         data = bytearray((source / "best.pt").read_bytes())

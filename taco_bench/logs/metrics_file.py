@@ -2,11 +2,11 @@
 
 Lines carry a ``kind`` ("header", "train", "eval", or a method's own, e.g.
 "task_groups"), and each kind is a type (logs/lines.py): :meth:`MetricsLog.write` takes
-one, and :func:`read_lines` reads a kind back as its type. A checkpoint remembers the file's size, and a resumed run cuts the
-file back to it, so the lines after a resume are exactly those an uninterrupted
-run writes. Sinks (logs/sinks.py: TensorBoard, W&B) see each line after it is in
-the file, and start, at the first line written or at close, from the lines the file
-holds then: after the cut of a resume, never before it.
+one, and :func:`read_lines` reads a kind back as its type. A checkpoint remembers the
+file's size, and a resumed run cuts the file back to it, so the lines after a resume are
+exactly those an uninterrupted run writes. Sinks (logs/sinks.py: TensorBoard, W&B) see
+each line after it is in the file, and start, at the first line written or at close,
+from the lines the file holds then: after the cut of a resume, never before it.
 """
 
 from __future__ import annotations

@@ -43,8 +43,7 @@ def rewritten(path: Path, out: Path) -> tuple[bytes, dict[str, int]]:
 
 def test_every_line_a_smoke_run_writes_reads_as_its_type_and_writes_back_the_same_bytes(
         smoke_runs, tmp_path):
-    smoke_runs.get("taco", "transfer-12")  # a source run and targets, trained
-    smoke_runs.get("paco", "fixed-phi")
+    smoke_runs.get("taco", "transfer-mt10")  # its MTRL source run and targets, trained
     files = sorted(smoke_runs.out.rglob("metrics.jsonl"))
     assert files
     seen: dict[str, int] = {}

@@ -31,6 +31,8 @@ from taco_bench.cards.schema import CardError
 from taco_bench.methods.moore import MOORE
 from taco_bench.runner import golden
 
+pytestmark = shared.ON_FIXTURE_KERNELS  # on the kernels its fixture was built on
+
 FIXTURE = Path(__file__).parent / "data" / "golden" / "moore.json"
 
 

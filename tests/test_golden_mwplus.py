@@ -54,6 +54,8 @@ from pathlib import Path
 import pytest
 import test_golden_updates as shared
 
+pytestmark = shared.ON_FIXTURE_KERNELS  # on the kernels its fixture was built on
+
 FIXTURE = Path(__file__).parent / "data" / "golden" / "mwplus-mtsac.json"
 METHOD = "mtsac"
 # our card's fields set to what Meta-World+'s code hard-codes (rl/networks.py:60-63 the

@@ -19,10 +19,7 @@ quantity, every optimiser's gradient norm, every parameter and the temperatures 
 rtol 1e-5 after one update and 1e-4 after two (measured, on one thread and on two alike:
 3.7e-7 for PaCo, 3.8e-7 for TaCo, the parameters a quarter of their tolerance), and the
 ten as slow tests (``-m slow``: the scalars of every update within 1e-4, measured 9.6e-7
-for PaCo and 4.7e-5 for TaCo; the tenth's temperatures). Those hold on the CPU kernels
-the fixtures' inputs were built on; on others (tests/test_golden_updates.py's docstring)
-the later updates are held to ``golden.OTHER_KERNELS_RTOL`` and the float64 comparison,
-which needs the fixture's very inputs, is skipped.
+for PaCo and 4.7e-5 for TaCo; the tenth's temperatures).
 
 Why the reference is ALF's float64 run, not its float32 one: PaCo's K parameter sets
 start identical and each set's gradient is a w-weighted sum of the tasks' that cancels,
@@ -71,6 +68,8 @@ import torch
 from taco_bench.methods.paco import AdamTF, PaCo, alf_mix_weights
 from taco_bench.methods.taco import TaCo, TaCoOnline
 from taco_bench.runner import golden
+
+pytestmark = shared.ON_FIXTURE_KERNELS  # on the kernels its fixture was built on
 
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "tests" / "data" / "golden"
@@ -216,9 +215,10 @@ def test_the_inputs_rebuild_from_their_seeds(fixture, replayed):
     _, (batch, noise, draws), _, _ = replayed
     digests = fixture["inputs"]["digests"]
     fresh = golden.golden_agent(fixture["inputs"]["method"], fixture["inputs"]["weight_seed"])
-    assert golden.input_mismatches(digests, {
-        "weights": golden.agent_tensors(fresh), "batch": golden.batch_tensors(batch),
-        "noise": {"noise": noise}, "reset_draws": {"reset_draws": draws}}) == []
+    assert golden.digest(golden.agent_tensors(fresh)) == digests["weights"]
+    assert golden.digest(golden.batch_tensors(batch)) == digests["batch"]
+    assert golden.digest({"noise": noise}) == digests["noise"]
+    assert golden.digest({"reset_draws": draws}) == digests["reset_draws"]
 
 
 def test_the_fixture_names_its_source(fixture):
@@ -273,7 +273,7 @@ def test_every_updates_losses_and_gradient_norms_match_the_official_update(fixtu
 
 def _scalars_match(theirs: dict, mine: dict, update: int, rtol: float | None = None) -> None:
     if rtol is None:
-        rtol = RTOL[1] if update == 1 else golden.later_update_tolerance(RTOL[10])[0]
+        rtol = RTOL[1 if update == 1 else 10]
     for key in ALL_LOSSES:
         _close(mine["losses"][key], theirs["losses"][key], rtol, f"update {update}: {key}")
     for task, (a, b) in enumerate(zip(mine["task_loss"], theirs["task_loss"])):
@@ -298,8 +298,7 @@ def test_temperatures_match_the_official_update(fixture, replayed):
 @pytest.mark.slow
 def test_the_tenth_temperatures_match_the_official_update(fixture, replayed_ten):
     assert replayed_ten[3]["10"]["temperatures"] == pytest.approx(
-        exact(fixture)["after"]["10"]["temperatures"],
-        rel=golden.later_update_tolerance(RTOL[10])[0])
+        exact(fixture)["after"]["10"]["temperatures"], rel=RTOL[10])
 
 
 # -- float64: the same update, exactly --------------------------------------------------
@@ -309,10 +308,6 @@ def test_every_float64_update_is_alfs_float64_update(fixture, replayed64):
     updates, and every parameter and temperature after the first and the tenth agree
     within FLOAT64_RTOL (measured: 5.6e-14 for the scalars, 2.5e-12 of a tensor's norm
     for its parameters)."""
-    if not golden.on_fixture_kernels():  # exactness needs the fixture's very inputs
-        pytest.skip(f"torch runs {torch.backends.cpu.get_cpu_capability()} kernels here, "
-                    f"the fixture's inputs were built on {golden.FIXTURE_KERNELS}: their "
-                    "weights and noise differ by float32 rounding, held by the float32 tests")
     _, _, ours, after = replayed64
     reference = exact(fixture)
     _same_resets(fixture, ours)
@@ -491,8 +486,7 @@ def test_taco_onlines_update_is_tacos_at_the_same_p():
     batch = gp.paco_batch(taco, inputs["batch_seed"])  # the layout of TaCo's P
     noise = golden.golden_noise(batch, 2, inputs["noise_seed"])
     draws = gp.reset_draws(taco, 2, inputs["reset_seed"])
-    assert golden.input_mismatches(inputs["digests"],
-                                   {"weights": golden.agent_tensors(online)}) == []
+    assert golden.digest(golden.agent_tensors(online)) == inputs["digests"]["weights"]
     seen = []
     for agent in (taco, online):
         stats = []

@@ -53,6 +53,8 @@ from test_golden_updates import LOSS_RTOL, PARAM_TOL
 from taco_bench.methods.soft_module import TORCHRL_LAST
 from taco_bench.runner import golden
 
+pytestmark = shared.ON_FIXTURE_KERNELS  # on the kernels its fixture was built on
+
 FIXTURE = Path(__file__).parent / "data" / "golden" / "soft-module.json"
 METHOD = "soft-module"
 LARGE = 1000  # a tensor whose spread its draw shows: its std within 10% (7 sigma at 1000)
@@ -124,9 +126,9 @@ def test_the_inputs_rebuild_from_their_seeds(fixture, fresh, replayed):
     """The fixture stores seeds, not tensors: our code must rebuild the same bytes."""
     batch, noise, _, _ = replayed
     digests = fixture["inputs"]["digests"]
-    assert golden.input_mismatches(digests, {
-        "weights": golden.agent_tensors(fresh), "batch": golden.batch_tensors(batch),
-        "noise": {"noise": noise}}) == []
+    assert golden.digest(golden.agent_tensors(fresh)) == digests["weights"]
+    assert golden.digest(golden.batch_tensors(batch)) == digests["batch"]
+    assert golden.digest({"noise": noise}) == digests["noise"]
 
 
 def test_the_fixture_names_its_source(fixture):
@@ -151,7 +153,7 @@ def test_losses_and_gradient_norms_match_the_official_update(fixture, replayed, 
 @pytest.mark.parametrize("step", ["1", "10"])
 def test_parameters_and_temperatures_match_the_official_update(fixture, replayed, step):
     _, _, _, after = replayed
-    rtol, atol = PARAM_TOL[1] if step == "1" else golden.later_update_tolerance(*PARAM_TOL[10])
+    rtol, atol = PARAM_TOL[int(step)]
     shared.assert_params_match(fixture["after"][step], after[step], rtol, atol)
 
 

@@ -31,14 +31,6 @@ above these: the same fixture replayed in our joint order (the actor on the pre-
 critics) misses mtrl's first actor loss by 2.2e-3 relative
 (``test_the_fixture_tells_the_update_orders_apart``).
 
-These tolerances hold on the CPU kernels the fixtures' inputs were built on
-(``golden.FIXTURE_KERNELS``, AVX2). On others torch's initialisers and normal draws
-round otherwise, so the rebuilt weights and noise are the fixtures' up to float32
-rounding: their digests are compared only where they are the same bytes by construction
-(``golden.input_mismatches``: the batch everywhere), and the updates after the first are
-held to ``golden.OTHER_KERNELS_RTOL`` (``golden.later_update_tolerance``, with what was
-measured under torch's default kernels).
-
 PCGrad's reference is mtrl's update in float64 (the fixture's ``float64`` says how), and
 its float32 update is kept beside it: mtrl's projection sums float32 products over the
 flattened per-task gradients, turn after turn, and its result (the mean of gradients
@@ -51,6 +43,13 @@ float32 at every update), so at that depth PCGrad's tolerance is the larger of t
 above and the distance of mtrl's own float32 update from its float64 one
 (``float32_floor``, ``float32_param_floor``): float32's rounding of this update,
 measured on the official code, not a number chosen to pass.
+
+Every golden test runs on the CPU kernels its fixture's inputs were built on
+(``golden.FIXTURE_KERNELS``): elsewhere torch's initialisers and normal draws round
+otherwise, the inputs are not the fixture's bytes, and no tolerance above would be the
+one measured. Where this process runs other kernels (an AVX-512 machine), these tests
+skip here and ``tests/test_golden_kernels.py`` runs them in a child on the fixtures'
+kernels (``ATEN_CPU_CAPABILITY=avx2``), at the same tolerances.
 """
 
 from __future__ import annotations
@@ -66,6 +65,15 @@ from taco_bench.cards.schema import CardError
 from taco_bench.methods.sac import SACAgent
 from taco_bench.nn.layers import xavier_zero_bias_
 from taco_bench.runner import golden
+
+# Each golden module's mark: run on the fixtures' kernels, here or in a child
+# (tests/test_golden_kernels.py), never against inputs of other bytes.
+ON_FIXTURE_KERNELS = pytest.mark.skipif(
+    not golden.on_fixture_kernels(),
+    reason=f"torch runs {torch.backends.cpu.get_cpu_capability()} kernels here and the "
+           f"fixtures' inputs rebuild bit for bit on {golden.FIXTURE_KERNELS} ones: "
+           "tests/test_golden_kernels.py runs this test there, in a child")
+pytestmark = ON_FIXTURE_KERNELS
 
 FIXTURES = Path(__file__).parent / "data" / "golden"
 MTRL_METHODS = ("mhsac", "mtsac", "care", "sac", "pcgrad", "anil", "film")
@@ -141,9 +149,9 @@ def test_the_inputs_rebuild_from_their_seeds(replayed):
     digests = fixture["inputs"]["digests"]
     # the weights before any update: rebuilt afresh (the replayed agent has trained)
     fresh = golden.golden_agent(fixture["inputs"]["method"], fixture["inputs"]["weight_seed"])
-    assert golden.input_mismatches(digests, {
-        "weights": golden.agent_tensors(fresh), "batch": golden.batch_tensors(batch),
-        "noise": {"noise": noise}}) == []
+    assert golden.digest(golden.agent_tensors(fresh)) == digests["weights"]
+    assert golden.digest(golden.batch_tensors(batch)) == digests["batch"]
+    assert golden.digest({"noise": noise}) == digests["noise"]
 
 
 def test_the_fixture_names_its_source(replayed):
@@ -187,8 +195,7 @@ def assert_scalars_match(theirs: list[dict], ours: list[dict], step: int,
     depth's tolerance (LOSS_RTOL), or no tighter than ``floor(update)`` (PCGrad's: see
     :func:`float32_floor`)."""
     for update in range(step):
-        depth = LOSS_RTOL[1] if update == 0 else golden.later_update_tolerance(LOSS_RTOL[10])[0]
-        rtol = max(depth, floor(update))
+        rtol = max(LOSS_RTOL[1 if update == 0 else 10], floor(update))
         for kind in kinds:
             for key, value in theirs[update][kind].items():
                 mine = ours[update][kind][key]
@@ -246,7 +253,7 @@ def float32_param_floor(fixture: dict, step: str) -> tuple[float, float]:
 @pytest.mark.parametrize("step", ["1", "10"])
 def test_parameters_and_temperatures_match_the_official_update(replayed, step):
     _, fixture, (_, _, _, _, after) = replayed
-    rtol, atol = PARAM_TOL[1] if step == "1" else golden.later_update_tolerance(*PARAM_TOL[10])
+    rtol, atol = PARAM_TOL[int(step)]
     floor_rtol, floor_atol = float32_param_floor(fixture, step)  # PCGrad's: see there
     rtol, atol = max(rtol, floor_rtol), max(atol, floor_atol)
     assert_params_match(fixture["after"][step], after[step], rtol, atol)

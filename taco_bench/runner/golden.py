@@ -133,6 +133,21 @@ def golden_noise(batch: Batch, updates: int, seed: int) -> torch.Tensor:
     return torch.randn((updates, 2, *batch.action.shape), generator=gen)
 
 
+# The CPU kernels the fixtures' inputs were built on. Their weights and noise pass
+# through torch's initialisers and normal draws, whose rounding is the kernels' (measured:
+# under torch's default kernels about half the weights and 38% of the noise draws move by
+# an ulp or two against the fixtures), so they rebuild bit for bit on these kernels only.
+# Every x86 CPU with AVX2 runs them when ATEN_CPU_CAPABILITY asks (read at torch's import):
+# the same compiled code, the same IEEE 754 operations, the same bytes.
+FIXTURE_KERNELS = "AVX2"
+FIXTURE_KERNELS_ENV = {"ATEN_CPU_CAPABILITY": "avx2"}
+
+
+def on_fixture_kernels() -> bool:
+    """Whether torch runs, in this process, the CPU kernels the fixtures were built on."""
+    return torch.backends.cpu.get_cpu_capability() == FIXTURE_KERNELS
+
+
 def digest(tensors: Mapping[str, torch.Tensor]) -> str:
     """SHA-256 over the names, dtypes, shapes and bytes of ``tensors``, in name order."""
     hasher = hashlib.sha256()
@@ -141,52 +156,6 @@ def digest(tensors: Mapping[str, torch.Tensor]) -> str:
         hasher.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)};".encode())
         hasher.update(tensor.numpy().tobytes())
     return "sha256:" + hasher.hexdigest()
-
-
-# The CPU kernels the fixtures' inputs were built on. Every fixture's weights and noise
-# rebuild bit for bit under torch's AVX2 kernels (the AMD machine they were made on, or
-# ATEN_CPU_CAPABILITY=avx2) and not under its default ones, whose uniform_ scaling and
-# normal_ round otherwise (measured over the eleven methods: about half the weights and
-# 38% of the noise draws move, by at most 7.7e-7 of a tensor's largest weight and 1.6e-6
-# on a draw); an AVX-512 machine runs kernels of its own.
-FIXTURE_KERNELS = "AVX2"
-# The inputs that pass through those kernels. The batch and PaCo's reset draws do not:
-# draws on [0, 1) (exact in float32 on any CPU) scaled by single tensor operations, each
-# rounded once as IEEE 754 has it, so their bytes hold on any x86 CPU by construction.
-KERNEL_ROUNDED = frozenset({"weights", "noise"})
-
-
-# Off those kernels the rebuilt weights and noise are the fixtures' up to float32
-# rounding, which the optimisers' steps grow: the first update keeps every tolerance,
-# the later ones drift further (measured under torch's default kernels against the AVX2
-# fixtures: 3.8e-4 of PaCo's dQ/da term at its ninth update, 1.4e-4 of a MOORE weight's
-# sum at its tenth; float32's own rounding of ALF's update is 6.7e-4 there). The later
-# updates are held to this there; float64 exactness needs the fixtures' very inputs.
-OTHER_KERNELS_RTOL = 1e-3
-
-
-def on_fixture_kernels() -> bool:
-    """Whether torch runs the CPU kernels the fixtures' inputs were built on."""
-    return torch.backends.cpu.get_cpu_capability() == FIXTURE_KERNELS
-
-
-def later_update_tolerance(rtol: float, atol: float = 0.0) -> tuple[float, float]:
-    """(rtol, atol) for an update after the first: as stated on the fixtures' kernels,
-    else no tighter than :data:`OTHER_KERNELS_RTOL` (a tenth of it absolute)."""
-    if on_fixture_kernels():
-        return rtol, atol
-    return max(rtol, OTHER_KERNELS_RTOL), max(atol, OTHER_KERNELS_RTOL / 10)
-
-
-def input_mismatches(digests: Mapping[str, str],
-                     inputs: Mapping[str, Mapping[str, torch.Tensor]]) -> list[str]:
-    """The inputs (by the fixture's name for them) whose bytes are not the fixture's. On
-    the fixtures' kernels every input is compared; on others only those whose bytes
-    hold by construction, the kernel-rounded ones being held by the replay's tolerances
-    instead (they differ there by float32 rounding)."""
-    here = on_fixture_kernels()
-    return [name for name, tensors in inputs.items()
-            if (here or name not in KERNEL_ROUNDED) and digest(tensors) != digests[name]]
 
 
 def batch_tensors(batch: Batch) -> dict[str, torch.Tensor]:

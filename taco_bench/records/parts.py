@@ -119,13 +119,14 @@ class ProtocolRef:
 
 @dataclass(frozen=True, kw_only=True)
 class MethodRef:
+    """The method a run ran: a record names it, and each stage's header with its card."""
+
     name: str = param(help="the method's name")
     hash: str = param(help="its card's content hash")
     distribution: str = param(help="the Python distribution it came from")
     # The card's plain form is open data here: admission checks it against the card the
     # hash names (runner/admission.py), not this declaration.
-    card: Mapping[str, Any] | None = param(None, absent_at_default=True,
-                                           help="its card, resolved")
+    card: Table | None = param(None, absent_at_default=True, help="its card, resolved")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -290,17 +291,6 @@ class RunHeader:
 
 # -- a stage's metrics header: the run's header and what the stage is ---------------------
 @dataclass(frozen=True, kw_only=True)
-class StageMethod:
-    """The method a stage ran, as its header names it (the card in full: a source run's
-    header is what a transfer checks it by)."""
-
-    name: str = param(help="the method's name")
-    hash: str = param(help="its card's content hash")
-    card: Table = param(help="its card, resolved")  # open, as a record's is (MethodRef)
-    distribution: str = param(help="the Python distribution it came from")
-
-
-@dataclass(frozen=True, kw_only=True)
 class StageEnv:
     id: str = param(help="the gymnasium id of the stage's env")
     kwargs: EnvKwargs = param(help="the env's keyword arguments")
@@ -318,13 +308,13 @@ class StageHeader(RunHeader):
     kind: ClassVar[str] = "header"
     role: Role = param(help="what the stage is in its run")
     stage: Table = param(help="the stage's values, resolved")  # as SourceRun keeps it
-    method: StageMethod = param(help="the method it ran")
+    method: MethodRef = param(help="the method it ran, its card in full")
     env: StageEnv = param(help="the env it trained and was evaluated on")
     fingerprint: str = param(help="the hash of what it ran; a checkpoint must match it")
 
     @classmethod
     def of(cls, run: RunHeader, *, role: Role, stage: Table,
-           method: StageMethod, env: StageEnv) -> StageHeader:
+           method: MethodRef, env: StageEnv) -> StageHeader:
         """The header of a stage of ``run``, fingerprinted: the hash of its role, stage,
         method, env, protocol, budget, seed and overrides (what a resume must match)."""
         unprinted = cls(**run.fields(), role=role, stage=stage, method=method, env=env,

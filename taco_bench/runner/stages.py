@@ -32,7 +32,7 @@ from taco_bench.loop.stack import StackedStages, reconcile_pending
 from taco_bench.loop.stage_loop import MethodFailed, StageOutcome, StageRun, checked_actions
 from taco_bench.loop.stopping import raise_if_requested
 from taco_bench.methods.base import Method
-from taco_bench.records.parts import RunHeader, StageEnv, StageHeader, StageMethod
+from taco_bench.records.parts import MethodRef, RunHeader, StageEnv, StageHeader
 from taco_bench.runner.request import RunRequest, stage_video_dir
 from taco_bench.store.atomic import remove_orphans
 from taco_bench.store.checkpoint import load_checkpoint, save_checkpoint
@@ -65,8 +65,8 @@ class Context:
         card = plan.card
         return StageHeader.of(
             self.common, role=plan.role, stage=to_plain(plan.stage),
-            method=StageMethod(name=card.name, hash=card.hash, card=card.as_dict(),
-                               distribution=self.request.method.distribution),
+            method=MethodRef(name=card.name, hash=card.hash, card=card.as_dict(),
+                             distribution=self.request.method.distribution),
             env=StageEnv(id=plan.env_id, kwargs=dict(plan.env_kwargs)))
 
 

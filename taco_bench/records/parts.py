@@ -158,10 +158,19 @@ class MtrlEnv:
 
 
 @dataclass(frozen=True, kw_only=True)
-class TargetEnv:
-    id: str = param(help="the gymnasium id of the target's env")
-    # what the env was made with: the agent's task indices (runner/stages.index_kwargs)
+class StageEnv:
+    """The env a stage trained and was evaluated on, as its header names it."""
+
+    id: str = param(help="the env's gymnasium id")
+    # what the env was made with: a target's, the agent's task indices
+    # (runner/stages.index_kwargs)
     kwargs: EnvKwargs = param(help="the env's keyword arguments")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TargetEnv(StageEnv):
+    """A transfer target's env, as its record keeps it."""
+
     episode_length: int = param(help="env steps per episode")
 
 
@@ -290,12 +299,6 @@ class RunHeader:
 
 
 # -- a stage's metrics header: the run's header and what the stage is ---------------------
-@dataclass(frozen=True, kw_only=True)
-class StageEnv:
-    id: str = param(help="the gymnasium id of the stage's env")
-    kwargs: EnvKwargs = param(help="the env's keyword arguments")
-
-
 FINGERPRINTED = ("role", "stage", "method", "env", "protocol", "budget", "seed", "overrides")
 
 
